@@ -1,0 +1,36 @@
+# GACGN grasp-planning service. `make serve` and `make test` work on a fresh machine with Python 3.11.
+PYTHON ?= python3.11
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PORT ?= 50051
+STAMP := $(VENV)/.installed
+
+.PHONY: venv serve test bench proto lint clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt pyproject.toml client/pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps -e ./client -e .
+	touch $(STAMP)
+
+serve: $(STAMP)
+	$(VENV)/bin/gacgn-server --port $(PORT)
+
+test: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) bench/bench_service.py --out runs/bench/service.json
+
+proto: $(STAMP)
+	$(PY) scripts/gen_proto.py
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,283 @@
+"""GraspPlannerClient: numpy in, dataclasses of numpy arrays out.
+
+Frames and units follow proto/gacgn/v1/grasp_planner.proto: metres; poses are
+(4, 4) homogeneous matrices T_world_x; with no camera_pose the world frame is
+the camera frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from gacgn_client import codec
+from gacgn_client._pb import grasp_planner_pb2 as pb
+from gacgn_client._pb import grasp_planner_pb2_grpc as pb_grpc
+from gacgn_client.errors import GraspPlannerError
+
+_COLLISION_CHECKS = {
+    "start_and_goal": pb.COLLISION_CHECKS_START_AND_GOAL,
+    "start": pb.COLLISION_CHECKS_START,
+    "goal": pb.COLLISION_CHECKS_GOAL,
+    "none": pb.COLLISION_CHECKS_NONE,
+}
+
+
+@dataclass(frozen=True)
+class GraspSet:
+    """K grasps, best first, world frame.
+
+    grasp_poses, base_poses, goal_grasp_poses, goal_base_poses: (K, 4, 4) T_world_tcp / T_world_base
+    at the start and after T_target. contacts: (K, 3) m. widths, finger_depths, opening_widths: (K,) m.
+    scores: (K,). start_collision_scores, goal_collision_scores: (K,) (0 where not checked).
+    """
+
+    grasp_poses: np.ndarray
+    base_poses: np.ndarray
+    goal_grasp_poses: np.ndarray
+    goal_base_poses: np.ndarray
+    contacts: np.ndarray
+    widths: np.ndarray
+    finger_depths: np.ndarray
+    opening_widths: np.ndarray
+    scores: np.ndarray
+    start_collision_scores: np.ndarray
+    goal_collision_scores: np.ndarray
+    start_checked: bool
+    goal_checked: bool
+    backend: str
+    collision_checker: str
+    request_id: str
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+@dataclass(frozen=True)
+class CollisionCheck:
+    """in_collision: (K,) bool; scores: (K,) float32 in [0, 1]."""
+
+    in_collision: np.ndarray
+    scores: np.ndarray
+    collision_checker: str
+    request_id: str
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def gripper_message(gripper: str | dict | pb.GripperSpec | pb.Gripper) -> pb.Gripper:
+    """A pb.Gripper from a preset name, a dict of GripperSpec fields (metres) or a GripperSpec message."""
+    if isinstance(gripper, pb.Gripper):
+        return gripper
+    if isinstance(gripper, str):
+        return pb.Gripper(preset=gripper)
+    if isinstance(gripper, pb.GripperSpec):
+        return pb.Gripper(spec=gripper)
+    if isinstance(gripper, dict):
+        unknown = set(gripper) - set(codec.GRIPPER_FIELDS) - {"name"}
+        if unknown:
+            raise ValueError(f"unknown gripper fields {sorted(unknown)}; known: {list(codec.GRIPPER_FIELDS)}")
+        return pb.Gripper(spec=pb.GripperSpec(**gripper))
+    raise TypeError(f"gripper must be a preset name, a dict or a GripperSpec, got {type(gripper).__name__}")
+
+
+def _points_tensor(points: np.ndarray, name: str) -> pb.Tensor:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3), got {points.shape}")
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float32)
+    return codec.encode_tensor(points)
+
+
+def _mask_tensor(mask: np.ndarray, n: int, name: str) -> pb.Tensor:
+    mask = np.asarray(mask)
+    if mask.shape != (n,):
+        raise ValueError(f"{name} must be ({n},) to match points, got {mask.shape}")
+    return codec.encode_tensor(mask.astype(bool))
+
+
+class GraspPlannerClient:
+    """Client of GraspPlannerService. Use as a context manager or call close().
+
+    target: "host:port". timeout: default deadline per call, seconds. retries: extra attempts
+    on UNAVAILABLE only, with exponential backoff starting at backoff_s.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        timeout: float = 30.0,
+        retries: int = 3,
+        backoff_s: float = 0.2,
+        max_message_mb: int = 64,
+    ) -> None:
+        self.target = target
+        self.timeout = timeout
+        self.retries = retries
+        self.backoff_s = backoff_s
+        size = max_message_mb * 1024 * 1024
+        self._channel = grpc.insecure_channel(
+            target, options=[("grpc.max_receive_message_length", size), ("grpc.max_send_message_length", size)]
+        )
+        self._stub = pb_grpc.GraspPlannerServiceStub(self._channel)
+
+    def __enter__(self) -> GraspPlannerClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def _invoke(self, method, request, timeout: float | None):
+        deadline = self.timeout if timeout is None else timeout
+        for attempt in range(self.retries + 1):
+            try:
+                return method(request, timeout=deadline)
+            except grpc.RpcError as e:
+                if e.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.retries:
+                    raise GraspPlannerError.from_rpc_error(e) from None
+                time.sleep(self.backoff_s * 2**attempt)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def wait_until_ready(self, timeout: float = 60.0) -> None:
+        """Block until GetServerInfo answers (the server is loaded and warmed up)."""
+        end = time.monotonic() + timeout
+        while True:
+            try:
+                self._stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=max(0.1, min(5.0, end - time.monotonic())))
+                return
+            except grpc.RpcError as e:
+                if e.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+                    raise GraspPlannerError.from_rpc_error(e) from None
+                if time.monotonic() >= end:
+                    raise GraspPlannerError.from_rpc_error(e) from None
+                time.sleep(0.1)
+
+    def propose_grasps(
+        self,
+        points: np.ndarray,
+        mask: np.ndarray,
+        T_target: np.ndarray | None = None,
+        gripper: str | dict | pb.GripperSpec = "panda",
+        *,
+        camera_pose: np.ndarray | None = None,
+        points_in_world: bool = False,
+        max_grasps: int = 20,
+        score_threshold: float = 0.0,
+        collision_checks: str = "start_and_goal",
+        collision_checker: str = "",
+        backend: str = "",
+        seed: int | None = None,
+        timeout: float | None = None,
+    ) -> GraspSet:
+        """Grasps on the masked target for `gripper`.
+
+        points: (N, 3) metres, camera frame (or world frame with points_in_world, which needs camera_pose).
+        mask: (N,) bool, the target's points. T_target: (4, 4) world-frame motion of the object (None = pick only).
+        camera_pose: (4, 4) T_world_camera. collision_checks: "start_and_goal", "start", "goal" or "none".
+        """
+        if collision_checks not in _COLLISION_CHECKS:
+            raise ValueError(f"collision_checks must be one of {sorted(_COLLISION_CHECKS)}, got {collision_checks!r}")
+        request = pb.ProposeGraspsRequest(
+            points=_points_tensor(points, "points"),
+            target_mask=_mask_tensor(mask, len(points), "mask"),
+            points_frame=pb.POINTS_FRAME_WORLD if points_in_world else pb.POINTS_FRAME_CAMERA,
+            gripper=gripper_message(gripper),
+            options=pb.ProposeOptions(
+                max_grasps=max_grasps,
+                score_threshold=score_threshold,
+                collision_checks=_COLLISION_CHECKS[collision_checks],
+                collision_checker=collision_checker,
+                seed=seed,
+            ),
+            backend=backend,
+        )
+        if camera_pose is not None:
+            request.camera_pose.CopyFrom(codec.encode_transform(camera_pose))
+        if T_target is not None:
+            request.target_transform.CopyFrom(codec.encode_transform(T_target))
+        response = self._invoke(self._stub.ProposeGrasps, request, timeout)
+        return _grasp_set(response)
+
+    def check_collision(
+        self,
+        points: np.ndarray,
+        poses: np.ndarray,
+        gripper: str | dict | pb.GripperSpec = "panda",
+        *,
+        ignore_mask: np.ndarray | None = None,
+        camera_pose: np.ndarray | None = None,
+        points_in_world: bool = False,
+        opening_width: float = 0.0,
+        collision_checker: str = "",
+        timeout: float | None = None,
+    ) -> CollisionCheck:
+        """Collision flags for gripper base poses (K, 4, 4) T_world_base against the cloud (N, 3).
+
+        ignore_mask: (N,) bool points to leave out (e.g. a held object). opening_width: m, 0 = max.
+        """
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+            raise ValueError(f"poses must be (K, 4, 4), got {poses.shape}")
+        request = pb.CheckCollisionRequest(
+            points=_points_tensor(points, "points"),
+            points_frame=pb.POINTS_FRAME_WORLD if points_in_world else pb.POINTS_FRAME_CAMERA,
+            gripper=gripper_message(gripper),
+            poses=codec.encode_tensor(poses),
+            opening_width=opening_width,
+            collision_checker=collision_checker,
+        )
+        if ignore_mask is not None:
+            request.ignore_mask.CopyFrom(_mask_tensor(ignore_mask, len(points), "ignore_mask"))
+        if camera_pose is not None:
+            request.camera_pose.CopyFrom(codec.encode_transform(camera_pose))
+        response = self._invoke(self._stub.CheckCollision, request, timeout)
+        return CollisionCheck(
+            in_collision=np.array(response.in_collision, dtype=bool),
+            scores=np.array(response.scores, dtype=np.float32),
+            collision_checker=response.collision_checker,
+            request_id=response.request_id,
+            timings_ms={t.stage: t.milliseconds for t in response.timings},
+        )
+
+    def server_info(self, timeout: float | None = None) -> pb.GetServerInfoResponse:
+        """Backends, checkers, models, gripper presets and limits of the server."""
+        return self._invoke(self._stub.GetServerInfo, pb.GetServerInfoRequest(), timeout)
+
+
+def _poses(transforms) -> np.ndarray:
+    if not transforms:
+        return np.zeros((0, 4, 4))
+    return np.stack([codec.decode_transform(t, "grasp") for t in transforms])
+
+
+def _grasp_set(response: pb.ProposeGraspsResponse) -> GraspSet:
+    gs = response.grasps
+    not_checked = pb.COLLISION_STATUS_NOT_CHECKED
+    return GraspSet(
+        grasp_poses=_poses([g.grasp_pose for g in gs]),
+        base_poses=_poses([g.base_pose for g in gs]),
+        goal_grasp_poses=_poses([g.goal_grasp_pose for g in gs]),
+        goal_base_poses=_poses([g.goal_base_pose for g in gs]),
+        contacts=np.array([codec.decode_vector(g.contact_point) for g in gs]).reshape(-1, 3),
+        widths=np.array([g.width for g in gs]),
+        finger_depths=np.array([g.finger_depth for g in gs]),
+        opening_widths=np.array([g.opening_width for g in gs]),
+        scores=np.array([g.score for g in gs], dtype=np.float32),
+        start_collision_scores=np.array([g.start_collision.score for g in gs], dtype=np.float32),
+        goal_collision_scores=np.array([g.goal_collision.score for g in gs], dtype=np.float32),
+        start_checked=bool(gs) and gs[0].start_collision.status != not_checked,
+        goal_checked=bool(gs) and gs[0].goal_collision.status != not_checked,
+        backend=response.backend,
+        collision_checker=response.collision_checker,
+        request_id=response.request_id,
+        timings_ms={t.stage: t.milliseconds for t in response.timings},
+        rejected={f.name: getattr(response.rejected, f.name) for f in pb.RejectionCounts.DESCRIPTOR.fields},
+    )

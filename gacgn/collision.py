@@ -1,0 +1,105 @@
+"""Collision checking of gripper poses against a point cloud.
+
+A collision checker encodes a scene once (`encode`) and then answers batches of
+gripper base poses T_world_base (K, 4, 4) at a finger opening. The point-cloud
+checker flags a pose when at least `min_points` observed points lie inside the
+gripper's boxes (gacgn.grippers.GripperSpec.boxes); it cannot see occluded
+geometry, which is what the learned occupancy checker adds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gacgn.grippers import GripperSpec
+
+
+@dataclass(frozen=True)
+class CollisionResult:
+    """Per-pose results: in_collision (K,) bool, score (K,) float32 in [0, 1], higher = more colliding."""
+
+    in_collision: np.ndarray
+    score: np.ndarray
+
+
+class SceneCollisionModel(Protocol):
+    """A scene encoded by a collision checker."""
+
+    def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
+        """Check gripper base poses (K, 4, 4) at opening(s) in metres ((K,) or scalar)."""
+        ...
+
+
+class CollisionChecker(Protocol):
+    """Builds scene models from world-frame clouds."""
+
+    name: str
+    description: str
+
+    def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> SceneCollisionModel:
+        """Encode an (M, 3) world-frame cloud seen from camera_position_world (3,)."""
+        ...
+
+
+class PointCloudScene:
+    """Observed points in a KD-tree, tested against the gripper's boxes."""
+
+    def __init__(self, points_world: np.ndarray, min_points: int, score_points: int) -> None:
+        self.points = np.asarray(points_world, dtype=np.float64)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+        self.min_points = min_points
+        self.score_points = score_points
+
+    def count_inside(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> np.ndarray:
+        """Number of points inside the gripper at each pose, (K,) int64."""
+        T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
+        K = len(T)
+        openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
+        counts = np.zeros(K, dtype=np.int64)
+        if self.tree is None or K == 0:
+            return counts
+        # Poses sharing an opening share boxes; requests use one or a few openings.
+        for value in np.unique(openings):
+            sel = np.flatnonzero(openings == value)
+            boxes = gripper.boxes(float(value))
+            centre_base, radius = gripper.bounding_radius(float(value))
+            centres = np.einsum("kij,j->ki", T[sel, :3, :3], centre_base) + T[sel, :3, 3]
+            neighbours = self.tree.query_ball_point(centres, radius, workers=-1, return_sorted=False)
+            lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(sel))
+            if lengths.sum() == 0:
+                continue
+            pose_idx = np.repeat(np.arange(len(sel)), lengths)
+            point_idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if len(n)])
+            R = T[sel][pose_idx, :3, :3]
+            local = np.einsum("pji,pj->pi", R, self.points[point_idx] - T[sel][pose_idx, :3, 3])
+            inside = np.zeros(len(local), dtype=bool)
+            for lo, hi in boxes:
+                inside |= np.all((local > lo) & (local < hi), axis=1)
+            counts[sel] = np.bincount(pose_idx[inside], minlength=len(sel))
+        return counts
+
+    def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
+        counts = self.count_inside(T_world_base, gripper, opening)
+        score = np.minimum(1.0, counts / float(self.score_points)).astype(np.float32)
+        return CollisionResult(in_collision=counts >= self.min_points, score=score)
+
+
+@dataclass(frozen=True)
+class PointCloudCollisionChecker:
+    """Gripper boxes against the observed points.
+
+    min_points: points inside the gripper that make a collision (1: any observed point).
+    score_points: the score is min(1, points inside / score_points).
+    """
+
+    min_points: int = 1
+    score_points: int = 10
+    name: str = "pointcloud"
+    description: str = "observed points inside the gripper's finger and palm boxes (cannot see occluded geometry)"
+
+    def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> PointCloudScene:
+        return PointCloudScene(points_world, self.min_points, self.score_points)

@@ -1,0 +1,293 @@
+"""The grasp-planning pipeline, shared by every backend.
+
+A backend (a `GraspGenerator`) proposes gripper-agnostic candidates: a contact
+point on the cloud, the baseline b (closing axis, from the contact towards the
+opposite contact), the approach a (orthogonal to b), the width w and finger
+depth d the grasp needs, and a score. `plan_grasps` then, in order: keeps
+contacts on the target mask, filters by the gripper (min_width <= w <=
+max_width - width_margin, d <= finger_depth), drops low scores, ranks, and
+walks the ranking in batches, suppressing near-duplicates and collision-checking
+the start pose (gripper at T_world_base) and the goal pose (gripper at
+T_target @ T_world_base against the scene without the target) until
+max_grasps are found.
+
+Frames: all points and poses in the world frame; grasp frame R = [b, a x b, a],
+origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.grippers.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from gacgn.collision import CollisionChecker
+from gacgn.errors import InvalidInput
+from gacgn.grippers import GripperSpec
+from gacgn.pointcloud import check_mask, check_points
+from gacgn.transforms import check_rigid, frames_from_axes, translation
+
+REJECTION_STAGES = (
+    "candidates",
+    "not_on_target",
+    "width",
+    "depth",
+    "score",
+    "duplicate",
+    "start_collision",
+    "goal_collision",
+    "truncated",
+)
+"""Keys of PlanResult.rejected, in pipeline order ("candidates" counts the backend's output)."""
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A single-view observation, world frame.
+
+    points_world: (N, 3) float32, metres. camera_position_world: (3,) float64, metres.
+    target_mask: (N,) bool, the target object's points.
+    """
+
+    points_world: np.ndarray
+    camera_position_world: np.ndarray
+    target_mask: np.ndarray
+
+    @staticmethod
+    def create(points_world: np.ndarray, target_mask: np.ndarray, camera_position_world: np.ndarray) -> Scene:
+        """Validate and build a Scene; raises InvalidInput naming `points` / `target_mask` / `camera_pose`."""
+        points = check_points(points_world, "points")
+        mask = check_mask(target_mask, len(points), "target_mask")
+        cam = np.asarray(camera_position_world, dtype=np.float64).reshape(-1)
+        if cam.shape != (3,) or not np.isfinite(cam).all():
+            raise InvalidInput("camera_pose", f"camera position must be 3 finite values, got {cam.tolist()}", "BAD_SHAPE")
+        return Scene(points, cam, mask)
+
+
+@dataclass(frozen=True)
+class GraspCandidates:
+    """K gripper-agnostic grasp candidates, world frame.
+
+    contact_indices: (K,) int64 index of the contact point in Scene.points_world.
+    contacts: (K, 3) metres. baselines, approaches: (K, 3) unit, orthogonal.
+    widths, depths: (K,) metres. scores: (K,) in [0, 1].
+    """
+
+    contact_indices: np.ndarray
+    contacts: np.ndarray
+    baselines: np.ndarray
+    approaches: np.ndarray
+    widths: np.ndarray
+    depths: np.ndarray
+    scores: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.contact_indices)
+
+    def subset(self, index: np.ndarray) -> GraspCandidates:
+        """The candidates at `index` (an index array or boolean mask)."""
+        return GraspCandidates(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    @staticmethod
+    def empty() -> GraspCandidates:
+        z3 = np.zeros((0, 3))
+        return GraspCandidates(np.zeros(0, np.int64), z3, z3, z3, np.zeros(0), np.zeros(0), np.zeros(0))
+
+
+class GraspGenerator(Protocol):
+    """A planner backend: proposes candidates for a scene."""
+
+    name: str
+    description: str
+
+    def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
+        """Candidates on the scene. The gripper may guide sampling; the pipeline does the filtering."""
+        ...
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Tunables of plan_grasps."""
+
+    max_grasps: int = 20
+    """Most grasps returned."""
+    score_threshold: float = 0.0
+    """Candidates scoring below are dropped."""
+    check_start: bool = True
+    """Collision-check the start pose."""
+    check_goal: bool = True
+    """Collision-check the goal pose."""
+    seed: int = 0
+    """Seed of the backend's sampling."""
+    width_margin: float = 0.005
+    """Metres of opening beyond the required width on each side when the fingers approach; the
+    width filter keeps w <= max_width - width_margin."""
+    nms_distance: float = 0.01
+    """Grasps whose TCPs are closer than this (m) and whose approaches differ by less than
+    nms_angle are duplicates; the better one is kept."""
+    nms_angle: float = float(np.deg2rad(30.0))
+    """Radians, see nms_distance."""
+    collision_batch: int = 64
+    """Candidates collision-checked per batch."""
+
+
+@dataclass(frozen=True)
+class PlannedGrasps:
+    """K grasps for one gripper, best first, world frame.
+
+    T_world_tcp, T_world_base, T_goal_tcp, T_goal_base: (K, 4, 4) (goal = T_target @ start).
+    contacts: (K, 3) m. widths, depths, openings: (K,) m. scores: (K,).
+    start_score, goal_score: (K,) collision scores (0 where not checked).
+    """
+
+    T_world_tcp: np.ndarray
+    T_world_base: np.ndarray
+    T_goal_tcp: np.ndarray
+    T_goal_base: np.ndarray
+    contacts: np.ndarray
+    widths: np.ndarray
+    depths: np.ndarray
+    openings: np.ndarray
+    scores: np.ndarray
+    start_score: np.ndarray
+    goal_score: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+@dataclass
+class PlanResult:
+    """Grasps plus how the pipeline got there."""
+
+    grasps: PlannedGrasps
+    start_checked: bool
+    goal_checked: bool
+    rejected: dict[str, int] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def grasp_frames(candidates: GraspCandidates) -> np.ndarray:
+    """T_world_tcp (K, 4, 4): R = [b, a x b, a], origin at contact + (w / 2) b."""
+    origins = candidates.contacts + 0.5 * candidates.widths[:, None] * candidates.baselines
+    return frames_from_axes(origins, candidates.baselines, candidates.approaches)
+
+
+def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray) -> np.ndarray:
+    """T_world_base (K, 4, 4) = T_world_tcp @ Trans(0, 0, -gripper.tcp_offset(depths))."""
+    offsets = gripper.tcp_offset(depths)
+    T_tcp_base = np.repeat(translation()[None], len(offsets), axis=0)
+    T_tcp_base[:, 2, 3] = -offsets
+    return T_world_tcp @ T_tcp_base
+
+
+def _nms_keep(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options: PlanOptions) -> bool:
+    if not kept_t:
+        return True
+    kt, ka = np.asarray(kept_t), np.asarray(kept_a)
+    near = np.linalg.norm(kt - t, axis=1) < options.nms_distance
+    similar = ka @ a > np.cos(options.nms_angle)
+    return not np.any(near & similar)
+
+
+def plan_grasps(
+    scene: Scene,
+    T_target: np.ndarray,
+    gripper: GripperSpec,
+    generator: GraspGenerator,
+    checker: CollisionChecker | None,
+    options: PlanOptions = PlanOptions(),
+) -> PlanResult:
+    """Plan grasps of scene's target for `gripper`, feasible at the start and after T_target (4, 4, world).
+
+    Raises InvalidInput for a non-rigid T_target or an invalid gripper.
+    """
+    T_target = check_rigid(T_target, "target_transform")
+    gripper.validate("gripper")
+    if options.max_grasps < 1:
+        raise InvalidInput("options.max_grasps", f"must be >= 1, got {options.max_grasps}", "INVALID_VALUE")
+    check_start = options.check_start and checker is not None
+    check_goal = options.check_goal and checker is not None
+    timings: dict[str, float] = {}
+    rejected = dict.fromkeys(REJECTION_STAGES, 0)
+
+    t0 = time.perf_counter()
+    cands = generator.generate(scene, gripper, np.random.default_rng(options.seed))
+    timings["candidates"] = 1e3 * (time.perf_counter() - t0)
+    rejected["candidates"] = len(cands)
+
+    t0 = time.perf_counter()
+    for stage, keep in (
+        ("not_on_target", lambda c: scene.target_mask[c.contact_indices]),
+        ("width", lambda c: (c.widths >= gripper.min_width) & (c.widths <= gripper.max_width - options.width_margin)),
+        ("depth", lambda c: c.depths <= gripper.finger_depth),
+        ("score", lambda c: c.scores >= options.score_threshold),
+    ):
+        mask = keep(cands)
+        rejected[stage] = int((~mask).sum())
+        cands = cands.subset(mask)
+    cands = cands.subset(np.argsort(-cands.scores, kind="stable"))
+    T_tcp = grasp_frames(cands)
+    T_base = base_poses(T_tcp, gripper, cands.depths)
+    T_goal_base = T_target @ T_base
+    openings = np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin)
+    timings["filter"] = 1e3 * (time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    start_model = checker.encode(scene.points_world, scene.camera_position_world) if check_start else None
+    goal_model = (
+        checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world) if check_goal else None
+    )
+    kept: list[int] = []
+    kept_t: list[np.ndarray] = []
+    kept_a: list[np.ndarray] = []
+    start_score = np.zeros(len(cands), np.float32)
+    goal_score = np.zeros(len(cands), np.float32)
+    position = 0
+    while position < len(cands) and len(kept) < options.max_grasps:
+        batch = np.arange(position, min(position + options.collision_batch, len(cands)))
+        position = batch[-1] + 1
+        fresh = [i for i in batch if _nms_keep(T_tcp[i, :3, 3], cands.approaches[i], kept_t, kept_a, options)]
+        rejected["duplicate"] += len(batch) - len(fresh)
+        free = np.ones(len(fresh), dtype=bool)
+        idx = np.asarray(fresh, dtype=np.int64)
+        if len(idx) and start_model is not None:
+            res = start_model.check(T_base[idx], gripper, openings[idx])
+            start_score[idx] = res.score
+            rejected["start_collision"] += int(res.in_collision.sum())
+            free &= ~res.in_collision
+        if len(idx) and goal_model is not None:
+            sub = idx[free]
+            res = goal_model.check(T_goal_base[sub], gripper, openings[sub])
+            goal_score[sub] = res.score
+            rejected["goal_collision"] += int(res.in_collision.sum())
+            free[np.flatnonzero(free)[res.in_collision]] = False
+        for i in idx[free]:
+            if len(kept) >= options.max_grasps:
+                rejected["truncated"] += 1
+            elif _nms_keep(T_tcp[i, :3, 3], cands.approaches[i], kept_t, kept_a, options):
+                kept.append(int(i))
+                kept_t.append(T_tcp[i, :3, 3])
+                kept_a.append(cands.approaches[i])
+            else:
+                rejected["duplicate"] += 1
+    rejected["truncated"] += int(len(cands) - position)
+    timings["collision"] = 1e3 * (time.perf_counter() - t0)
+
+    k = np.asarray(kept, dtype=np.int64)
+    grasps = PlannedGrasps(
+        T_world_tcp=T_tcp[k],
+        T_world_base=T_base[k],
+        T_goal_tcp=T_target @ T_tcp[k],
+        T_goal_base=T_goal_base[k],
+        contacts=cands.contacts[k],
+        widths=cands.widths[k],
+        depths=cands.depths[k],
+        openings=openings[k],
+        scores=cands.scores[k],
+        start_score=start_score[k],
+        goal_score=goal_score[k],
+    )
+    return PlanResult(grasps, check_start, check_goal, rejected, timings)

@@ -1,0 +1,67 @@
+"""Point-cloud utilities: input checks, normal estimation, sampling. Points are (N, 3), metres, any one frame."""
+
+from __future__ import annotations
+
+import fpsample
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gacgn.errors import InvalidInput
+
+
+def check_points(points: np.ndarray, field: str = "points") -> np.ndarray:
+    """Validate a non-empty, finite (N, 3) cloud; return it as float32."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InvalidInput(field, f"must be (N, 3), got {points.shape}", "BAD_SHAPE")
+    if len(points) == 0:
+        raise InvalidInput(field, "is empty (N = 0)", "EMPTY_CLOUD")
+    if points.dtype.kind != "f":
+        raise InvalidInput(field, f"must be floating point, got {points.dtype}", "UNSUPPORTED_DTYPE")
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        raise InvalidInput(field, f"has NaN or inf at point {int(np.flatnonzero(~finite)[0])}", "NON_FINITE")
+    return points.astype(np.float32, copy=False)
+
+
+def check_mask(mask: np.ndarray, num_points: int, field: str, require_any: bool = True) -> np.ndarray:
+    """Validate a boolean (N,) mask over num_points points; return it as bool."""
+    mask = np.asarray(mask)
+    if mask.ndim != 1 or len(mask) != num_points:
+        raise InvalidInput(field, f"must have shape ({num_points},) to match points, got {mask.shape}", "MASK_LENGTH_MISMATCH")
+    mask = mask.astype(bool, copy=False)
+    if require_any and not mask.any():
+        raise InvalidInput(field, "selects no points", "EMPTY_MASK")
+    return mask
+
+
+def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, k: int = 16) -> np.ndarray:
+    """Unit normals (N, 3) from PCA of each point's k nearest neighbours, flipped to face `viewpoint` (3,).
+
+    Every observed point was seen from the viewpoint, so its outward normal points towards it.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    if n < 3:
+        normals = viewpoint[None, :] - points
+        return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    k = min(k, n)
+    _, idx = cKDTree(points).query(points, k=k)
+    neigh = points[idx]  # (N, k, 3)
+    centred = neigh - neigh.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    flip = np.einsum("ni,ni->n", normals, viewpoint[None, :] - points) < 0
+    normals[flip] *= -1.0
+    return normals
+
+
+def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """Indices (min(count, N),) of a farthest-point subset of (N, 3) points, deterministic for a seed."""
+    n = len(points)
+    if count >= n:
+        return np.arange(n)
+    start = int(np.random.default_rng(seed).integers(n))
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    return np.sort(fpsample.bucket_fps_kdline_sampling(pts, count, h=5 if n < 5000 else 7, start_idx=start)).astype(np.int64)

@@ -1,0 +1,90 @@
+"""Server configuration: a frozen dataclass filled from the command line, falling back to GACGN_* environment variables."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass
+
+ENV_PREFIX = "GACGN_"
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything `gacgn-server` can be told. Environment variable = GACGN_ + upper-case field name."""
+
+    host: str = "0.0.0.0"
+    """Interface to bind."""
+    port: int = 50051
+    """TCP port; 0 picks a free one (tests)."""
+    workers: int = 4
+    """gRPC worker threads (concurrent calls)."""
+    max_message_mb: int = 64
+    """Largest request or response message, MiB."""
+    max_points: int = 300_000
+    """Most points in a cloud."""
+    max_poses: int = 20_000
+    """Most poses per CheckCollision."""
+    max_grasps: int = 500
+    """Most grasps per ProposeGrasps."""
+    backend: str = "geometric"
+    """Default planner backend."""
+    collision_checker: str = "pointcloud"
+    """Default collision checker."""
+    weights: str = ""
+    """Folder with model weights for the learned backends; empty = the weights bundled in the package."""
+    grace_s: float = 10.0
+    """Seconds SIGTERM waits for in-flight calls."""
+    log_level: str = "INFO"
+    """Python logging level."""
+    warmup: bool = True
+    """Run one request per backend before reporting SERVING."""
+
+    @property
+    def max_message_bytes(self) -> int:
+        return self.max_message_mb * 1024 * 1024
+
+
+def _env_default(name: str, default: object) -> object:
+    raw = os.environ.get(ENV_PREFIX + name.upper())
+    if raw is None:
+        return default
+    if isinstance(default, bool):
+        return raw.strip().lower() in ("1", "true", "yes", "on")
+    return type(default)(raw)
+
+
+def parse_args(argv: list[str] | None = None) -> ServerConfig:
+    """Parse `gacgn-server` arguments; each flag defaults to its GACGN_* variable, then to ServerConfig."""
+    base = ServerConfig()
+    parser = argparse.ArgumentParser(prog="gacgn-server", description="GACGN grasp-planning gRPC server")
+    for name, help_text in (
+        ("host", "interface to bind"),
+        ("port", "TCP port (0 = any free port)"),
+        ("workers", "worker threads"),
+        ("max_message_mb", "largest message in MiB"),
+        ("max_points", "most points per cloud"),
+        ("max_poses", "most poses per CheckCollision"),
+        ("max_grasps", "most grasps per ProposeGrasps"),
+        ("backend", "default planner backend"),
+        ("collision_checker", "default collision checker"),
+        ("weights", "folder of model weights (default: bundled)"),
+        ("grace_s", "SIGTERM grace period in seconds"),
+        ("log_level", "logging level"),
+    ):
+        default = getattr(base, name)
+        parser.add_argument(
+            "--" + name.replace("_", "-"),
+            type=type(default),
+            default=_env_default(name, default),
+            help=f"{help_text} (env {ENV_PREFIX}{name.upper()}, default {default!r})",
+        )
+    parser.add_argument(
+        "--no-warmup",
+        dest="warmup",
+        action="store_false",
+        default=_env_default("warmup", True),
+        help=f"skip the warm-up request (env {ENV_PREFIX}WARMUP=0)",
+    )
+    args = parser.parse_args(argv)
+    return ServerConfig(**vars(args))

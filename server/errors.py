@@ -1,0 +1,72 @@
+"""Mapping of failures to gRPC statuses with google.rpc error details.
+
+Every error carries a google.rpc.Status in grpc-status-details-bin (BadRequest
+field violations for bad input, ErrorInfo with a reason and the request id) and
+the same facts as plain trailing metadata (gacgn-error-reason, gacgn-error-field,
+gacgn-request-id), which the Python client reads without googleapis protos.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import grpc
+from gacgn_client.errors import FIELD_KEY, REASON_KEY, REQUEST_ID_KEY
+from google.protobuf import any_pb2
+from google.rpc import code_pb2, error_details_pb2, status_pb2
+
+DOMAIN = "gacgn.v1"
+
+
+class LimitExceeded(Exception):
+    """A request beyond a server limit (RESOURCE_EXHAUSTED)."""
+
+    def __init__(self, field: str, message: str, reason: str = "LIMIT_EXCEEDED") -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.reason = reason
+        self.description = message
+
+
+class NotReady(Exception):
+    """The server is still loading or warming up (UNAVAILABLE)."""
+
+
+@dataclass(frozen=True)
+class _Status(grpc.Status):
+    code: grpc.StatusCode
+    details: str
+    trailing_metadata: tuple[tuple[str, str | bytes], ...]
+
+
+_CODES = {
+    grpc.StatusCode.INVALID_ARGUMENT: code_pb2.INVALID_ARGUMENT,
+    grpc.StatusCode.RESOURCE_EXHAUSTED: code_pb2.RESOURCE_EXHAUSTED,
+    grpc.StatusCode.UNAVAILABLE: code_pb2.UNAVAILABLE,
+    grpc.StatusCode.INTERNAL: code_pb2.INTERNAL,
+}
+
+
+def build_status(code: grpc.StatusCode, message: str, reason: str, request_id: str, field: str = "") -> grpc.Status:
+    """A grpc.Status with BadRequest (when `field` is set) and ErrorInfo details plus plain metadata."""
+    details = []
+    if field:
+        bad = error_details_pb2.BadRequest(
+            field_violations=[error_details_pb2.BadRequest.FieldViolation(field=field, description=message)]
+        )
+        packed = any_pb2.Any()
+        packed.Pack(bad)
+        details.append(packed)
+    info = error_details_pb2.ErrorInfo(reason=reason, domain=DOMAIN, metadata={"request_id": request_id})
+    packed = any_pb2.Any()
+    packed.Pack(info)
+    details.append(packed)
+    rich = status_pb2.Status(code=_CODES[code], message=message, details=details)
+    metadata: list[tuple[str, str | bytes]] = [
+        ("grpc-status-details-bin", rich.SerializeToString()),
+        (REASON_KEY, reason),
+        (REQUEST_ID_KEY, request_id),
+    ]
+    if field:
+        metadata.append((FIELD_KEY, field))
+    return _Status(code=code, details=message, trailing_metadata=tuple(metadata))

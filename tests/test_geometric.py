@@ -1,0 +1,86 @@
+"""The geometric backend on synthetic scenes of boxes and cylinders on a table."""
+
+import numpy as np
+import pytest
+
+from gacgn import synthetic
+from gacgn.collision import PointCloudCollisionChecker
+from gacgn.geometric import GeometricGraspGenerator
+from gacgn.grippers import PRESETS
+from gacgn.planner import PlanOptions, Scene, plan_grasps
+from gacgn.transforms import invert
+
+
+def plan(sc: synthetic.SyntheticScene, obj: int, gripper: str, **options):
+    scene = Scene.create(sc.points_world, sc.mask(obj), sc.T_world_camera[:3, 3])
+    result = plan_grasps(
+        scene, np.eye(4), PRESETS[gripper], GeometricGraspGenerator(), PointCloudCollisionChecker(), PlanOptions(**options)
+    )
+    return scene, result
+
+
+def points_inside_gripper(points: np.ndarray, T_world_base: np.ndarray, gripper, opening: float) -> int:
+    """Count points inside the gripper boxes, transforming every point (no spatial index)."""
+    local = points @ invert(T_world_base)[:3, :3].T + invert(T_world_base)[:3, 3]
+    inside = np.zeros(len(points), bool)
+    for lo, hi in gripper.boxes(opening):
+        inside |= np.all((local > lo) & (local < hi), axis=1)
+    return int(inside.sum())
+
+
+@pytest.mark.parametrize("gripper", ["panda", "panda_large", "robotiq_2f_140"])
+def test_grasps_are_on_target_in_range_and_free(table_scene, gripper):
+    scene, result = plan(table_scene, 0, gripper)
+    g = PRESETS[gripper]
+    grasps = result.grasps
+    assert len(grasps) > 0
+    target = scene.points_world[scene.target_mask]
+    dist = np.linalg.norm(grasps.contacts[:, None, :] - target[None], axis=2).min(axis=1)
+    assert dist.max() < 1e-6, "every contact is a target point"
+    assert np.all(grasps.widths >= g.min_width) and np.all(grasps.widths <= g.max_width)
+    assert np.all(grasps.depths <= g.finger_depth)
+    for T, opening in zip(grasps.T_world_base, grasps.openings, strict=True):
+        assert points_inside_gripper(scene.points_world.astype(np.float64), T, g, opening) == 0
+    # The TCP lies between the contacts: contact = tcp - (w / 2) x.
+    recovered = grasps.T_world_tcp[:, :3, 3] - 0.5 * grasps.widths[:, None] * grasps.T_world_tcp[:, :3, 0]
+    np.testing.assert_allclose(recovered, grasps.contacts, atol=1e-9)
+    assert np.all(np.diff(grasps.scores) <= 1e-9), "sorted best first"
+
+
+def _across_long_side(sc, result) -> np.ndarray:
+    box_x = sc.meshes[0].principal_inertia_vectors[0]  # smallest inertia axis = the 12 cm side
+    return np.abs(result.grasps.T_world_tcp[:, :3, 0] @ box_x) > 0.95
+
+
+def test_12cm_box_fits_large_grippers_but_not_across_for_panda(table_scene):
+    _, panda = plan(table_scene, 0, "panda", max_grasps=50)
+    assert len(panda.grasps) > 0
+    assert not _across_long_side(table_scene, panda).any()
+    assert panda.rejected["width"] > 0
+    for gripper in ("panda_large", "robotiq_2f_140"):
+        _, result = plan(table_scene, 0, gripper, max_grasps=50)
+        across = _across_long_side(table_scene, result)
+        assert across.any(), gripper
+        np.testing.assert_allclose(np.median(result.grasps.widths[across]), 0.12, atol=0.005)
+
+
+def test_cylinder_width_is_its_diameter():
+    sc = synthetic.render([synthetic.cylinder(0.03, 0.1, (0.0, 0.0))], np.array([0.35, -0.25, 0.35]), resolution=(200, 150))
+    _, result = plan(sc, 0, "panda")
+    assert len(result.grasps) > 0
+    side = np.abs(result.grasps.T_world_tcp[:, 2, 0]) < 0.3  # horizontal closing axis
+    np.testing.assert_allclose(np.median(result.grasps.widths[side]), 0.06, atol=0.006)
+
+
+def test_same_seed_same_grasps(table_scene):
+    _, a = plan(table_scene, 0, "panda", seed=3)
+    _, b = plan(table_scene, 0, "panda", seed=3)
+    np.testing.assert_array_equal(a.grasps.T_world_tcp, b.grasps.T_world_tcp)
+
+
+def test_goal_check_rejects_grasps_that_hit_an_obstacle_at_the_goal(table_scene):
+    scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
+    T_target = np.eye(4)
+    T_target[:3, 3] = (-0.16, 0.12, 0.0)  # move the box into the cereal box
+    result = plan_grasps(scene, T_target, PRESETS["panda"], GeometricGraspGenerator(), PointCloudCollisionChecker())
+    assert len(result.grasps) == 0 and result.rejected["goal_collision"] > 0
