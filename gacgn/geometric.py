@@ -10,10 +10,14 @@ normal n from a local PCA oriented towards the camera:
   - width w = max x over the region (the opposite contact c + w b, observed or not);
   - finger depth d = max(0, -min z over the region): how far the fingertips must
     pass the outermost point of the region to reach the contact level;
+  - the width is verified when the opposite contact was observed or the camera saw
+    free space where the far finger lands, c + (w + free_space_offset) b. Otherwise w,
+    measured on the visible side alone, is only a lower bound (the back of a can seen
+    from the front) and the pipeline approaches such grasps with the fingers fully open;
   - friction-cone test: when the opposite contact is observed (target points within
     `line_radius` of the closing line at x ~ w), one of their outward normals must
     lie within atan(mu) of +b; otherwise the grasp passes with a lower score.
-Score = mean of the antipodal quality (1, or 0.5 when the opposite side is unseen)
+Score = mean of the width's reliability (1 when verified, else 0.5)
 and how much the approach comes from the camera's side, clip(-a . v, 0, 1) with v
 the unit vector to the camera (the gripper then travels through observed space).
 """
@@ -26,7 +30,7 @@ import numpy as np
 
 from gacgn.grippers import GripperSpec
 from gacgn.planner import GraspCandidates, Scene
-from gacgn.pointcloud import estimate_normals, farthest_point_indices
+from gacgn.pointcloud import FreeSpaceIndex, estimate_normals, farthest_point_indices
 from gacgn.transforms import orthonormal_basis
 
 
@@ -48,6 +52,9 @@ class GeometricGraspGenerator:
     """Points up to this far past the contact level along a still count as between the fingers."""
     line_radius: float = 0.006
     """An opposite contact is observed when target points lie this close to the closing line."""
+    free_space_offset: float = 0.005
+    """The width is verified when the camera saw free space this far (m) past the opposite contact,
+    where the far finger lands (PlanOptions.width_margin)."""
     max_target_points: int = 4000
     """Larger targets are farthest-point subsampled to this many points for the region tests."""
     chunk: int = 512
@@ -80,7 +87,7 @@ class GeometricGraspGenerator:
 
         widths = np.zeros(K)
         depths = np.zeros(K)
-        antipodal = np.zeros(K)
+        observed = np.zeros(K, dtype=bool)
         valid = np.zeros(K, dtype=bool)
         cos_cone = 1.0 / np.sqrt(1.0 + self.friction_coefficient**2)
         half_w = 0.5 * gripper.finger_width
@@ -99,16 +106,19 @@ class GeometricGraspGenerator:
             on_line = (np.abs(y) <= self.line_radius) & (np.abs(z) <= self.line_radius)
             on_line &= x >= widths[sl, None] - self.line_radius
             on_line &= x > self.line_radius
-            observed = on_line.any(axis=1)
+            observed[sl] = on_line.any(axis=1)
             n_dot_b = np.einsum("tj,kj->kt", normals, b_k[sl])
             friction_ok = (on_line & (n_dot_b >= cos_cone)).any(axis=1)
-            antipodal[sl] = np.where(observed, 1.0, 0.5)
-            valid[sl] = (~observed | friction_ok) & (widths[sl] > 2.0 * self.x_tolerance)
+            valid[sl] = (~observed[sl] | friction_ok) & (widths[sl] > 2.0 * self.x_tolerance)
 
         to_camera = scene.camera_position_world[None, :] - c_k
         to_camera /= np.maximum(np.linalg.norm(to_camera, axis=1, keepdims=True), 1e-9)
         from_camera_side = np.clip(-np.einsum("kj,kj->k", a_k, to_camera), 0.0, 1.0)
-        scores = 0.5 * (antipodal + from_camera_side)
+        # A width measured on the visible side only is a lower bound: keep it when the camera saw
+        # free space just past the far end of the closing region.
+        free_space = FreeSpaceIndex(scene.points_world, scene.camera_position_world)
+        verified = observed | free_space.is_free(c_k + (widths + self.free_space_offset)[:, None] * b_k)
+        scores = 0.5 * (np.where(verified, 1.0, 0.5) + from_camera_side)
         keep = np.flatnonzero(valid)
         return GraspCandidates(
             contact_indices=target_idx[ref_k[keep]],
@@ -118,4 +128,5 @@ class GeometricGraspGenerator:
             widths=widths[keep],
             depths=depths[keep],
             scores=scores[keep],
+            width_verified=verified[keep],
         )

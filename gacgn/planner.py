@@ -73,6 +73,8 @@ class GraspCandidates:
     contact_indices: (K,) int64 index of the contact point in Scene.points_world.
     contacts: (K, 3) metres. baselines, approaches: (K, 3) unit, orthogonal.
     widths, depths: (K,) metres. scores: (K,) in [0, 1].
+    width_verified: (K,) bool; False where w is only a lower bound (the far side was not seen):
+    such grasps are approached with the fingers fully open.
     """
 
     contact_indices: np.ndarray
@@ -82,6 +84,7 @@ class GraspCandidates:
     widths: np.ndarray
     depths: np.ndarray
     scores: np.ndarray
+    width_verified: np.ndarray
 
     def __len__(self) -> int:
         return len(self.contact_indices)
@@ -93,7 +96,8 @@ class GraspCandidates:
     @staticmethod
     def empty() -> GraspCandidates:
         z3 = np.zeros((0, 3))
-        return GraspCandidates(np.zeros(0, np.int64), z3, z3, z3, np.zeros(0), np.zeros(0), np.zeros(0))
+        z1 = np.zeros(0)
+        return GraspCandidates(np.zeros(0, np.int64), z3, z3, z3, z1, z1, z1, np.zeros(0, bool))
 
 
 class GraspGenerator(Protocol):
@@ -138,7 +142,7 @@ class PlannedGrasps:
     """K grasps for one gripper, best first, world frame.
 
     T_world_tcp, T_world_base, T_goal_tcp, T_goal_base: (K, 4, 4) (goal = T_target @ start).
-    contacts: (K, 3) m. widths, depths, openings: (K,) m. scores: (K,).
+    contacts: (K, 3) m. widths, depths, openings: (K,) m. scores: (K,). width_verified: (K,) bool.
     start_score, goal_score: (K,) collision scores (0 where not checked).
     """
 
@@ -151,6 +155,7 @@ class PlannedGrasps:
     depths: np.ndarray
     openings: np.ndarray
     scores: np.ndarray
+    width_verified: np.ndarray
     start_score: np.ndarray
     goal_score: np.ndarray
 
@@ -232,7 +237,9 @@ def plan_grasps(
     T_tcp = grasp_frames(cands)
     T_base = base_poses(T_tcp, gripper, cands.depths)
     T_goal_base = T_target @ T_base
-    openings = np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin)
+    openings = np.where(
+        cands.width_verified, np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin), gripper.max_width
+    )
     timings["filter"] = 1e3 * (time.perf_counter() - t0)
 
     t0 = time.perf_counter()
@@ -287,6 +294,7 @@ def plan_grasps(
         depths=cands.depths[k],
         openings=openings[k],
         scores=cands.scores[k],
+        width_verified=cands.width_verified[k],
         start_score=start_score[k],
         goal_score=goal_score[k],
     )

@@ -65,3 +65,31 @@ def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.
     start = int(np.random.default_rng(seed).integers(n))
     pts = np.ascontiguousarray(points, dtype=np.float32)
     return np.sort(fpsample.bucket_fps_kdline_sampling(pts, count, h=5 if n < 5000 else 7, start_idx=start)).astype(np.int64)
+
+
+class FreeSpaceIndex:
+    """What a single depth view says about space: a point is observed free when the camera saw past it.
+
+    Built from a cloud (N, 3) and its viewpoint (3,), both in one frame. The camera rays are the unit
+    directions to the observed points; a query point is free when the observed point on (nearly) its
+    ray lies farther from the camera, or when that ray returned nothing. Rays match within
+    `ray_tolerance` times the cloud's median angular point spacing.
+    """
+
+    def __init__(self, points: np.ndarray, viewpoint: np.ndarray, ray_tolerance: float = 1.5) -> None:
+        self.viewpoint = np.asarray(viewpoint, dtype=np.float64)
+        rel = np.asarray(points, dtype=np.float64) - self.viewpoint
+        self.ranges = np.linalg.norm(rel, axis=1)
+        self.tree = cKDTree(rel / np.maximum(self.ranges[:, None], 1e-12))
+        spacing, _ = self.tree.query(self.tree.data[: min(len(rel), 2000)], k=2)
+        self.angular_tolerance = ray_tolerance * float(np.median(spacing[:, 1])) if len(rel) > 1 else 0.0
+
+    def is_free(self, query: np.ndarray, margin: float = 0.003) -> np.ndarray:
+        """(M,) bool: query points (M, 3) that the camera saw through (by more than margin metres)."""
+        rel = np.asarray(query, dtype=np.float64) - self.viewpoint
+        r = np.linalg.norm(rel, axis=1)
+        dist, idx = self.tree.query(rel / np.maximum(r[:, None], 1e-12), k=1, distance_upper_bound=self.angular_tolerance)
+        hit = np.isfinite(dist)
+        free = np.ones(len(rel), dtype=bool)
+        free[hit] = self.ranges[idx[hit]] > r[hit] + margin
+        return free

@@ -199,6 +199,7 @@ def encode_propose(result: PlanResult, call: ProposeCall, backend: str, checker:
             goal_grasp_pose=codec.encode_transform(g.T_goal_tcp[i]),
             goal_base_pose=codec.encode_transform(g.T_goal_base[i]),
             opening_width=float(g.openings[i]),
+            width_verified=bool(g.width_verified[i]),
         )
         for i in range(len(g))
     ]

@@ -68,8 +68,11 @@ def test_cylinder_width_is_its_diameter():
     sc = synthetic.render([synthetic.cylinder(0.03, 0.1, (0.0, 0.0))], np.array([0.35, -0.25, 0.35]), resolution=(200, 150))
     _, result = plan(sc, 0, "panda")
     assert len(result.grasps) > 0
-    side = np.abs(result.grasps.T_world_tcp[:, 2, 0]) < 0.3  # horizontal closing axis
-    np.testing.assert_allclose(np.median(result.grasps.widths[side]), 0.06, atol=0.006)
+    g = result.grasps
+    assert g.width_verified.any()
+    np.testing.assert_allclose(g.widths[g.width_verified], 0.06, atol=0.006)
+    assert np.all(g.widths <= 0.066), "a width measured on the visible side never overestimates"
+    np.testing.assert_array_equal(g.openings[~g.width_verified], PRESETS["panda"].max_width)
 
 
 def test_same_seed_same_grasps(table_scene):

@@ -32,7 +32,8 @@ class GraspSet:
 
     grasp_poses, base_poses, goal_grasp_poses, goal_base_poses: (K, 4, 4) T_world_tcp / T_world_base
     at the start and after T_target. contacts: (K, 3) m. widths, finger_depths, opening_widths: (K,) m.
-    scores: (K,). start_collision_scores, goal_collision_scores: (K,) (0 where not checked).
+    scores: (K,). width_verified: (K,) bool, False where widths is only a lower bound (far side unseen;
+    the fingers then approach fully open). start_collision_scores, goal_collision_scores: (K,) (0 where not checked).
     """
 
     grasp_poses: np.ndarray
@@ -44,6 +45,7 @@ class GraspSet:
     finger_depths: np.ndarray
     opening_widths: np.ndarray
     scores: np.ndarray
+    width_verified: np.ndarray
     start_collision_scores: np.ndarray
     goal_collision_scores: np.ndarray
     start_checked: bool
@@ -271,6 +273,7 @@ def _grasp_set(response: pb.ProposeGraspsResponse) -> GraspSet:
         finger_depths=np.array([g.finger_depth for g in gs]),
         opening_widths=np.array([g.opening_width for g in gs]),
         scores=np.array([g.score for g in gs], dtype=np.float32),
+        width_verified=np.array([g.width_verified for g in gs], dtype=bool),
         start_collision_scores=np.array([g.start_collision.score for g in gs], dtype=np.float32),
         goal_collision_scores=np.array([g.goal_collision.score for g in gs], dtype=np.float32),
         start_checked=bool(gs) and gs[0].start_collision.status != not_checked,

@@ -155,7 +155,7 @@ class CollisionResult(_message.Message):
     def __init__(self, status: _Optional[_Union[CollisionStatus, str]] = ..., score: _Optional[float] = ...) -> None: ...
 
 class Grasp(_message.Message):
-    __slots__ = ("grasp_pose", "base_pose", "contact_point", "width", "finger_depth", "score", "start_collision", "goal_collision", "goal_grasp_pose", "goal_base_pose", "opening_width")
+    __slots__ = ("grasp_pose", "base_pose", "contact_point", "width", "finger_depth", "score", "start_collision", "goal_collision", "goal_grasp_pose", "goal_base_pose", "opening_width", "width_verified")
     GRASP_POSE_FIELD_NUMBER: _ClassVar[int]
     BASE_POSE_FIELD_NUMBER: _ClassVar[int]
     CONTACT_POINT_FIELD_NUMBER: _ClassVar[int]
@@ -167,6 +167,7 @@ class Grasp(_message.Message):
     GOAL_GRASP_POSE_FIELD_NUMBER: _ClassVar[int]
     GOAL_BASE_POSE_FIELD_NUMBER: _ClassVar[int]
     OPENING_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_VERIFIED_FIELD_NUMBER: _ClassVar[int]
     grasp_pose: Transform
     base_pose: Transform
     contact_point: Vector3
@@ -178,7 +179,8 @@ class Grasp(_message.Message):
     goal_grasp_pose: Transform
     goal_base_pose: Transform
     opening_width: float
-    def __init__(self, grasp_pose: _Optional[_Union[Transform, _Mapping]] = ..., base_pose: _Optional[_Union[Transform, _Mapping]] = ..., contact_point: _Optional[_Union[Vector3, _Mapping]] = ..., width: _Optional[float] = ..., finger_depth: _Optional[float] = ..., score: _Optional[float] = ..., start_collision: _Optional[_Union[CollisionResult, _Mapping]] = ..., goal_collision: _Optional[_Union[CollisionResult, _Mapping]] = ..., goal_grasp_pose: _Optional[_Union[Transform, _Mapping]] = ..., goal_base_pose: _Optional[_Union[Transform, _Mapping]] = ..., opening_width: _Optional[float] = ...) -> None: ...
+    width_verified: bool
+    def __init__(self, grasp_pose: _Optional[_Union[Transform, _Mapping]] = ..., base_pose: _Optional[_Union[Transform, _Mapping]] = ..., contact_point: _Optional[_Union[Vector3, _Mapping]] = ..., width: _Optional[float] = ..., finger_depth: _Optional[float] = ..., score: _Optional[float] = ..., start_collision: _Optional[_Union[CollisionResult, _Mapping]] = ..., goal_collision: _Optional[_Union[CollisionResult, _Mapping]] = ..., goal_grasp_pose: _Optional[_Union[Transform, _Mapping]] = ..., goal_base_pose: _Optional[_Union[Transform, _Mapping]] = ..., opening_width: _Optional[float] = ..., width_verified: _Optional[bool] = ...) -> None: ...
 
 class StageTiming(_message.Message):
     __slots__ = ("stage", "milliseconds")

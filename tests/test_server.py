@@ -1,0 +1,164 @@
+"""The in-process server end to end through the Python client: grasps, collision checks, info, health, reflection."""
+
+from __future__ import annotations
+
+import grpc
+import numpy as np
+import pytest
+from gacgn_client import GraspPlannerClient, GraspPlannerError
+from gacgn_server.app import SERVICE_NAME, create_server, mark_ready
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from gacgn.grippers import PRESETS
+from gacgn.transforms import check_rigid_batch
+from tests.conftest import camera_frame_request
+
+
+def test_propose_grasps_camera_frame(client, table_scene):
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", seed=1)
+    assert 0 < len(grasps) <= 20
+    check_rigid_batch(grasps.grasp_poses, "grasp_poses")
+    check_rigid_batch(grasps.base_poses, "base_poses")
+    # Contacts come back in the world frame (camera_pose given), on the target object.
+    target = table_scene.points_world[table_scene.mask(0)]
+    dist = np.linalg.norm(grasps.contacts[:, None] - target[None], axis=2).min(axis=1)
+    assert dist.max() < 1e-4
+    assert grasps.start_checked and grasps.goal_checked and grasps.collision_checker == "pointcloud"
+    assert grasps.backend == "geometric" and grasps.request_id
+    assert set(grasps.timings_ms) >= {"decode", "candidates", "filter", "collision", "encode"}
+    assert grasps.rejected["candidates"] >= len(grasps)
+    assert np.all(grasps.widths <= PRESETS["panda"].max_width)
+
+
+def test_world_frame_equals_camera_frame(client, table_scene):
+    kwargs = camera_frame_request(table_scene)
+    a = client.propose_grasps(**kwargs, gripper="panda", seed=2)
+    b = client.propose_grasps(
+        table_scene.points_world, table_scene.mask(0), gripper="panda", seed=2,
+        camera_pose=table_scene.T_world_camera, points_in_world=True,
+    )
+    # Float32 round-off between the frames can flip near-ties, so compare the grasp sets, not their order.
+    assert len(a) == len(b) > 0
+    gap = np.linalg.norm(a.grasp_poses[:, None, :3, 3] - b.grasp_poses[None, :, :3, 3], axis=2).min(axis=1)
+    assert np.mean(gap < 0.01) >= 0.8
+
+
+def test_goal_poses_follow_target_transform(client, table_scene):
+    T_target = np.eye(4)
+    T_target[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    T_target[:3, 3] = (0.0, -0.25, 0.0)
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), T_target=T_target, gripper="panda_large")
+    assert len(grasps) > 0
+    np.testing.assert_allclose(grasps.goal_grasp_poses, T_target @ grasps.grasp_poses, atol=1e-9)
+    np.testing.assert_allclose(grasps.goal_base_poses, T_target @ grasps.base_poses, atol=1e-9)
+    # base = tcp @ Trans(0, 0, -(palm_height + s)): same axes, behind the TCP along -z.
+    g = PRESETS["panda_large"]
+    offset = np.einsum("kij,kj->ki", np.linalg.inv(grasps.base_poses), np.c_[grasps.contacts, np.ones(len(grasps))])
+    assert np.all(offset[:, 2] >= g.palm_height - 1e-9)
+
+
+def test_custom_gripper_spec(client, table_scene):
+    spec = {**PRESETS["panda"].as_dict(), "name": "wide_panda", "max_width": 0.15}
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper=spec, max_grasps=40)
+    assert np.any(grasps.widths > 0.1), "the 12 cm side fits a 15 cm gripper"
+
+
+def test_collision_checks_none(client, table_scene):
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", collision_checks="none")
+    assert not grasps.start_checked and not grasps.goal_checked and grasps.collision_checker == ""
+
+
+def test_score_threshold(client, table_scene):
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", score_threshold=0.6)
+    assert np.all(grasps.scores >= 0.6)
+
+
+def test_check_collision_agrees_with_geometry(client, table_scene):
+    g = PRESETS["panda"]
+    top = table_scene.points_world[table_scene.mask(0)][:, 2].max()
+    free = np.eye(4)
+    free[:3, :3] = np.diag([1.0, -1.0, -1.0])  # approach straight down
+    free[:3, 3] = (0.0, 0.0, top + 0.3 + g.palm_height + g.finger_depth)
+    hit = free.copy()
+    hit[2, 3] = top + g.palm_height + 0.5 * g.finger_depth  # fingers inside the box
+    result = client.check_collision(
+        table_scene.points_world, np.stack([free, hit]), "panda",
+        camera_pose=table_scene.T_world_camera, points_in_world=True,
+    )
+    assert result.in_collision.tolist() == [False, True]
+    assert result.scores[1] > result.scores[0]
+    ignored = client.check_collision(
+        table_scene.points_world, hit[None], "panda", ignore_mask=table_scene.mask(0),
+        camera_pose=table_scene.T_world_camera, points_in_world=True, opening_width=0.08,
+    )
+    assert ignored.in_collision.tolist() == [False]
+
+
+def test_server_info(client):
+    info = client.server_info()
+    assert info.version
+    assert [b.name for b in info.backends if b.is_default] == ["geometric"]
+    assert [c.name for c in info.collision_checkers if c.is_default] == ["pointcloud"]
+    presets = {p.name: p for p in info.gripper_presets}
+    assert set(presets) == set(PRESETS)
+    assert presets["robotiq_2f_140"].max_width == pytest.approx(0.14)
+    assert info.limits.max_points > 0 and info.limits.max_message_bytes > 0
+
+
+def test_health_serving(running_server):
+    with grpc.insecure_channel(f"127.0.0.1:{running_server.port}") as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        for service in ("", SERVICE_NAME):
+            reply = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=5)
+            assert reply.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_reflection_lists_services(running_server):
+    with grpc.insecure_channel(f"127.0.0.1:{running_server.port}") as channel:
+        stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+        replies = stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]), timeout=5)
+        names = {s.name for reply in replies for s in reply.list_services_response.service}
+    assert {SERVICE_NAME, "grpc.health.v1.Health"} <= names
+
+
+def test_not_ready_is_unavailable_and_client_retries(server_config, table_scene):
+    import dataclasses
+    import threading
+
+    config = dataclasses.replace(server_config, port=0)
+    running = create_server(config, ready=False)
+    try:
+        target = f"127.0.0.1:{running.port}"
+        with grpc.insecure_channel(target) as channel:
+            reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+            assert reply.status == health_pb2.HealthCheckResponse.NOT_SERVING
+        with GraspPlannerClient(target, retries=0) as client, pytest.raises(GraspPlannerError) as e:
+            client.server_info()
+        assert e.value.code == grpc.StatusCode.UNAVAILABLE and e.value.reason == "NOT_READY"
+        # A client with retries rides out the warm-up.
+        threading.Timer(0.3, mark_ready, args=(running, config)).start()
+        with GraspPlannerClient(target, retries=6, backoff_s=0.1) as client:
+            assert client.server_info().version
+    finally:
+        running.stop(0).wait()
+
+
+def test_client_validates_before_sending(client):
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        client.propose_grasps(np.zeros((10, 2)), np.ones(10, bool))
+    with pytest.raises(ValueError, match="mask"):
+        client.propose_grasps(np.zeros((10, 3)), np.ones(9, bool))
+    with pytest.raises(ValueError, match="collision_checks"):
+        client.propose_grasps(np.zeros((10, 3)), np.ones(10, bool), collision_checks="sometimes")
+
+
+def test_concurrent_calls(running_server, table_scene):
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(seed: int) -> int:
+        with GraspPlannerClient(f"127.0.0.1:{running_server.port}") as c:
+            return len(c.propose_grasps(**camera_frame_request(table_scene), gripper="panda", seed=seed))
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(n > 0 for n in pool.map(one, range(4)))

@@ -1,0 +1,91 @@
+"""`gacgn-server` as a separate process: health goes SERVING, a client in another process gets grasps,
+every call is logged with its latency, and SIGTERM drains an in-flight call before exiting."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import grpc
+import pytest
+from gacgn_client import GraspPlannerClient
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from gacgn import synthetic
+
+SERVER = pathlib.Path(sys.executable).with_name("gacgn-server")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_serving(port: int, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        while time.monotonic() < end:
+            try:
+                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+            except grpc.RpcError:
+                pass
+            time.sleep(0.2)
+    raise TimeoutError(f"server on port {port} never reported SERVING")
+
+
+@pytest.mark.slow
+def test_server_process_serves_logs_and_drains(tmp_path):
+    port = free_port()
+    log_path = tmp_path / "server.log"
+    env = {**os.environ, "GACGN_GRACE_S": "20", "GACGN_WORKERS": "2"}
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen([str(SERVER), "--host", "127.0.0.1", "--port", str(port)], stdout=log, stderr=log, env=env)
+    try:
+        wait_serving(port)
+        scene = synthetic.table_scene(seed=1, resolution=(400, 300))  # ~84k points: a call of about a second
+        # A client in yet another process, as a robot stack would call it.
+        script = (
+            "import numpy as np, sys; from gacgn import synthetic; from gacgn_client import GraspPlannerClient\n"
+            "s = synthetic.table_scene(seed=1, resolution=(200, 150))\n"
+            f"c = GraspPlannerClient('127.0.0.1:{port}')\n"
+            "g = c.propose_grasps(s.points_camera, s.mask(0), gripper='robotiq_2f_140', camera_pose=s.T_world_camera)\n"
+            "print(len(g)); sys.exit(0 if len(g) else 1)\n"
+        )
+        out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+
+        # An in-flight call (a large request) must finish although SIGTERM arrives meanwhile.
+        result: dict = {}
+
+        def slow_call() -> None:
+            with GraspPlannerClient(f"127.0.0.1:{port}", retries=0) as c:
+                result["grasps"] = c.propose_grasps(
+                    scene.points_camera, scene.mask(2), gripper="panda_large", camera_pose=scene.T_world_camera,
+                    max_grasps=200,
+                )
+
+        thread = threading.Thread(target=slow_call)
+        thread.start()
+        time.sleep(0.4)
+        proc.send_signal(signal.SIGTERM)
+        thread.join(60)
+        assert "grasps" in result, "the in-flight call completed"
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = log_path.read_text()
+    assert "SERVING" in text and "draining" in text
+    lines = [line for line in text.splitlines() if "ProposeGrasps request_id=" in line]
+    assert len(lines) >= 2 and all(re.search(r"code=OK latency_ms=\d+\.\d", line) for line in lines)
+    assert text.index("draining") < text.index(lines[-1]), "the drained call finished after SIGTERM"
