@@ -1,0 +1,61 @@
+"""Ask a running GACGN server for grasps on a box, for two grippers, and check a pose for collision.
+
+Run a server first (`make serve`), then: python examples/python_client.py
+Needs only the client package: pip install ./client
+"""
+
+import os
+
+import numpy as np
+from gacgn_client import GraspPlannerClient
+
+target = os.environ.get("GACGN_TARGET", "localhost:50051")
+
+# A camera 0.7 m from a 12 x 5 x 5 cm box on a table, looking at it from above and in front.
+camera_position = np.array([0.45, -0.35, 0.45])
+forward = -camera_position / np.linalg.norm(camera_position)
+right = np.cross(forward, [0.0, 0.0, 1.0])
+right /= np.linalg.norm(right)
+T_world_camera = np.eye(4)
+T_world_camera[:3, :3] = np.column_stack([right, np.cross(forward, right), forward])  # x right, y down, z forward
+T_world_camera[:3, 3] = camera_position
+
+# The world-frame cloud a depth camera would return: the box faces turned to the camera, and the table.
+rng = np.random.default_rng(0)
+half = np.array([0.06, 0.025, 0.025])
+centre = np.array([0.0, 0.0, 0.025])
+faces = []
+for axis in range(3):
+    for sign in (-1.0, 1.0):
+        normal = np.zeros(3)
+        normal[axis] = sign
+        if normal @ (camera_position - (centre + sign * half[axis] * normal)) <= 0:
+            continue  # the camera cannot see this face
+        face = centre + rng.uniform(-half, half, (1500, 3))
+        face[:, axis] = centre[axis] + sign * half[axis]
+        faces.append(face)
+box = np.concatenate(faces)
+table = rng.uniform([-0.3, -0.3, 0.0], [0.3, 0.3, 0.0], (12000, 3))
+table = table[(np.abs(table[:, 0]) > half[0]) | (np.abs(table[:, 1]) > half[1])]
+points_world = np.concatenate([box, table]).astype(np.float32)
+mask = np.arange(len(points_world)) < len(box)  # the box is the target
+
+# Move the box 20 cm along y after grasping it.
+T_target = np.eye(4)
+T_target[:3, 3] = (0.0, 0.2, 0.0)
+
+with GraspPlannerClient(target, timeout=30.0) as client:
+    for gripper in ("panda", "robotiq_2f_140"):
+        grasps = client.propose_grasps(
+            points_world, mask, T_target, gripper, camera_pose=T_world_camera, points_in_world=True, max_grasps=10
+        )
+        print(f"{gripper}: {len(grasps)} grasps, widest {grasps.widths.max(initial=0):.3f} m, "
+              f"{grasps.timings_ms['candidates']:.0f} ms sampling, rejected {grasps.rejected}")
+        if len(grasps):
+            T_world_base = grasps.base_poses[0]  # send this pose to the arm; open to grasps.opening_widths[0]
+            check = client.check_collision(
+                points_world, grasps.base_poses[:1], gripper, camera_pose=T_world_camera, points_in_world=True,
+                opening_width=float(grasps.opening_widths[0]),
+            )
+            print(f"  best grasp: score {grasps.scores[0]:.2f}, width {grasps.widths[0]:.3f} m, "
+                  f"in collision: {bool(check.in_collision[0])}")
