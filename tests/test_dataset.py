@@ -1,0 +1,110 @@
+"""A tiny dataset made on the fly: generation, resume, loading, stats and the sample drawing."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from gacgn import datagen_cli
+from gacgn.dataset import DatasetConfig, generate, load_sample, sample_paths
+from gacgn.grippers import PRESETS
+from gacgn.labels import LabelConfig
+from gacgn.scenes import CameraConfig
+
+TINY = DatasetConfig(
+    scenes=3,
+    views=2,
+    num_points=4000,
+    object_limit=9,
+    random_objects=3,
+    labels=LabelConfig(num_pairs=1500),
+    camera=dataclasses.replace(CameraConfig(), width=200, height=150, fx=170.0, fy=170.0),
+)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    manifest = generate(root, TINY, workers=2, progress=False)
+    return root, manifest
+
+
+def test_manifest_counts(tiny):
+    root, manifest = tiny
+    assert manifest["status"] == "complete" and manifest["version"]
+    assert manifest["objects"]["ok"] == 9
+    assert sum(manifest["samples"].values()) == len(list(root.glob("samples/*/*.npz"))) > 0
+    assert json.loads((root / "manifest.json").read_text())["samples"] == manifest["samples"]
+    records = json.loads((root / "objects.json").read_text())
+    assert all(r["pairs"] == 1500 for r in records if r["status"] == "ok")
+
+
+def test_samples_hold_labels_in_the_camera_frame(tiny):
+    root, _ = tiny
+    path = next(p for split in ("train", "val", "test") for p in sample_paths(root, split))
+    s = load_sample(path)
+    assert s.points.shape == (4000, 3) and s.points.dtype == np.float32
+    assert (s.points[:, 2] > 0).all(), "camera frame: points in front of the camera"
+    positive, b, w, d = s.dense_grasp_labels()
+    assert positive.sum() > 0
+    assert np.all(s.segmentation[positive] > 0), "labels sit on objects, never on the table"
+    np.testing.assert_allclose(np.linalg.norm(b[positive], axis=1), 1.0, atol=2e-3)
+    assert np.all(np.isfinite(d[positive]).any(axis=1)), "every labelled point has a valid approach"
+    assert (w[positive] > 0).all() and (w[positive] <= 0.25).all()
+    # Occupancy: the table below z = 0 in the world frame is occupied, the air high above is not.
+    world = s.occupancy_points @ s.T_world_camera[:3, :3].T + s.T_world_camera[:3, 3]
+    assert s.occupancy[(world[:, 2] < -0.005) & (np.abs(world[:, :2]) < 0.3).all(axis=1)].all()
+    assert not s.occupancy[world[:, 2] > 0.34].any()
+    assert 0.0 < s.occupancy.mean() < 1.0
+
+
+def test_resume_keeps_finished_work(tiny):
+    root, manifest = tiny
+    before = {p: p.stat().st_mtime_ns for p in root.glob("samples/*/*.npz")}
+    (root / "scenes" / "s00001.json").unlink()
+    again = generate(root, TINY, workers=1, progress=False)
+    assert again["samples"] == manifest["samples"]
+    after = {p: p.stat().st_mtime_ns for p in root.glob("samples/*/*.npz")}
+    untouched = [p for p in before if "s00001" not in p.name]
+    assert all(before[p] == after[p] for p in untouched), "only the unfinished scene was redone"
+
+
+def test_other_configuration_refuses_the_folder(tiny):
+    root, _ = tiny
+    with pytest.raises(ValueError, match="another configuration"):
+        generate(root, dataclasses.replace(TINY, seed=5), workers=1, progress=False)
+
+
+def test_stats_and_show_write_pngs(tiny, tmp_path):
+    root, _ = tiny
+    assert datagen_cli.main(["stats", str(root), "--out", str(tmp_path / "stats.png")]) == 0
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert stats["width_percentiles_m"]["99"] > PRESETS["panda"].max_width, "labels go beyond the Panda's width"
+    assert (tmp_path / "stats.png").stat().st_size > 10_000
+    sample = next(p for split in ("train", "val", "test") for p in sample_paths(root, split))
+    assert datagen_cli.main(["show", str(sample), "--out", str(tmp_path / "show.png")]) == 0
+    assert (tmp_path / "show.png").stat().st_size > 10_000
+
+
+def test_empty_scene_is_skipped_with_a_message(tmp_path):
+    from gacgn import dataset
+
+    dataset._init_worker(str(tmp_path), TINY)
+    (tmp_path / "scenes").mkdir()
+    record = dataset.scene_task((0, []))
+    assert record["status"] == "empty" and "empty scene" in record["failures"][0]
+
+
+def test_camera_that_sees_no_object_is_skipped(tmp_path):
+    from gacgn import dataset, objects
+    from gacgn.scene_labels import SceneGraspLabels
+    from gacgn.scenes import SettledScene
+
+    model = objects.build_with_mass(next(s for s in objects.library() if s.category == "can"))
+    pose = np.eye(4)
+    pose[:3, 3] = (3.0, 3.0, 0.1)  # far outside every camera's view
+    settled = SettledScene((model,), pose[None])
+    empty = SceneGraspLabels(np.zeros(0, np.int16), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 12)))
+    sample, reason = dataset._render_view(settled, settled.posed_meshes(), empty, TINY, np.random.default_rng(0))
+    assert sample is None and "sees no object" in reason
