@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=20_000, help="scene size")
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per path")
     parser.add_argument("--concurrency", type=int, default=4, help="concurrent clients in the throughput test")
-    parser.add_argument("--backend", default="geometric")
+    parser.add_argument("--backend", default="geometric", help="backend(s), comma-separated, timed side by side")
     parser.add_argument("--gripper", default="panda")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/service.json"))
     args = parser.parse_args(argv)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 from dataclasses import dataclass, field
 
 from gacgn.collision import CollisionChecker, PointCloudCollisionChecker
@@ -36,16 +37,29 @@ class Registry:
         return self.checkers[name]
 
 
-def default_registry(backend: str = "geometric", checker: str = "pointcloud") -> Registry:
-    """Every backend and checker this build ships, with the given defaults."""
+LEARNED_BACKENDS = {"gacgn": "gacgn_grasp", "gacgn_panda": "gacgn_grasp_panda"}
+"""Backend name -> weights file stem. A backend is offered when its weights are found."""
+
+
+def default_registry(backend: str = "", checker: str = "pointcloud", weights_dir: str | pathlib.Path = "") -> Registry:
+    """Every backend and checker this build ships, with the given defaults.
+
+    backend "": `gacgn` when its weights are found, else `geometric`. weights_dir: where to look for
+    the learned models' weights (default: those bundled in the package).
+    """
+    from gacgn.learned import LearnedGraspGenerator, bundled_weights
+
     geometric = GeometricGraspGenerator()
     pointcloud = PointCloudCollisionChecker()
-    registry = Registry(
-        backends={geometric.name: geometric},
-        checkers={pointcloud.name: pointcloud},
-        default_backend=backend,
-        default_checker=checker,
-    )
+    backends: dict[str, GraspGenerator] = {geometric.name: geometric}
+    folder = pathlib.Path(weights_dir) if weights_dir else None
+    for name, stem in LEARNED_BACKENDS.items():
+        path = bundled_weights(stem, folder)
+        if path is not None:
+            backends[name] = LearnedGraspGenerator(path, name=name)
+    if not backend:
+        backend = "gacgn" if "gacgn" in backends else geometric.name
+    registry = Registry(backends=backends, checkers={pointcloud.name: pointcloud}, default_backend=backend, default_checker=checker)
     registry.backend("", "backend")
     registry.checker("", "collision_checker")
     return registry

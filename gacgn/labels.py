@@ -104,9 +104,22 @@ class GraspLabels:
             return GraspLabels(z["p1"], z["p2"], z["depths"].astype(np.float32))
 
 
-def approach_directions(baselines: np.ndarray, num_bins: int) -> np.ndarray:
-    """(P, K, 3) unit approach vectors a_k around each unit baseline (P, 3)."""
-    u, v = orthonormal_basis(baselines)
+def approach_directions(baselines: np.ndarray, num_bins: int, helper: np.ndarray | None = None) -> np.ndarray:
+    """(P, K, 3) unit approach vectors a_k around each unit baseline (P, 3).
+
+    The bins start at u = normalize(b x helper) (v = b x u), with helper (3,) swapped for another axis
+    where b is nearly parallel to it; without a helper, (u, v) = orthonormal_basis(b). Either way
+    u(-b) = -u(b) and v(-b) = v(b), so bin k of b is bin (K/2 - k) mod K of -b.
+    """
+    if helper is None:
+        u, v = orthonormal_basis(baselines)
+    else:
+        helper = np.asarray(helper, dtype=np.float64)
+        alt = np.roll(helper, 1)
+        h = np.where(np.abs(baselines @ helper)[:, None] < 0.9, helper[None], alt[None])
+        u = np.cross(baselines, h)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        v = np.cross(baselines, u)
     theta = 2.0 * np.pi * np.arange(num_bins) / num_bins
     return np.cos(theta)[None, :, None] * u[:, None, :] + np.sin(theta)[None, :, None] * v[:, None, :]
 
@@ -119,6 +132,16 @@ def first_hit_distance(mesh: trimesh.Trimesh, origins: np.ndarray, directions: n
     _, index_ray, locations = mesh.ray.intersects_id(origins, directions, multiple_hits=False, return_locations=True)
     dist[index_ray] = np.einsum("ij,ij->i", locations - origins[index_ray], directions[index_ray])
     return dist
+
+
+def rebin_approaches(values: np.ndarray, approaches: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Move per-bin values (n, K) whose bins point along approaches (n, K, 3) to the nearest bins of
+    target (n, K, 3) (both evenly spaced around the same baselines). Unfilled bins are NaN."""
+    n, K = values.shape
+    nearest = np.einsum("nkj,nmj->nkm", approaches, target).argmax(axis=2)
+    out = np.full((n, K), np.nan, dtype=np.float32)
+    out[np.repeat(np.arange(n), K), nearest.ravel()] = values.ravel()
+    return out
 
 
 def cast_along_approaches(mesh: trimesh.Trimesh, origins: np.ndarray, approaches: np.ndarray) -> np.ndarray:

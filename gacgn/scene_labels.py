@@ -10,7 +10,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from gacgn.labels import GraspLabels, approach_directions, cast_along_approaches
+from gacgn.labels import GraspLabels, approach_directions, cast_along_approaches, rebin_approaches
 from gacgn.scenes import TABLE_HALF_SIZE, SettledScene, table_mesh
 
 
@@ -67,16 +67,9 @@ def _posed_directed(labels: GraspLabels, T: np.ndarray, count: int, rng: np.rand
     K = d.shape[1]
     # The bins are defined relative to orthonormal_basis(b): rotating b changes the basis, so
     # re-bin the rotated approach vectors.
-    a_obj = approach_directions(b[idx], K)  # (n, K, 3)
     R = T[:3, :3]
     b_w = b[idx] @ R.T
-    a_w = a_obj @ R.T
-    ref = approach_directions(b_w, K)  # bins in the world basis
-    cos = np.einsum("nkj,nmj->nkm", a_w, ref)  # object bin k vs world bin m
-    to_world = cos.argmax(axis=2)  # (n, K)
-    depths = np.full((len(idx), K), np.nan, dtype=np.float32)
-    rows = np.repeat(np.arange(len(idx)), K)
-    depths[rows, to_world.ravel()] = d[idx].ravel()
+    depths = rebin_approaches(d[idx], approach_directions(b[idx], K) @ R.T, approach_directions(b_w, K))
     return c[idx] @ R.T + T[:3, 3], b_w, w[idx], depths
 
 

@@ -67,7 +67,7 @@ def create_server(config: ServerConfig, registry: Registry | None = None, ready:
     caller does that via `mark_ready`.
     """
     if registry is None:
-        registry = default_registry(config.backend, config.collision_checker)
+        registry = default_registry(config.backend, config.collision_checker, config.weights)
     servicer = GraspPlannerServicer(registry, config)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="gacgn-rpc"),
@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
     logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     running = create_server(config, ready=False)
-    log.info("listening on %s:%d (backend=%s, checker=%s)", config.host, running.port, config.backend, config.collision_checker)
+    registry = running.servicer.registry
+    log.info("listening on %s:%d (backend=%s, checker=%s)", config.host, running.port, registry.default_backend, registry.default_checker)
     stopped = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -27,8 +27,8 @@ class ServerConfig:
     """Most poses per CheckCollision."""
     max_grasps: int = 500
     """Most grasps per ProposeGrasps."""
-    backend: str = "geometric"
-    """Default planner backend."""
+    backend: str = ""
+    """Default planner backend; empty: `gacgn` when its weights are found, else `geometric`."""
     collision_checker: str = "pointcloud"
     """Default collision checker."""
     weights: str = ""

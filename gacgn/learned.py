@@ -1,0 +1,145 @@
+"""The `gacgn` backend: grasp candidates from the trained GACGN network.
+
+The network works in a camera frame. The planner's Scene gives the camera's position only; the
+network was trained with random rolls about the optical axis, so any roll serves: the frame used
+here looks from the camera at the cloud's centroid. Of the num_contacts prediction points,
+`target_contacts` are farthest-point samples of the target (the network's first level is local,
+so where its centres lie does not change what it sees) and the rest cover the scene.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from gacgn.grippers import GripperSpec
+from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud
+from gacgn.planner import GraspCandidates, Scene
+from gacgn.pointnet2 import farthest_point_indices
+
+WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
+"""Where the bundled weights and their model cards live."""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """A loaded model: name, version and the sha256 of its weights file."""
+
+    name: str
+    version: str
+    sha256: str
+
+
+def sha256_of(path: pathlib.Path) -> str:
+    return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
+
+
+def load_network(path: pathlib.Path, device: str = "cpu") -> GACGN:
+    """A GACGN network from a weights file written by gacgn-train (torch.load with weights_only=True)."""
+    blob = torch.load(path, map_location=device, weights_only=True)
+    model = GACGN(NetworkConfig.from_dict(blob["config"]))
+    model.load_state_dict(blob["state_dict"])
+    return model.eval().to(device)
+
+
+def viewing_frame(points_world: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
+    """R_world_view (3, 3): z from the camera towards the cloud's centroid, any roll."""
+    z = points_world.mean(axis=0) - camera_position
+    z /= max(np.linalg.norm(z), 1e-9)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+@dataclass
+class LearnedGraspGenerator:
+    """GACGN network backend. Thresholds are on sigmoid outputs in [0, 1]."""
+
+    weights: pathlib.Path
+    name: str = "gacgn"
+    description: str = "Gripper-Aware GraspNet: learned grasps with the width and finger depth each needs"
+    target_contacts: int = 768
+    approach_threshold: float = 0.3
+    """Approach bins with at least this probability become candidates (the best bin always does)."""
+    max_approaches: int = 3
+    device: str = "cpu"
+    models: tuple[ModelInfo, ...] = field(default=())
+    _model: GACGN | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.weights = pathlib.Path(self.weights)
+        self._model = load_network(self.weights, self.device)
+        self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{sha256_of(self.weights)[:12]}", sha256_of(self.weights)),)
+
+    @property
+    def config(self) -> NetworkConfig:
+        return self._model.config
+
+    def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
+        cfg = self.config
+        cam = scene.camera_position_world
+        R = viewing_frame(scene.points_world, cam)
+        target = np.flatnonzero(scene.target_mask)
+        n = len(scene.points_world)
+        # Keep every target point (up to half the budget) and fill with others.
+        keep_target = target if len(target) <= cfg.num_points // 2 else rng.choice(target, cfg.num_points // 2, replace=False)
+        others = np.setdiff1d(np.arange(n), keep_target)
+        room = cfg.num_points - len(keep_target)
+        keep_other = others if len(others) <= room else rng.choice(others, room, replace=False)
+        keep = np.concatenate([keep_target, keep_other])
+        if len(keep) < cfg.num_points:
+            keep = np.concatenate([keep, rng.choice(keep, cfg.num_points - len(keep))])
+        xyz = ((scene.points_world[keep].astype(np.float64) - cam) @ R).astype(np.float32)
+        on_target = scene.target_mask[keep]
+        t_local = np.flatnonzero(on_target)
+        n_t = min(self.target_contacts, len(t_local))
+        seed = int(rng.integers(2**31))
+        contacts = np.concatenate(
+            [
+                t_local[farthest_point_indices(xyz[t_local], n_t, seed)] if n_t else np.zeros(0, np.int64),
+                farthest_point_indices(xyz, cfg.num_contacts - n_t, seed + 1),
+            ]
+        )
+        centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts)
+        grouping = collate_groupings([(centres, groups)])
+        with torch.no_grad():
+            out = self._model(torch.from_numpy(xyz)[None].to(self.device), grouping.to(self.device))
+        conf = torch.sigmoid(out["confidence_logit"][0]).cpu().numpy().astype(np.float64)
+        b = out["baseline"][0].cpu().numpy().astype(np.float64)
+        w = out["width"][0].cpu().numpy().astype(np.float64)
+        p_app = torch.sigmoid(out["approach_logit"][0]).cpu().numpy()
+        depth = out["depth"][0].cpu().numpy().astype(np.float64)
+        point = centres[0]
+        sel = np.flatnonzero(on_target[point])
+        K = cfg.num_approach_bins
+        order = np.argsort(-p_app[sel], axis=1)[:, : self.max_approaches]
+        rows = np.repeat(np.arange(len(sel)), order.shape[1])
+        bins = order.ravel()
+        prob = p_app[sel][rows, bins]
+        take = (prob >= self.approach_threshold) | (np.tile(np.arange(order.shape[1]), len(sel)) == 0)
+        rows, bins, prob = rows[take], bins[take], prob[take]
+        idx = sel[rows]
+        b_view = b[idx] / np.linalg.norm(b[idx], axis=1, keepdims=True)
+        a_view = camera_approaches(b_view, K)[np.arange(len(idx)), bins]
+        original = keep[point[idx]]
+        return GraspCandidates(
+            contact_indices=original,
+            contacts=scene.points_world[original].astype(np.float64),
+            baselines=b_view @ R.T,
+            approaches=a_view @ R.T,
+            widths=w[idx],
+            depths=depth[idx, bins],
+            scores=conf[idx] * prob,
+            width_verified=np.ones(len(idx), dtype=bool),
+        )
+
+
+def bundled_weights(name: str, folder: pathlib.Path | None = None) -> pathlib.Path | None:
+    """Path of weights `name`.pt in folder (default: the package's), or None when absent."""
+    path = (folder or WEIGHTS_DIR) / f"{name}.pt"
+    return path if path.exists() else None

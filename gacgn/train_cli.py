@@ -1,0 +1,117 @@
+"""`gacgn-train`: train the models on a generated dataset and bundle the weights with a model card.
+
+  gacgn-train grasp --data DIR --out runs/grasp [--minutes 90] [--batch-size 2] [--label-filter panda]
+                    [--seed 0] [--bundle gacgn_grasp]
+
+Training resumes from OUT/checkpoint.pt. With --bundle NAME the final weights are copied to
+gacgn/weights/NAME.pt with a model card NAME.md (data version, the exact command, metrics, sha256).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import shlex
+import shutil
+import sys
+
+from gacgn.learned import WEIGHTS_DIR, sha256_of
+from gacgn.network import NetworkConfig, parameter_count
+from gacgn.train_grasp import TrainConfig, train
+
+
+def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summary: dict, command: str, notes: str) -> pathlib.Path:
+    """NAME.md next to the bundled weights."""
+    manifest = json.loads((data / "manifest.json").read_text()) if (data / "manifest.json").exists() else {}
+    from gacgn.learned import load_network
+
+    params = parameter_count(load_network(weights))
+    val, test = summary.get("val", {}), summary.get("test", {})
+
+    def row(key: str) -> str:
+        fmt = lambda v: "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
+        return f"| {key} | {fmt(val.get(key))} | {fmt(test.get(key))} |"
+
+    keys = ("samples", "contact_ap", "top50_precision", "object_top50_precision", "width_mae_m", "depth_mae_m", "approach_top1_accuracy")
+    text = "\n".join(
+        [
+            f"# Model card: {name}",
+            "",
+            notes,
+            "",
+            f"- weights: `gacgn/weights/{name}.pt` ({weights.stat().st_size / 2**20:.1f} MiB, {params:,} parameters), "
+            "loaded with `torch.load(weights_only=True)`",
+            f"- sha256: `{sha256_of(weights)}`",
+            f"- data: `{data}` ({manifest.get('version', '?')}, samples {manifest.get('samples', '?')}, "
+            f"config seed {manifest.get('config', {}).get('seed', '?')}; regenerate with `gacgn-data generate --out {data}`)",
+            f"- training: {summary.get('steps')} steps in {summary.get('minutes')} min on this machine's CPU",
+            f"- command: `{command}`",
+            "",
+            "Held-out metrics (val: held-out scenes of val objects, test: of test objects), computed by",
+            "`gacgn.train_grasp.validate` at the end of training: contact AP of the confidence against label",
+            "positives at the prediction points; top-50 precision: share of the 50 most confident points that are",
+            "label positives (within 1 cm of a label contact), over the scene and per object (`object_`);",
+            "width / depth MAE on positives; approach top-1: the best bin is a valid approach.",
+            "",
+            "| metric | val | test |",
+            "|---|---|---|",
+            *[row(k) for k in keys],
+            "",
+            f"Training configuration: `{json.dumps(summary.get('train_config', {}))}`",
+            "",
+        ]
+    )
+    card = WEIGHTS_DIR / f"{name}.md"
+    card.write_text(text)
+    return card
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="gacgn-train", description="train GACGN models")
+    sub = parser.add_subparsers(dest="model", required=True)
+    base = TrainConfig()
+    g = sub.add_parser("grasp", help="the grasp network")
+    g.add_argument("--data", required=True, type=pathlib.Path)
+    g.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/grasp"))
+    g.add_argument("--minutes", type=float, default=base.minutes)
+    g.add_argument("--max-steps", type=int, default=base.max_steps)
+    g.add_argument("--batch-size", type=int, default=base.batch_size)
+    g.add_argument("--lr", type=float, default=base.learning_rate)
+    g.add_argument("--label-filter", default="", help="'panda': train on labels the Panda hand can execute only")
+    g.add_argument("--seed", type=int, default=base.seed)
+    g.add_argument("--validate-every", type=int, default=base.validate_every)
+    g.add_argument("--bundle", default="", help="copy the weights to gacgn/weights/NAME.pt with a model card")
+    g.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    config = dataclasses.replace(
+        base,
+        minutes=args.minutes,
+        max_steps=args.max_steps,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        label_filter=args.label_filter,
+        seed=args.seed,
+        validate_every=args.validate_every,
+    )
+    summary = train(args.data, args.out, NetworkConfig(), config, progress=not args.quiet)
+    print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
+    if args.bundle:
+        WEIGHTS_DIR.mkdir(exist_ok=True)
+        target = WEIGHTS_DIR / f"{args.bundle}.pt"
+        shutil.copyfile(args.out / "weights.pt", target)
+        command = "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+        notes = (
+            "Gripper-aware GACGN grasp network trained on all labels (any width up to 0.25 m, any finger depth)."
+            if not args.label_filter
+            else f"GACGN network trained the same way on labels restricted to the `{args.label_filter}` gripper's extents "
+            "(our stand-in for Contact-GraspNet trained on ACRONYM, the paper's CGN baseline)."
+        )
+        card = write_model_card(args.bundle, target, args.data, summary, command, notes)
+        print(f"bundled {target} and {card}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

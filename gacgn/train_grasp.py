@@ -1,0 +1,318 @@
+"""Training and validation of the GACGN grasp network on a generated dataset.
+
+Per sample (camera frame): augmentation (a roll about the optical axis, which keeps what the camera
+sees consistent with a single view; Gaussian jitter; point dropout), the network's sampling and
+grouping, and the labels of the num_contacts prediction points: positive, baseline, width, and
+finger depth per approach bin (re-binned from the dataset's world-frame bins to the network's).
+
+Losses: confidence BCE averaged over the top-k hardest points (Contact-GraspNet); on positives,
+1 - cos for the baseline, smooth L1 (in cm) for the width, multi-label BCE over the approach bins,
+smooth L1 (in cm) for the depth of each valid bin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from gacgn.dataset import load_sample, sample_paths
+from gacgn.grippers import PRESETS
+from gacgn.labels import approach_directions, rebin_approaches
+from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings."""
+
+    batch_size: int = 2
+    learning_rate: float = 1e-3
+    minutes: float = 90.0
+    """Wall-clock budget; training stops at max_steps or here, whichever comes first."""
+    max_steps: int = 100_000
+    topk_negatives: int = 512
+    jitter: float = 0.001
+    dropout: float = 0.2
+    """Up to this fraction of points is dropped (and refilled by duplicates)."""
+    roll: bool = True
+    label_filter: str = ""
+    """"panda": keep only labels the Panda hand can execute (w <= 0.075 m, depth <= 0.046 m per bin)."""
+    seed: int = 0
+    checkpoint_every: int = 200
+    validate_every: int = 600
+    val_samples: int = 40
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def restrict_to_gripper(widths: np.ndarray, depths: np.ndarray, max_width: float, finger_depth: float) -> np.ndarray:
+    """depths (n, K) with bins the gripper cannot execute set to NaN (rows too wide: all NaN)."""
+    out = np.where(depths <= finger_depth, depths, np.nan)
+    out[widths > max_width] = np.nan
+    return out
+
+
+@dataclass
+class Batch:
+    xyz: torch.Tensor
+    grouping: object
+    positive: torch.Tensor
+    baseline: torch.Tensor
+    width: torch.Tensor
+    depth: torch.Tensor
+    valid_bins: torch.Tensor
+    segmentation: torch.Tensor
+
+
+def prepare_sample(path: pathlib.Path, net: NetworkConfig, train: TrainConfig, rng: np.random.Generator, augment: bool) -> dict:
+    """Numpy arrays of one sample ready for the network (see the module docstring)."""
+    s = load_sample(path)
+    xyz = s.points.astype(np.float64)
+    positive, b, w, d = s.dense_grasp_labels()
+    seg = s.segmentation.astype(np.int64)
+    K = net.num_approach_bins
+    # Label bins are around the world-frame baseline (orthonormal_basis); express them in the camera frame.
+    R_wc = s.T_world_camera[:3, :3]
+    label_approaches = np.zeros((len(xyz), K, 3))
+    if positive.any():
+        label_approaches[positive] = approach_directions(b[positive] @ R_wc.T, d.shape[1]) @ R_wc
+    R = np.eye(3)
+    if augment and train.roll:
+        angle = rng.uniform(-np.pi, np.pi)
+        R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    xyz = xyz @ R.T
+    b = b @ R.T
+    label_approaches = label_approaches @ R.T
+    if augment:
+        xyz = xyz + np.clip(rng.normal(0.0, train.jitter, xyz.shape), -3 * train.jitter, 3 * train.jitter)
+    n = net.num_points
+    keep = np.arange(len(xyz))
+    if augment and train.dropout > 0:
+        keep = rng.permutation(len(xyz))[: int(len(xyz) * (1.0 - rng.uniform(0.0, train.dropout)))]
+    if len(keep) >= n:
+        keep = rng.choice(keep, n, replace=False)
+    else:
+        keep = np.concatenate([keep, rng.choice(keep, n - len(keep))])
+    xyz, positive, b, w, d, seg, label_approaches = (a[keep] for a in (xyz, positive, b, w, d, seg, label_approaches))
+    centres, groups = group_cloud(xyz.astype(np.float32), net, seed=int(rng.integers(2**31)))
+    c = centres[0]
+    pos, bc, wc = positive[c], b[c], w[c]
+    dc = np.full((len(c), K), np.nan, np.float32)
+    if pos.any():
+        dc[pos] = rebin_approaches(d[c][pos], label_approaches[c][pos], camera_approaches(bc[pos], K))
+        if train.label_filter:
+            g = PRESETS[train.label_filter]
+            dc[pos] = restrict_to_gripper(wc[pos], dc[pos], g.max_width - 0.005, g.finger_depth)
+            pos = pos & np.isfinite(dc).any(axis=1)
+    return {
+        "xyz": xyz.astype(np.float32),
+        "grouping": (centres, groups),
+        "positive": pos,
+        "baseline": bc.astype(np.float32),
+        "width": wc.astype(np.float32),
+        "depth": np.nan_to_num(dc, nan=0.0).astype(np.float32),
+        "valid_bins": np.isfinite(dc),
+        "segmentation": seg[c],
+    }
+
+
+def collate(items: list[dict]) -> Batch:
+    stack = lambda k: torch.from_numpy(np.stack([it[k] for it in items]))  # noqa: E731
+    return Batch(
+        xyz=stack("xyz"),
+        grouping=collate_groupings([it["grouping"] for it in items]),
+        positive=stack("positive"),
+        baseline=stack("baseline"),
+        width=stack("width"),
+        depth=stack("depth"),
+        valid_bins=stack("valid_bins"),
+        segmentation=stack("segmentation"),
+    )
+
+
+def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int) -> dict[str, torch.Tensor]:
+    """The training losses (scalars)."""
+    pos = batch.positive
+    bce = F.binary_cross_entropy_with_logits(out["confidence_logit"], pos.float(), reduction="none")
+    conf = bce.topk(min(topk, bce.shape[1]), dim=1).values.mean() + bce.mean()
+    zero = out["width"].sum() * 0.0
+    if pos.any():
+        cos = (out["baseline"][pos] * batch.baseline[pos]).sum(dim=1)
+        baseline = (1.0 - cos).mean()
+        width = F.smooth_l1_loss(out["width"][pos] / 0.01, batch.width[pos] / 0.01)
+        approach = F.binary_cross_entropy_with_logits(out["approach_logit"][pos], batch.valid_bins[pos].float())
+        valid = batch.valid_bins[pos]
+        depth = F.smooth_l1_loss(out["depth"][pos][valid] / 0.01, batch.depth[pos][valid] / 0.01) if valid.any() else zero
+    else:
+        baseline = width = approach = depth = zero
+    total = conf + baseline + 0.5 * width + approach + 0.5 * depth
+    return {"total": total, "confidence": conf, "baseline": baseline, "width": width, "approach": approach, "depth": depth}
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the precision-recall curve (step-wise), labels bool."""
+    if labels.sum() == 0:
+        return float("nan")
+    order = np.argsort(-scores)
+    hits = labels[order]
+    tp = np.cumsum(hits)
+    precision = tp / np.arange(1, len(hits) + 1)
+    return float((precision * hits).sum() / hits.sum())
+
+
+@torch.no_grad()
+def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train: TrainConfig, device: torch.device, top_k: int = 50) -> dict:
+    """Metrics on held-out samples: contact AP, top-k precision overall and on each visible object
+    (share of the top-k contacts of an object that are label positives, i.e. within 1 cm of a label
+    contact), width and depth MAE, approach top-1 accuracy."""
+    model.eval()
+    rng = np.random.default_rng(12345)
+    aps, precisions, object_precisions = [], [], []
+    width_err, depth_err, top1 = [], [], []
+    for path in paths:
+        item = prepare_sample(path, net, train, rng, augment=False)
+        batch = collate([item])
+        out = model(batch.xyz.to(device), batch.grouping.to(device))
+        score = torch.sigmoid(out["confidence_logit"][0]).cpu().numpy()
+        pos = item["positive"]
+        aps.append(average_precision(score, pos))
+        precisions.append(pos[np.argsort(-score)[:top_k]].mean())
+        for obj in np.unique(item["segmentation"]):
+            on = np.flatnonzero(item["segmentation"] == obj)
+            if obj == 0 or len(on) < top_k or not pos[on].any():
+                continue
+            object_precisions.append(pos[on[np.argsort(-score[on])[:top_k]]].mean())
+        if pos.any():
+            w = out["width"][0].cpu().numpy()[pos]
+            width_err.append(np.abs(w - item["width"][pos]))
+            d = out["depth"][0].cpu().numpy()[pos]
+            valid = item["valid_bins"][pos]
+            depth_err.append(np.abs(d - item["depth"][pos])[valid])
+            best = out["approach_logit"][0].cpu().numpy()[pos].argmax(axis=1)
+            top1.append(valid[np.arange(len(best)), best])
+    model.train()
+    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
+    return {
+        "samples": len(paths),
+        "contact_ap": float(np.nanmean(aps)) if aps else float("nan"),
+        f"top{top_k}_precision": float(np.mean(precisions)) if precisions else float("nan"),
+        f"object_top{top_k}_precision": float(np.mean(object_precisions)) if object_precisions else float("nan"),
+        "width_mae_m": float(cat(width_err).mean()) if width_err else float("nan"),
+        "depth_mae_m": float(cat(depth_err).mean()) if depth_err else float("nan"),
+        "approach_top1_accuracy": float(cat(top1).mean()) if top1 else float("nan"),
+    }
+
+
+def _device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkConfig(), config: TrainConfig = TrainConfig(), progress: bool = True) -> dict:
+    """Train (or resume from out/checkpoint.pt) and write out/metrics.jsonl, out/loss.png, out/weights.pt, out/validation.json."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    device = _device()
+    train_paths = sample_paths(data, "train")
+    val_paths = sample_paths(data, "val")[: config.val_samples]
+    if not train_paths:
+        raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
+    model = GACGN(net).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    step, elapsed = 0, 0.0
+    ckpt_path = out / "checkpoint.pt"
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
+    rng = np.random.default_rng([config.seed, step])
+    budget = config.minutes * 60.0
+    metrics_path = out / "metrics.jsonl"
+    bar = tqdm(total=config.max_steps, initial=step, desc="train grasp", disable=not progress)
+    t_start = time.perf_counter() - elapsed
+    while step < config.max_steps and (time.perf_counter() - t_start) < budget:
+        lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * min(1.0, (time.perf_counter() - t_start) / budget)))
+        for group in optimizer.param_groups:
+            group["lr"] = max(lr, 0.02 * config.learning_rate)
+        picks = rng.choice(len(train_paths), config.batch_size)
+        batch = collate([prepare_sample(train_paths[i], net, config, rng, augment=True) for i in picks])
+        # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
+        teacher = (batch.baseline.to(device), batch.positive.to(device))
+        result = model(batch.xyz.to(device), batch.grouping.to(device), teacher=teacher)
+        parts = losses(result, _to(batch, device), config.topk_negatives)
+        optimizer.zero_grad()
+        parts["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        optimizer.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{parts['total'].item():.3f}")
+        record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, **{k: float(v.detach()) for k, v in parts.items()}}
+        if step % config.validate_every == 0 and val_paths:
+            record["val"] = validate(model, val_paths, net, config, device)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        if step % config.checkpoint_every == 0:
+            _save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+    bar.close()
+    _save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+    torch.save({"config": net.as_dict(), "state_dict": model.state_dict()}, out / "weights.pt")
+    val = validate(model, sample_paths(data, "val"), net, config, device) if sample_paths(data, "val") else {}
+    test = validate(model, sample_paths(data, "test"), net, config, device) if sample_paths(data, "test") else {}
+    summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
+    (out / "validation.json").write_text(json.dumps(summary, indent=2))
+    plot_losses(metrics_path, out / "loss.png")
+    return summary
+
+
+def _to(batch: Batch, device: torch.device) -> Batch:
+    return Batch(
+        batch.xyz.to(device), batch.grouping, batch.positive.to(device), batch.baseline.to(device), batch.width.to(device),
+        batch.depth.to(device), batch.valid_bins.to(device), batch.segmentation.to(device),
+    )
+
+
+def _save_checkpoint(path: pathlib.Path, model, optimizer, step: int, elapsed: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "elapsed": elapsed}, tmp)
+    tmp.replace(path)
+
+
+def plot_losses(metrics_path: pathlib.Path, out: pathlib.Path) -> None:
+    """Loss curves (smoothed) and validation precision from metrics.jsonl."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    steps = np.array([r["step"] for r in rows])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for key in ("total", "confidence", "baseline", "width", "approach", "depth"):
+        values = np.array([r[key] for r in rows])
+        window = max(1, len(values) // 50)
+        smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+        axes[0].plot(steps[window - 1 :], smooth, label=key)
+    axes[0].set(xlabel="step", ylabel="loss", yscale="log", title="training losses")
+    axes[0].legend()
+    val = [(r["step"], r["val"]) for r in rows if "val" in r]
+    if val:
+        for key in ("contact_ap", "top50_precision", "object_top50_precision", "approach_top1_accuracy"):
+            axes[1].plot([s for s, _ in val], [v[key] for _, v in val], "o-", label=key)
+        axes[1].set(xlabel="step", title="validation", ylim=(0, 1))
+        axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)

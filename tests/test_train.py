@@ -1,0 +1,88 @@
+"""Training on a tiny dataset made on the fly: steps, resume, validation metrics, loss curve, and the
+learned backend serving the resulting weights through the planner."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gacgn import synthetic
+from gacgn.collision import PointCloudCollisionChecker
+from gacgn.dataset import generate
+from gacgn.grippers import PRESETS
+from gacgn.learned import LearnedGraspGenerator
+from gacgn.network import GACGN, NetworkConfig, collate_groupings, group_cloud
+from gacgn.planner import PlanOptions, Scene, plan_grasps
+from gacgn.train_grasp import TrainConfig, restrict_to_gripper, train
+from tests.test_dataset import TINY
+
+SMALL = NetworkConfig(num_points=4000, num_contacts=512, centres=(512, 128, 32))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    generate(root, dataclasses.replace(TINY, scenes=6), workers=2, progress=False)
+    out = tmp_path_factory.mktemp("run")
+    config = TrainConfig(max_steps=3, minutes=5, validate_every=2, val_samples=2, checkpoint_every=1)
+    summary = train(root, out, SMALL, config, progress=False)
+    return root, out, config, summary
+
+
+def test_training_writes_its_artifacts(trained):
+    _, out, _, summary = trained
+    assert summary["steps"] == 3
+    for name in ("checkpoint.pt", "weights.pt", "metrics.jsonl", "loss.png", "validation.json"):
+        assert (out / name).exists(), name
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3] and np.isfinite([r["total"] for r in rows]).all()
+    assert "val" in rows[1]
+    metrics = summary["test"] or summary["val"]
+    assert {"contact_ap", "top50_precision", "width_mae_m", "depth_mae_m", "approach_top1_accuracy"} <= set(metrics)
+
+
+def test_training_resumes(trained):
+    root, out, config, _ = trained
+    summary = train(root, out, SMALL, dataclasses.replace(config, max_steps=5), progress=False)
+    assert summary["steps"] == 5
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5]
+
+
+def test_weights_load_with_weights_only(trained):
+    _, out, _, _ = trained
+    blob = torch.load(out / "weights.pt", weights_only=True)
+    assert NetworkConfig.from_dict(blob["config"]) == SMALL
+
+
+def test_learned_backend_plans_on_the_target(trained):
+    _, out, _, _ = trained
+    generator = LearnedGraspGenerator(out / "weights.pt")
+    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
+    scene = Scene.create(sc.points_world, sc.mask(0), sc.T_world_camera[:3, 3])
+    cands = generator.generate(scene, PRESETS["panda"], np.random.default_rng(0))
+    assert len(cands) > 0 and scene.target_mask[cands.contact_indices].all()
+    np.testing.assert_allclose(np.einsum("kj,kj->k", cands.baselines, cands.approaches), 0.0, atol=1e-6)
+    result = plan_grasps(scene, np.eye(4), PRESETS["panda_large"], generator, PointCloudCollisionChecker(), PlanOptions())
+    assert result.rejected["candidates"] == len(cands)
+    assert generator.models[0].sha256
+
+
+def test_network_output_shapes_and_ranges():
+    net = GACGN(SMALL).eval()
+    xyz = np.random.default_rng(0).uniform(-0.2, 0.2, (4000, 3)).astype(np.float32) + np.float32([0, 0, 0.8])
+    grouping = collate_groupings([group_cloud(xyz, SMALL)])
+    with torch.no_grad():
+        out = net(torch.from_numpy(xyz)[None], grouping)
+    assert out["contacts"].shape == (1, 512, 3) and out["approach_logit"].shape == (1, 512, SMALL.num_approach_bins)
+    np.testing.assert_allclose(out["baseline"].norm(dim=2).numpy(), 1.0, atol=1e-5)
+    assert (out["width"] >= 0).all() and (out["width"] <= SMALL.max_width).all()
+
+
+def test_panda_label_filter():
+    widths = np.array([0.05, 0.1])
+    depths = np.array([[0.01, 0.06], [0.01, 0.02]])
+    out = restrict_to_gripper(widths, depths, 0.075, 0.046)
+    assert np.isfinite(out[0]).tolist() == [True, False] and np.isnan(out[1]).all()
