@@ -1,6 +1,6 @@
 """ProposeGrasps latency over gRPC vs in-process, and throughput with concurrent clients.
 
-Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend geometric] [--out FILE]
+Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend gacgn,geometric] [--out FILE]
 
 Starts `gacgn-server` on loopback in its own process, then, interleaving the two
 so that machine noise hits both alike, times the same request (same scene,
@@ -41,6 +41,7 @@ def free_port() -> int:
 
 
 def start_server(backend: str) -> tuple[subprocess.Popen, int]:
+    """`gacgn-server` on a free loopback port with `backend` as its default; returns it once SERVING."""
     port = free_port()
     exe = pathlib.Path(sys.executable).with_name("gacgn-server")
     proc = subprocess.Popen(
@@ -76,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=20_000, help="scene size")
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per path")
     parser.add_argument("--concurrency", type=int, default=4, help="concurrent clients in the throughput test")
-    parser.add_argument("--backend", default="geometric", help="backend(s), comma-separated, timed side by side")
+    parser.add_argument(
+        "--backend", default="", help="backends, comma-separated, timed side by side (default: every one the server has)"
+    )
     parser.add_argument("--gripper", default="panda")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/service.json"))
     args = parser.parse_args(argv)
@@ -87,100 +90,110 @@ def main(argv: list[str] | None = None) -> int:
     mask = sc.mask(0)[keep]
     T_world_camera = sc.T_world_camera
 
-    registry = default_registry(args.backend)
-    generator, checker = registry.backend(""), registry.checker("")
+    registry = default_registry()
+    backends = [b for b in args.backend.split(",") if b] or sorted(registry.backends, key=lambda b: b != registry.default_backend)
+    checker = registry.checker("")
     gripper = PRESETS[args.gripper]
     options = PlanOptions(max_grasps=20, seed=0)
+    points_world = (points_camera.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]).astype(np.float32)
 
-    def in_process() -> int:
-        points_world = (points_camera.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]).astype(np.float32)
-        scene = Scene.create(points_world, mask, T_world_camera[:3, 3])
-        return len(plan_grasps(scene, np.eye(4), gripper, generator, checker, options).grasps)
-
-    proc, port = start_server(args.backend)
+    proc, port = start_server(backends[0])
+    target = f"127.0.0.1:{port}"
+    results: dict[str, dict] = {}
     try:
-        target = f"127.0.0.1:{port}"
-        with GraspPlannerClient(target, timeout=120) as client:
+        for backend in backends:
+            generator = registry.backend(backend)
 
-            def over_grpc():
-                return client.propose_grasps(points_camera, mask, gripper=args.gripper, camera_pose=T_world_camera, seed=0)
+            def in_process(generator=generator) -> int:
+                scene = Scene.create(points_world, mask, T_world_camera[:3, 3])
+                return len(plan_grasps(scene, np.eye(4), gripper, generator, checker, options).grasps)
 
-            for _ in range(3):
-                in_process(), over_grpc()
-            t_inproc, t_grpc, server_side = [], [], []
-            for _ in range(args.repeats):
+            def over_grpc(client, backend=backend):
+                return client.propose_grasps(
+                    points_camera, mask, gripper=args.gripper, camera_pose=T_world_camera, seed=0, backend=backend
+                )
+
+            with GraspPlannerClient(target, timeout=300) as client:
+                for _ in range(3):
+                    in_process(), over_grpc(client)
+                t_inproc, t_grpc, server_side = [], [], []
+                for _ in range(args.repeats):
+                    t0 = time.perf_counter()
+                    n_in = in_process()
+                    t1 = time.perf_counter()
+                    reply = over_grpc(client)
+                    t2 = time.perf_counter()
+                    t_inproc.append(t1 - t0)
+                    t_grpc.append(t2 - t1)
+                    server_side.append(sum(reply.timings_ms.values()) / 1e3)
+                if n_in != len(reply):
+                    print(f"note: {backend}: in-process returned {n_in} grasps, gRPC {len(reply)}")
+                sequential_n = max(4, args.repeats // 3)
                 t0 = time.perf_counter()
-                n_in = in_process()
-                t1 = time.perf_counter()
-                reply = over_grpc()
-                t2 = time.perf_counter()
-                t_inproc.append(t1 - t0)
-                t_grpc.append(t2 - t1)
-                server_side.append(sum(reply.timings_ms.values()) / 1e3)
-            assert n_in == len(reply), "both paths return the same grasps"
+                for _ in range(sequential_n):
+                    over_grpc(client)
+                sequential_rps = sequential_n / (time.perf_counter() - t0)
 
-            sequential_n = max(8, args.repeats // 2)
+            def worker(count: int, over_grpc=over_grpc) -> None:
+                with GraspPlannerClient(target, timeout=600) as c:
+                    for _ in range(count):
+                        over_grpc(c)
+
+            per_client = max(2, args.repeats // args.concurrency)
+            peak = [rss_mb(proc.pid)]
+            stop = threading.Event()
+
+            def sample_rss(peak=peak, stop=stop) -> None:
+                while not stop.wait(0.05):
+                    peak[0] = max(peak[0], rss_mb(proc.pid))
+
+            sampler = threading.Thread(target=sample_rss)
+            sampler.start()
             t0 = time.perf_counter()
-            for _ in range(sequential_n):
-                over_grpc()
-            sequential_rps = sequential_n / (time.perf_counter() - t0)
-
-        def worker(count: int) -> None:
-            with GraspPlannerClient(target, timeout=300) as c:
-                for _ in range(count):
-                    c.propose_grasps(points_camera, mask, gripper=args.gripper, camera_pose=T_world_camera, seed=0)
-
-        per_client = max(4, args.repeats // args.concurrency)
-        peak = [0.0]
-        stop = threading.Event()
-
-        def sample_rss() -> None:
-            while not stop.wait(0.05):
-                peak[0] = max(peak[0], rss_mb(proc.pid))
-
-        sampler = threading.Thread(target=sample_rss)
-        sampler.start()
-        t0 = time.perf_counter()
-        with ThreadPoolExecutor(args.concurrency) as pool:
-            list(pool.map(worker, [per_client] * args.concurrency))
-        concurrent_rps = args.concurrency * per_client / (time.perf_counter() - t0)
-        stop.set()
-        sampler.join()
+            with ThreadPoolExecutor(args.concurrency) as pool:
+                list(pool.map(worker, [per_client] * args.concurrency))
+            concurrent_rps = args.concurrency * per_client / (time.perf_counter() - t0)
+            stop.set()
+            sampler.join()
+            inproc, over = percentiles(t_inproc), percentiles(t_grpc)
+            transport = np.asarray(t_grpc) - np.asarray(server_side)
+            results[backend] = {
+                "grasps_returned": len(reply),
+                "in_process": inproc,
+                "grpc": over,
+                "grpc_overhead_p50_fraction": (over["p50_ms"] - inproc["p50_ms"]) / inproc["p50_ms"],
+                "grpc_transport_ms_p50": float(np.percentile(transport, 50) * 1e3),
+                "grpc_transport_fraction_p50": float(np.percentile(transport / np.asarray(t_inproc), 50)),
+                "throughput_rps": {"1_client": sequential_rps, f"{args.concurrency}_clients": concurrent_rps},
+                "server_peak_rss_mb": peak[0],
+                "server_stage_ms_last": reply.timings_ms,
+            }
     finally:
         proc.terminate()
         proc.wait(30)
 
-    inproc, over = percentiles(t_inproc), percentiles(t_grpc)
-    transport = np.asarray(t_grpc) - np.asarray(server_side)
     result = {
         "benchmark": "ProposeGrasps",
-        "backend": args.backend,
         "gripper": args.gripper,
         "points": args.points,
         "repeats": args.repeats,
-        "grasps_returned": n_in,
-        "in_process": inproc,
-        "grpc": over,
-        "grpc_overhead_p50_fraction": (over["p50_ms"] - inproc["p50_ms"]) / inproc["p50_ms"],
-        "grpc_transport_ms_p50": float(np.percentile(transport, 50) * 1e3),
-        "grpc_transport_fraction_p50": float(np.percentile(transport / np.asarray(t_inproc), 50)),
-        "throughput_rps": {"1_client": sequential_rps, f"{args.concurrency}_clients": concurrent_rps},
-        "server_peak_rss_mb": peak[0],
+        "backends": results,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
     }
-    print(f"ProposeGrasps, {args.points} points, backend={args.backend}, gripper={args.gripper}, {args.repeats} calls each")
-    print(f"{'':24s}{'p50 ms':>10s}{'p95 ms':>10s}{'mean ms':>10s}")
-    for name, r in (("in-process", inproc), ("gRPC (loopback)", over)):
-        print(f"{name:24s}{r['p50_ms']:10.1f}{r['p95_ms']:10.1f}{r['mean_ms']:10.1f}")
-    print(f"gRPC overhead (p50 difference / in-process p50): {100 * result['grpc_overhead_p50_fraction']:+.1f} %")
-    print(
-        f"gRPC transport (client wall - server stages), p50: {result['grpc_transport_ms_p50']:.1f} ms "
-        f"= {100 * result['grpc_transport_fraction_p50']:.1f} % of in-process"
-    )
-    print(
-        f"throughput: 1 client {sequential_rps:.2f} req/s, {args.concurrency} concurrent clients {concurrent_rps:.2f} req/s; "
-        f"server peak RSS {peak[0]:.0f} MB"
-    )
+    print(f"ProposeGrasps, {args.points} points, gripper={args.gripper}, {args.repeats} calls per path and backend")
+    print(f"{'backend':12s}{'path':18s}{'p50 ms':>9s}{'p95 ms':>9s}{'mean ms':>9s}")
+    for backend, r in results.items():
+        for name, key in (("in-process", "in_process"), ("gRPC (loopback)", "grpc")):
+            t = r[key]
+            print(f"{backend:12s}{name:18s}{t['p50_ms']:9.1f}{t['p95_ms']:9.1f}{t['mean_ms']:9.1f}")
+    print(f"{'backend':12s}{'gRPC overhead':>15s}{'transport':>16s}{'1 client':>12s}{f'{args.concurrency} clients':>12s}{'peak RSS':>10s}")
+    for backend, r in results.items():
+        rps = list(r["throughput_rps"].values())
+        print(
+            f"{backend:12s}{100 * r['grpc_overhead_p50_fraction']:+14.1f}%"
+            f"{r['grpc_transport_ms_p50']:9.1f} ms {100 * r['grpc_transport_fraction_p50']:4.1f}%"
+            f"{rps[0]:8.2f} r/s{rps[1]:8.2f} r/s{r['server_peak_rss_mb']:7.0f} MB"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2))

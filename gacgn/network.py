@@ -30,10 +30,10 @@ from gacgn.pointnet2 import (
     FeaturePropagation,
     GlobalAbstraction,
     SetAbstraction,
+    SharedMLP,
     ball_query,
     farthest_point_indices,
     gather,
-    mlp,
 )
 
 APPROACH_HELPER = np.array([0.0, 1.0, 0.0])
@@ -131,14 +131,14 @@ class GACGN(nn.Module):
             ]
         )
         f = fp[2][-1]
-        self.stage_one = nn.Sequential(mlp([f, 128], dim=1), nn.Dropout(0.3), nn.Conv1d(128, 4, 1))
+        self.stage_one = nn.Sequential(SharedMLP([f, 128]), nn.Dropout(0.3), nn.Linear(128, 4))
         cc = config.cylinder_channels
-        self.cylinder = mlp([f + 3, cc, cc])
+        self.cylinder = SharedMLP([f + 3, cc, cc])
         K = config.num_approach_bins
-        self.stage_two = nn.Sequential(mlp([f + cc, 128, 128], dim=1), nn.Conv1d(128, 1 + 2 * K, 1))
+        self.stage_two = nn.Sequential(SharedMLP([f + cc, 128, 128]), nn.Linear(128, 1 + 2 * K))
 
     def encode(self, xyz: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
-        """Contact positions (B, M, 3) and their features (B, F, M)."""
+        """Contact positions (B, M, 3) and their features (B, M, F)."""
         levels_xyz, levels_feat = [xyz], [None]
         cur_xyz, cur_feat = xyz, None
         for sa, centre, group in zip(self.sa, grouping.centres, grouping.groups, strict=True):
@@ -171,29 +171,27 @@ class GACGN(nn.Module):
         baseline (B, M, 3), width (B, M) m, approach_logit (B, M, K), depth (B, M, K) m."""
         cfg = self.config
         contacts, feat = self.encode(xyz, grouping)
-        one = self.stage_one(feat)
-        confidence = one[:, 0]
-        baseline = F.normalize(one[:, 1:4].transpose(1, 2), dim=2)
+        one = self.stage_one(feat)  # (B, M, 4)
+        confidence = one[..., 0]
+        baseline = F.normalize(one[..., 1:4], dim=2)
         axis = baseline.detach()
         if teacher is not None:
             axis = torch.where(teacher[1][..., None], teacher[0], axis)
         index = self.cylinder_index(contacts, axis)  # (B, M, S*k)
-        rel = gather(contacts.transpose(1, 2), index) - contacts.transpose(1, 2)[..., None]  # (B, 3, M, S*k)
-        along = (rel * axis.transpose(1, 2)[..., None]).sum(dim=1, keepdim=True)
-        radial = rel - along * axis.transpose(1, 2)[..., None]
-        radial_norm = radial.norm(dim=1, keepdim=True)
-        geometry = torch.cat([along / cfg.cylinder_length, radial_norm / cfg.cylinder_radius, (along < 0).float()], dim=1)
-        grouped = torch.cat([geometry, gather(feat, index)], dim=1)
-        pooled = self.cylinder(grouped).max(dim=3).values  # (B, cylinder_channels, M)
-        two = self.stage_two(torch.cat([feat, pooled], dim=1))
+        rel = gather(contacts, index) - contacts[:, :, None, :]  # (B, M, S*k, 3)
+        along = (rel * axis[:, :, None, :]).sum(dim=3, keepdim=True)
+        radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
+        geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
+        pooled = self.cylinder(torch.cat([geometry, gather(feat, index)], dim=3)).max(dim=2).values  # (B, M, cc)
+        two = self.stage_two(torch.cat([feat, pooled], dim=2))
         K = cfg.num_approach_bins
         return {
             "contacts": contacts,
             "confidence_logit": confidence,
             "baseline": baseline,
-            "width": torch.sigmoid(two[:, 0]) * cfg.max_width,
-            "approach_logit": two[:, 1 : 1 + K].transpose(1, 2),
-            "depth": torch.sigmoid(two[:, 1 + K :]).transpose(1, 2) * cfg.max_depth,
+            "width": torch.sigmoid(two[..., 0]) * cfg.max_width,
+            "approach_logit": two[..., 1 : 1 + K],
+            "depth": torch.sigmoid(two[..., 1 + K :]) * cfg.max_depth,
         }
 
 

@@ -4,7 +4,7 @@ KD-tree, set abstraction and feature propagation in plain PyTorch (no CUDA-only 
 Sampling and grouping produce integer indices only, so they run outside autograd on numpy/scipy:
 fpsample's bucket FPS takes ~9 ms for 20,000 -> 2,048 points and scipy's cKDTree ~45 ms for the
 first ball query here, far faster than the usual pure-torch versions (distance matrix + sort).
-Shapes: xyz (B, N, 3) metres; features (B, C, N).
+Shapes: xyz (B, N, 3) metres; features (B, N, C) (channels last).
 """
 
 from __future__ import annotations
@@ -41,20 +41,28 @@ def ball_query(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill
 
 
 def gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """values (B, C, N), index (B, M, K) -> (B, C, M, K)."""
-    B, C, _ = values.shape
-    _, M, K = index.shape
-    flat = index.reshape(B, 1, M * K).expand(B, C, M * K)
-    return values.gather(2, flat).reshape(B, C, M, K)
+    """values (B, N, C), index (B, M, K) -> (B, M, K, C)."""
+    batch = torch.arange(values.shape[0], device=values.device)[:, None, None]
+    return values[batch, index]
 
 
-def mlp(channels: list[int], dim: int = 2) -> nn.Sequential:
-    """1x1 convolutions with BatchNorm and ReLU, over (B, C, M, K) (dim=2) or (B, C, N) (dim=1)."""
-    conv, norm = (nn.Conv2d, nn.BatchNorm2d) if dim == 2 else (nn.Conv1d, nn.BatchNorm1d)
-    layers: list[nn.Module] = []
-    for a, b in zip(channels[:-1], channels[1:], strict=True):
-        layers += [conv(a, b, 1, bias=False), norm(b), nn.ReLU(inplace=True)]
-    return nn.Sequential(*layers)
+class SharedMLP(nn.Module):
+    """Linear + BatchNorm + ReLU layers applied to the last dimension of (..., C) tensors.
+
+    Channels-last matrix products: on a CPU these run about twice as fast as the usual 1x1
+    convolutions over (B, C, M, K).
+    """
+
+    def __init__(self, channels: list[int]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for a, b in zip(channels[:-1], channels[1:], strict=True):
+            layers += [nn.Linear(a, b, bias=False), nn.BatchNorm1d(b), nn.ReLU(inplace=True)]
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        return self.layers(x.reshape(-1, shape[-1])).reshape(*shape[:-1], -1)
 
 
 class SetAbstraction(nn.Module):
@@ -63,18 +71,18 @@ class SetAbstraction(nn.Module):
     def __init__(self, radius: float, k: int, in_channels: int, channels: list[int]) -> None:
         super().__init__()
         self.radius, self.k = radius, k
-        self.mlp = mlp([in_channels + 3, *channels])
+        self.mlp = SharedMLP([in_channels + 3, *channels])
 
     def forward(
         self, xyz: torch.Tensor, features: torch.Tensor | None, centre_index: torch.Tensor, group_index: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """xyz (B, N, 3), features (B, C, N) or None, centre_index (B, M), group_index (B, M, K) -> (B, M, 3), (B, C', M)."""
-        centres = xyz.gather(1, centre_index[..., None].expand(-1, -1, 3))
-        grouped = gather(xyz.transpose(1, 2), group_index) - centres.transpose(1, 2)[..., None]
-        grouped = grouped / self.radius
+        """xyz (B, N, 3), features (B, N, C) or None, centre_index (B, M), group_index (B, M, K) -> (B, M, 3), (B, M, C')."""
+        batch = torch.arange(xyz.shape[0], device=xyz.device)[:, None]
+        centres = xyz[batch, centre_index]
+        grouped = (gather(xyz, group_index) - centres[:, :, None, :]) / self.radius
         if features is not None:
-            grouped = torch.cat([grouped, gather(features, group_index)], dim=1)
-        return centres, self.mlp(grouped).max(dim=3).values
+            grouped = torch.cat([grouped, gather(features, group_index)], dim=3)
+        return centres, self.mlp(grouped).max(dim=2).values
 
 
 class GlobalAbstraction(nn.Module):
@@ -82,12 +90,12 @@ class GlobalAbstraction(nn.Module):
 
     def __init__(self, in_channels: int, channels: list[int]) -> None:
         super().__init__()
-        self.mlp = mlp([in_channels + 3, *channels], dim=1)
+        self.mlp = SharedMLP([in_channels + 3, *channels])
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """(B, M, 3), (B, C, M) -> (B, C', 1)."""
+        """(B, M, 3), (B, M, C) -> (B, 1, C')."""
         centred = xyz - xyz.mean(dim=1, keepdim=True)
-        return self.mlp(torch.cat([centred.transpose(1, 2), features], dim=1)).max(dim=2, keepdim=True).values
+        return self.mlp(torch.cat([centred, features], dim=2)).max(dim=1, keepdim=True).values
 
 
 class FeaturePropagation(nn.Module):
@@ -95,19 +103,19 @@ class FeaturePropagation(nn.Module):
 
     def __init__(self, in_channels: int, channels: list[int]) -> None:
         super().__init__()
-        self.mlp = mlp([in_channels, *channels], dim=1)
+        self.mlp = SharedMLP([in_channels, *channels])
 
     def forward(
         self, fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor, fine: torch.Tensor | None, coarse: torch.Tensor
     ) -> torch.Tensor:
-        """fine_xyz (B, N, 3), coarse_xyz (B, M, 3), fine (B, C1, N) or None, coarse (B, C2, M) -> (B, C', N)."""
-        if coarse.shape[2] == 1:
-            up = coarse.expand(-1, -1, fine_xyz.shape[1])
+        """fine_xyz (B, N, 3), coarse_xyz (B, M, 3), fine (B, N, C1) or None, coarse (B, M, C2) -> (B, N, C')."""
+        if coarse.shape[1] == 1:
+            up = coarse.expand(-1, fine_xyz.shape[1], -1)
         else:
             dist = torch.cdist(fine_xyz, coarse_xyz)  # (B, N, M)
             d3, i3 = dist.topk(3, dim=2, largest=False)
             weight = 1.0 / (d3 + 1e-8)
             weight = weight / weight.sum(dim=2, keepdim=True)
-            up = (gather(coarse, i3) * weight[:, None]).sum(dim=3)
-        x = up if fine is None else torch.cat([up, fine], dim=1)
+            up = (gather(coarse, i3) * weight[..., None]).sum(dim=2)
+        x = up if fine is None else torch.cat([up, fine], dim=2)
         return self.mlp(x)

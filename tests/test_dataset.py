@@ -108,3 +108,16 @@ def test_camera_that_sees_no_object_is_skipped(tmp_path):
     empty = SceneGraspLabels(np.zeros(0, np.int16), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 12)))
     sample, reason = dataset._render_view(settled, settled.posed_meshes(), empty, TINY, np.random.default_rng(0))
     assert sample is None and "sees no object" in reason
+
+
+def test_generation_is_reproducible(tiny, tmp_path):
+    root, _ = tiny
+    config = dataclasses.replace(TINY, scenes=1, views=1)
+    a = generate(tmp_path / "a", config, workers=1, progress=False)
+    b = generate(tmp_path / "b", config, workers=2, progress=False)
+    assert a["samples"] == b["samples"]
+    for path in (tmp_path / "a").glob("samples/*/*.npz"):
+        x, y = load_sample(path), load_sample(tmp_path / "b" / path.relative_to(tmp_path / "a"))
+        np.testing.assert_array_equal(x.points, y.points)
+        np.testing.assert_array_equal(x.grasp_index, y.grasp_index)
+        np.testing.assert_array_equal(x.occupancy, y.occupancy)
