@@ -41,10 +41,15 @@ LEARNED_BACKENDS = {"gacgn": "gacgn_grasp", "gacgn_panda": "gacgn_grasp_panda"}
 """Backend name -> weights file stem. A backend is offered when its weights are found."""
 
 
-def default_registry(backend: str = "", checker: str = "pointcloud", weights_dir: str | pathlib.Path = "") -> Registry:
+OCCUPANCY_WEIGHTS = "gacgn_occupancy"
+"""Weights file stem of the learned collision checker `occupancy`."""
+
+
+def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "") -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
-    backend "": `gacgn` when its weights are found, else `geometric`. weights_dir: where to look for
+    backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
+    weights are found, else `pointcloud`. weights_dir: where to look for
     the learned models' weights (default: those bundled in the package).
     """
     from gacgn.learned import LearnedGraspGenerator, bundled_weights
@@ -57,9 +62,18 @@ def default_registry(backend: str = "", checker: str = "pointcloud", weights_dir
         path = bundled_weights(stem, folder)
         if path is not None:
             backends[name] = LearnedGraspGenerator(path, name=name)
+    checkers: dict[str, CollisionChecker] = {pointcloud.name: pointcloud}
+    occupancy_path = bundled_weights(OCCUPANCY_WEIGHTS, folder)
+    if occupancy_path is not None:
+        from gacgn.occupancy import OccupancyCollisionChecker
+
+        occupancy = OccupancyCollisionChecker(occupancy_path)
+        checkers[occupancy.name] = occupancy
     if not backend:
         backend = "gacgn" if "gacgn" in backends else geometric.name
-    registry = Registry(backends=backends, checkers={pointcloud.name: pointcloud}, default_backend=backend, default_checker=checker)
+    if not checker:
+        checker = "occupancy" if "occupancy" in checkers else pointcloud.name
+    registry = Registry(backends=backends, checkers=checkers, default_backend=backend, default_checker=checker)
     registry.backend("", "backend")
     registry.checker("", "collision_checker")
     return registry

@@ -153,7 +153,7 @@ def draw_sample(path: pathlib.Path, out: pathlib.Path, grasps: int = 12, seed: i
     ax.set_aspect("equal")
     ax.set_title(f"{path.name}: {len(sample.points)} points, {len(sample.grasp_index)} labelled; {grasps} label grasps")
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=80)
 
 
 def _show(args: argparse.Namespace) -> int:

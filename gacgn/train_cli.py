@@ -2,6 +2,7 @@
 
   gacgn-train grasp --data DIR --out runs/grasp [--minutes 90] [--batch-size 2] [--label-filter panda]
                     [--seed 0] [--bundle gacgn_grasp]
+  gacgn-train occupancy --data DIR --out runs/occupancy [--minutes 60] [--bundle gacgn_occupancy]
 
 Training resumes from OUT/checkpoint.pt. With --bundle NAME the final weights are copied to
 gacgn/weights/NAME.pt with a model card NAME.md (data version, the exact command, metrics, sha256).
@@ -20,6 +21,7 @@ import sys
 from gacgn.learned import WEIGHTS_DIR, sha256_of
 from gacgn.network import NetworkConfig, parameter_count
 from gacgn.train_grasp import TrainConfig, train
+from gacgn.train_occupancy import OccupancyTrainConfig
 
 
 def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summary: dict, command: str, notes: str) -> pathlib.Path:
@@ -68,6 +70,46 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
     return card
 
 
+def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
+    from gacgn.train_occupancy import train as train_occupancy
+
+    config = dataclasses.replace(OccupancyTrainConfig(), minutes=args.minutes, max_steps=args.max_steps, batch_size=args.batch_size, seed=args.seed)
+    summary = train_occupancy(args.data, args.out, config=config, progress=not args.quiet)
+    print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
+    if args.bundle:
+        WEIGHTS_DIR.mkdir(exist_ok=True)
+        target = WEIGHTS_DIR / f"{args.bundle}.pt"
+        shutil.copyfile(args.out / "weights.pt", target)
+        command = "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+        manifest = json.loads((args.data / "manifest.json").read_text()) if (args.data / "manifest.json").exists() else {}
+        val, test = summary["val"], summary["test"]
+        keys = ("samples", "threshold", "iou", "accuracy", "iou_occluded", "accuracy_occluded", "occupied_fraction")
+        rows = [f"| {k} | {val.get(k, 'n/a')} | {test.get(k, 'n/a')} |" for k in keys]
+        card = WEIGHTS_DIR / f"{args.bundle}.md"
+        card.write_text("\n".join([
+            f"# Model card: {args.bundle}",
+            "",
+            "Convolutional occupancy network (3 x 64^2 planes, 32 channels) on single-view scene clouds: the learned",
+            "collision checker. Occupancy of the table and the objects visible from the camera, occluded parts included.",
+            "",
+            f"- weights: `gacgn/weights/{args.bundle}.pt` ({target.stat().st_size / 2**20:.1f} MiB), `torch.load(weights_only=True)`",
+            f"- sha256: `{sha256_of(target)}`",
+            f"- data: `{args.data}` ({manifest.get('version', '?')}, samples {manifest.get('samples', '?')})",
+            f"- training: {summary['steps']} steps in {summary['minutes']} min on this machine's CPU",
+            f"- command: `{command}`",
+            "",
+            "Held-out metrics (`gacgn.train_occupancy.validate`; the threshold maximises val IoU; occluded = query points",
+            "the camera did not see as free space):",
+            "",
+            "| metric | val | test |",
+            "|---|---|---|",
+            *rows,
+            "",
+        ]))
+        print(f"bundled {target} and {card}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gacgn-train", description="train GACGN models")
     sub = parser.add_subparsers(dest="model", required=True)
@@ -84,7 +126,18 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--validate-every", type=int, default=base.validate_every)
     g.add_argument("--bundle", default="", help="copy the weights to gacgn/weights/NAME.pt with a model card")
     g.add_argument("--quiet", action="store_true")
+    o = sub.add_parser("occupancy", help="the occupancy network (learned collision checker)")
+    o.add_argument("--data", required=True, type=pathlib.Path)
+    o.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/occupancy"))
+    o.add_argument("--minutes", type=float, default=OccupancyTrainConfig().minutes)
+    o.add_argument("--max-steps", type=int, default=OccupancyTrainConfig().max_steps)
+    o.add_argument("--batch-size", type=int, default=OccupancyTrainConfig().batch_size)
+    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--bundle", default="", help="copy the weights to gacgn/weights/NAME.pt with a model card")
+    o.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    if args.model == "occupancy":
+        return _occupancy(args, argv)
     config = dataclasses.replace(
         base,
         minutes=args.minutes,

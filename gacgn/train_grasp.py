@@ -289,8 +289,14 @@ def _save_checkpoint(path: pathlib.Path, model, optimizer, step: int, elapsed: f
     tmp.replace(path)
 
 
-def plot_losses(metrics_path: pathlib.Path, out: pathlib.Path) -> None:
-    """Loss curves (smoothed) and validation precision from metrics.jsonl."""
+GRASP_LOSSES = ("total", "confidence", "baseline", "width", "approach", "depth")
+GRASP_VALIDATION = ("contact_ap", "top50_precision", "object_top50_precision", "approach_top1_accuracy")
+
+
+def plot_losses(
+    metrics_path: pathlib.Path, out: pathlib.Path, loss_keys=GRASP_LOSSES, val_keys=GRASP_VALIDATION
+) -> None:
+    """Loss curves (smoothed) and validation metrics from metrics.jsonl."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -301,7 +307,7 @@ def plot_losses(metrics_path: pathlib.Path, out: pathlib.Path) -> None:
         return
     steps = np.array([r["step"] for r in rows])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for key in ("total", "confidence", "baseline", "width", "approach", "depth"):
+    for key in loss_keys:
         values = np.array([r[key] for r in rows])
         window = max(1, len(values) // 50)
         smooth = np.convolve(values, np.ones(window) / window, mode="valid")
@@ -310,7 +316,7 @@ def plot_losses(metrics_path: pathlib.Path, out: pathlib.Path) -> None:
     axes[0].legend()
     val = [(r["step"], r["val"]) for r in rows if "val" in r]
     if val:
-        for key in ("contact_ap", "top50_precision", "object_top50_precision", "approach_top1_accuracy"):
+        for key in val_keys:
             axes[1].plot([s for s, _ in val], [v[key] for _, v in val], "o-", label=key)
         axes[1].set(xlabel="step", title="validation", ylim=(0, 1))
         axes[1].legend()

@@ -29,8 +29,8 @@ class ServerConfig:
     """Most grasps per ProposeGrasps."""
     backend: str = ""
     """Default planner backend; empty: `gacgn` when its weights are found, else `geometric`."""
-    collision_checker: str = "pointcloud"
-    """Default collision checker."""
+    collision_checker: str = ""
+    """Default collision checker; empty: `occupancy` when its weights are found, else `pointcloud`."""
     weights: str = ""
     """Folder with model weights for the learned backends; empty = the weights bundled in the package."""
     grace_s: float = 10.0

@@ -115,8 +115,8 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
                 ],
                 models=[
                     pb.ModelInfo(name=m.name, version=m.version, sha256=m.sha256)
-                    for b in reg.backends.values()
-                    for m in getattr(b, "models", ())
+                    for component in (*reg.backends.values(), *reg.checkers.values())
+                    for m in getattr(component, "models", ())
                 ],
                 gripper_presets=[convert.encode_gripper(g) for g in PRESETS.values()],
                 limits=pb.Limits(

@@ -16,7 +16,7 @@ from tests.conftest import camera_frame_request
 
 
 def test_propose_grasps_camera_frame(client, table_scene):
-    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", seed=1)
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", seed=1, backend="geometric")
     assert 0 < len(grasps) <= 20
     check_rigid_batch(grasps.grasp_poses, "grasp_poses")
     check_rigid_batch(grasps.base_poses, "base_poses")
@@ -33,9 +33,9 @@ def test_propose_grasps_camera_frame(client, table_scene):
 
 def test_world_frame_equals_camera_frame(client, table_scene):
     kwargs = camera_frame_request(table_scene)
-    a = client.propose_grasps(**kwargs, gripper="panda", seed=2)
+    a = client.propose_grasps(**kwargs, gripper="panda", seed=2, backend="geometric")
     b = client.propose_grasps(
-        table_scene.points_world, table_scene.mask(0), gripper="panda", seed=2,
+        table_scene.points_world, table_scene.mask(0), gripper="panda", seed=2, backend="geometric",
         camera_pose=table_scene.T_world_camera, points_in_world=True,
     )
     # Float32 round-off between the frames can flip near-ties, so compare the grasp sets, not their order.
@@ -60,7 +60,7 @@ def test_goal_poses_follow_target_transform(client, table_scene):
 
 def test_custom_gripper_spec(client, table_scene):
     spec = {**PRESETS["panda"].as_dict(), "name": "wide_panda", "max_width": 0.15}
-    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper=spec, max_grasps=40)
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper=spec, max_grasps=40, backend="geometric")
     assert np.any(grasps.widths > 0.1), "the 12 cm side fits a 15 cm gripper"
 
 
@@ -98,7 +98,9 @@ def test_check_collision_agrees_with_geometry(client, table_scene):
 def test_server_info(client):
     info = client.server_info()
     assert info.version
-    assert [b.name for b in info.backends if b.is_default] == ["geometric"]
+    names = {b.name for b in info.backends}
+    assert "geometric" in names
+    assert [b.name for b in info.backends if b.is_default] == ["gacgn" if "gacgn" in names else "geometric"]
     assert [c.name for c in info.collision_checkers if c.is_default] == ["pointcloud"]
     presets = {p.name: p for p in info.gripper_presets}
     assert set(presets) == set(PRESETS)
