@@ -110,6 +110,9 @@ class Simulator:
         self.cache_dir = pathlib.Path(cache_dir)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         self.config = config
+        self.table: int | None = None
+        self.bodies: list[int] = []
+        """PyBullet ids of the table and of the last settled scene's objects (in its order)."""
 
     def close(self) -> None:
         p.disconnect(self.client)
@@ -162,6 +165,7 @@ class Simulator:
             poses[i, :3, 3] = pos
             if abs(pos[0]) > TABLE_HALF_SIZE or abs(pos[1]) > TABLE_HALF_SIZE or pos[2] < 0.0:
                 raise UnstableScene(f"{models[i].spec.object_id} fell off the table")
+        self.table, self.bodies = table, bodies
         return SettledScene(tuple(models), poses)
 
     def _at_rest(self, bodies: list[int]) -> bool:
