@@ -23,16 +23,16 @@ from scipy.spatial.transform import Rotation
 from gacgn.grippers import GripperSpec
 from gacgn.objects import PYBULLET_DATA
 
-ROBOT_BASE = np.array([-0.55, 0.0, 0.0])
-"""Position of the arm's base on the table, m."""
+ROBOT_BASE = np.array([-0.45, 0.0, 0.002])
+"""Position of the arm's base, m: on the table, 2 mm up so that it never counts as touching it."""
 HOME = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.8, 0.785])
 """A joint configuration above the table (rad)."""
 ARM_JOINTS = 7
 FLANGE_TO_BASE_RPY = (0.0, 0.0, math.pi / 4)
 """Gripper base frame relative to panda_link8: the Panda hand's -45 degrees, plus 90 degrees so +x closes."""
 FINGER_FRICTION = 1.0
-FINGER_FORCE = 40.0
-"""Newtons per finger joint when closing (the Panda: 20 N per finger at 70 N continuous grip)."""
+FINGER_FORCE = 70.0
+"""Newtons per finger joint when closing (the Panda hand grips with 70 N continuous force)."""
 
 
 def _box(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float], rgba: str) -> str:
@@ -135,6 +135,14 @@ class Robot:
         self.upper = np.array([i[9] for i in info])
         for j in self.fingers:
             p.changeDynamics(self.body, j, lateralFriction=FINGER_FRICTION, spinningFriction=0.1, physicsClientId=client)
+        # A gear between the fingers keeps them symmetric about the TCP, as a real parallel gripper's
+        # linkage does: without it two force-limited fingers can push the object sideways (as in
+        # pybullet_robots/panda/panda_sim_grasp.py and VGN).
+        gear = p.createConstraint(
+            self.body, self.fingers[0], self.body, self.fingers[1], jointType=p.JOINT_GEAR, jointAxis=[1, 0, 0],
+            parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0], physicsClientId=client,
+        )
+        p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50, physicsClientId=client)
         self.set_arm(HOME)
         self.set_opening(gripper.max_width)
 
@@ -170,7 +178,7 @@ class Robot:
         state = p.getLinkState(self.body, self.base_link, computeForwardKinematics=True, physicsClientId=self.client)
         return pq_to_pose(state[4], state[5])
 
-    def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, tolerance: float = 0.005, attempts: int = 4) -> np.ndarray | None:
+    def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, tolerance: float = 0.005, attempts: int = 8) -> np.ndarray | None:
         """Joint angles (7,) putting the gripper base at T_world_base (within tolerance m / 3 deg), or None."""
         pos, quat = pose_to_pq(T_world_base)
         saved = self.arm_q()

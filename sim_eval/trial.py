@@ -1,0 +1,237 @@
+"""One pick-and-place trial: a settled scene of held-out objects, a single-view cloud, a target transform,
+grasps requested through the gRPC client, ground-truth feasibility, and execution with the arm.
+
+World frame: z up, table top z = 0 (gacgn.scenes), the arm at gacgn_sim_eval.robot.ROBOT_BASE.
+The protocol of a grasp: IK to a pre-grasp 8 cm back along the approach, joint-space path with
+OMPL around the ground-truth obstacles, straight approach, close under force control, lift 12 cm,
+joint-space carry (the object in the collision checks) to 12 cm above T_target * T_grasp, lower,
+open fully, retreat. Success: the object rests within 2 cm and 15 degrees of its target pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pybullet as p
+from gacgn_sim_eval.ground_truth import GroundTruthChecker
+from gacgn_sim_eval.motion import CollisionWorld, cartesian_path, follow, plan_joint_path
+from gacgn_sim_eval.robot import HOME, Robot, pose_to_pq, pq_to_pose
+
+from gacgn.objects import ObjectModel
+from gacgn.scenes import CameraConfig, SceneConfig, Simulator, render, sample_camera
+
+FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "slipped", "dropped", "misplaced")
+"""Failure causes, in protocol order."""
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """Lengths in metres, angles in degrees."""
+
+    pre_grasp: float = 0.08
+    lift: float = 0.12
+    position_tolerance: float = 0.02
+    angle_tolerance_deg: float = 15.0
+    move_range: float = 0.2
+    """T_target moves the object by up to this in x and y."""
+    grasps_per_trial: int = 6
+    camera: CameraConfig = field(default_factory=lambda: CameraConfig(width=320, height=240, fx=270.0, fy=270.0))
+    scene: SceneConfig = field(default_factory=lambda: SceneConfig(min_objects=4, max_objects=7))
+
+
+@dataclass
+class Observation:
+    """What the planner gets: world-frame cloud (N, 3), target mask (N,), T_world_camera, T_target."""
+
+    points_world: np.ndarray
+    mask: np.ndarray
+    T_world_camera: np.ndarray
+    T_target: np.ndarray
+
+
+@dataclass
+class GraspOutcome:
+    start_feasible: bool
+    goal_feasible: bool
+    executed: bool = False
+    success: bool = False
+    failure: str = ""
+    stage: str = ""
+    """Where an unreachable grasp failed: pre_grasp_ik, pre_grasp_plan, approach, lift, goal_ik, carry_plan, place."""
+    position_error: float = float("nan")
+    angle_error_deg: float = float("nan")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class TrialWorld:
+    """A settled scene with a robot and a ground-truth checker in one PyBullet client."""
+
+    def __init__(self, sim: Simulator, models: list[ObjectModel], gripper, rng: np.random.Generator, config: TrialConfig = TrialConfig()) -> None:
+        self.sim, self.config, self.gripper = sim, config, gripper
+        self.settled = sim.settle(models, rng)
+        self.client = sim.client
+        self.objects = list(sim.bodies)
+        self.obstacles = [sim.table, *self.objects]
+        self.robot = Robot(self.client, gripper)
+        self.checker = GroundTruthChecker(self.client, gripper)
+
+    def resting_alone(self) -> list[int]:
+        """Indices of objects that touch the table and nothing else: moved by a planar T_target, they stay put."""
+        p.performCollisionDetection(physicsClientId=self.client)
+        out = []
+        for i, body in enumerate(self.objects):
+            others = [o for o in self.objects if o != body]
+            on_table = bool(p.getContactPoints(body, self.sim.table, physicsClientId=self.client))
+            leaning = any(p.getClosestPoints(body, o, distance=0.001, physicsClientId=self.client) for o in others)
+            if on_table and not leaning:
+                out.append(i)
+        return out
+
+    def observe(self, target_index: int, rng: np.random.Generator, min_points: int = 80) -> Observation | None:
+        """A random view in which the target shows at least min_points points, and a free target transform."""
+        meshes = self.settled.posed_meshes()
+        for _ in range(6):
+            T_wc = sample_camera(self.config.camera, rng)
+            view = render(meshes, T_wc, self.config.camera)
+            mask = view.labels == target_index + 1
+            if mask.sum() >= min_points:
+                break
+        else:
+            return None
+        points_world = view.points_camera.astype(np.float64) @ T_wc[:3, :3].T + T_wc[:3, 3]
+        T_target = self.sample_target_transform(target_index, rng)
+        if T_target is None:
+            return None
+        return Observation(points_world.astype(np.float32), mask, T_wc, T_target)
+
+    def sample_target_transform(self, target_index: int, rng: np.random.Generator, attempts: int = 50) -> np.ndarray | None:
+        """A planar move plus a yaw to a spot where the object touches nothing but the table."""
+        body = self.objects[target_index]
+        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        T_obj = pq_to_pose(pos, quat)
+        others = [o for o in self.objects if o != body]
+        r = self.config.move_range
+        for _ in range(attempts):
+            yaw = rng.uniform(-np.pi, np.pi)
+            T = np.eye(4)
+            T[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+            goal_xy = rng.uniform(-r, r, 2)
+            T[:2, 3] = goal_xy - T[:2, :2] @ T_obj[:2, 3]  # rotate about the world z axis, then move
+            goal = T @ T_obj
+            gp, gq = pose_to_pq(goal)
+            p.resetBasePositionAndOrientation(body, gp, gq, physicsClientId=self.client)
+            clear = not any(p.getClosestPoints(body, o, distance=0.02, physicsClientId=self.client) for o in others)
+            p.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=self.client)
+            if clear and np.linalg.norm(goal_xy - T_obj[:2, 3]) > 0.05:
+                return T
+        return None
+
+    def execute(self, target_index: int, T_world_base: np.ndarray, opening: float, T_target: np.ndarray) -> GraspOutcome:
+        """Check one grasp with ground truth and execute it if feasible; restores the scene afterwards."""
+        body = self.objects[target_index]
+        feas = self.checker.check(T_world_base, opening, self.obstacles, body, T_target)
+        outcome = GraspOutcome(feas.start, feas.goal)
+        if not feas.start:
+            outcome.failure = "start_collision"
+            return outcome
+        if not feas.goal:
+            outcome.failure = "goal_collision"
+            return outcome
+        state = p.saveState(physicsClientId=self.client)
+        try:
+            self._run(outcome, body, T_world_base, opening, T_target)
+        finally:
+            p.restoreState(state, physicsClientId=self.client)
+            p.removeState(state, physicsClientId=self.client)
+            self.robot.set_arm(HOME)
+            self.robot.set_opening(self.gripper.max_width)
+        return outcome
+
+    def _run(self, outcome: GraspOutcome, body: int, T_base: np.ndarray, opening: float, T_target: np.ndarray) -> None:
+        cfg, robot, c = self.config, self.robot, self.client
+        outcome.executed = True
+        pos0, quat0 = p.getBasePositionAndOrientation(body, physicsClientId=c)
+        T_obj0 = pq_to_pose(pos0, quat0)
+        back = np.eye(4)
+        back[2, 3] = -cfg.pre_grasp
+        T_pre = T_base @ back
+        robot.set_arm(HOME)
+        robot.set_opening(opening)
+        q_pre = robot.inverse_kinematics(T_pre)
+        if q_pre is None:
+            outcome.failure, outcome.stage = "unreachable", "pre_grasp_ik"
+            return
+        path = plan_joint_path(CollisionWorld(robot, self.obstacles), HOME, q_pre)
+        if path is None:
+            outcome.failure, outcome.stage = "unreachable", "pre_grasp_plan"
+            return
+        follow(robot, path)
+        approach = cartesian_path(robot, robot.base_pose(), T_base)
+        if approach is None:
+            outcome.failure, outcome.stage = "unreachable", "approach"
+            return
+        follow(robot, approach, steps_per_waypoint=8)
+        robot.command_fingers(0.0)
+        for _ in range(180):
+            p.stepSimulation(physicsClientId=c)
+        lifted = robot.base_pose()
+        lifted[2, 3] += cfg.lift
+        up = cartesian_path(robot, robot.base_pose(), lifted)
+        if up is None:
+            outcome.failure, outcome.stage = "unreachable", "lift"
+            return
+        follow(robot, up, steps_per_waypoint=16)
+        z_gain = p.getBasePositionAndOrientation(body, physicsClientId=c)[0][2] - pos0[2]
+        if z_gain < 0.5 * cfg.lift:
+            outcome.failure = "slipped"
+            return
+        T_goal = T_target @ T_base
+        T_goal_pre = T_goal.copy()
+        T_goal_pre[2, 3] += cfg.lift
+        q_goal_pre = robot.inverse_kinematics(T_goal_pre, seed=robot.arm_q())
+        if q_goal_pre is None:
+            outcome.failure, outcome.stage = "unreachable", "goal_ik"
+            return
+        others = [o for o in self.obstacles if o != body]
+        carry = plan_joint_path(CollisionWorld(robot, others, held=body), robot.arm_q(), q_goal_pre)
+        if carry is None:
+            outcome.failure, outcome.stage = "unreachable", "carry_plan"
+            return
+        T_hold = np.linalg.inv(robot.base_pose()) @ pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        follow(robot, carry, steps_per_waypoint=16)
+        T_now = np.linalg.inv(robot.base_pose()) @ pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        if np.linalg.norm(T_now[:3, 3] - T_hold[:3, 3]) > 0.03:
+            outcome.failure = "dropped"
+            return
+        down = cartesian_path(robot, robot.base_pose(), T_goal @ _lift(0.005))
+        if down is None:
+            outcome.failure, outcome.stage = "unreachable", "place"
+            return
+        follow(robot, down, steps_per_waypoint=8)
+        robot.command_fingers(self.gripper.max_width)  # release wide, so that no finger drags the object along
+        for _ in range(120):
+            p.stepSimulation(physicsClientId=c)
+        retreat = robot.base_pose() @ back
+        away = cartesian_path(robot, robot.base_pose(), retreat)
+        if away is not None:
+            follow(robot, away, steps_per_waypoint=8)
+        for _ in range(120):
+            p.stepSimulation(physicsClientId=c)
+        T_final = pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_goal_obj = T_target @ T_obj0
+        outcome.position_error = float(np.linalg.norm(T_final[:3, 3] - T_goal_obj[:3, 3]))
+        cos = (np.trace(T_final[:3, :3].T @ T_goal_obj[:3, :3]) - 1) / 2
+        outcome.angle_error_deg = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        outcome.success = outcome.position_error < cfg.position_tolerance and outcome.angle_error_deg < cfg.angle_tolerance_deg
+        if not outcome.success:
+            outcome.failure = "misplaced"
+
+
+def _lift(dz: float) -> np.ndarray:
+    """A world-independent offset back along the gripper's approach (its -z), as a right factor."""
+    T = np.eye(4)
+    T[2, 3] = -dz
+    return T
