@@ -33,6 +33,10 @@ class SceneCollisionModel(Protocol):
         """Check gripper base poses (K, 4, 4) at opening(s) in metres ((K,) or scalar)."""
         ...
 
+    def points_in_collision(self, points_world: np.ndarray) -> tuple[bool, float]:
+        """Whether (M, 3) points of another body (the moved target) collide with the scene, and a score."""
+        ...
+
 
 class CollisionChecker(Protocol):
     """Builds scene models from world-frame clouds."""
@@ -81,6 +85,18 @@ class PointCloudScene:
                 inside |= np.all((local > lo) & (local < hi), axis=1)
             counts[sel] = np.bincount(pose_idx[inside], minlength=len(sel))
         return counts
+
+    def points_in_collision(
+        self, points_world: np.ndarray, clearance: float = 0.004, min_fraction: float = 0.02
+    ) -> tuple[bool, float]:
+        """A body's surface points (M, 3) collide when at least min_fraction of them lie within clearance
+        of an observed point: a few stragglers near a support surface are sensor noise, a crossing of two
+        surfaces is a band of points. Score: that fraction / (2 min_fraction), capped at 1."""
+        if self.tree is None or len(points_world) == 0:
+            return False, 0.0
+        dist, _ = self.tree.query(np.asarray(points_world, dtype=np.float64), k=1, distance_upper_bound=clearance)
+        fraction = float(np.isfinite(dist).mean())
+        return fraction >= min_fraction, float(min(1.0, fraction / (2 * min_fraction)))
 
     def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
         counts = self.count_inside(T_world_base, gripper, opening)

@@ -20,8 +20,10 @@ import numpy as np
 
 from gacgn.errors import InvalidInput
 
-CONTACT_FRACTION = 0.75
-"""Contacts sit this fraction of the finger depth from the palm face, or deeper when the grasp needs it."""
+CONTACT_FRACTIONS = (0.75, 0.9)
+"""Insertions tried in turn: contacts at this fraction of the finger depth from the palm face (or
+deeper when the grasp needs it). 0.75 grips with most of the pad; 0.9 puts the contacts near the
+fingertips, for grasps whose fingers would otherwise reach into the table or a neighbour."""
 
 
 @dataclass(frozen=True)
@@ -69,18 +71,18 @@ class GripperSpec:
             )
         return self
 
-    def contact_offset(self, required_depth: np.ndarray | float) -> np.ndarray:
+    def contact_offset(self, required_depth: np.ndarray | float, fraction: float = CONTACT_FRACTIONS[0]) -> np.ndarray:
         """Distance s (m) from the palm face to the contacts along +z, per grasp.
 
-        s = min(finger_depth, max(required_depth, CONTACT_FRACTION * finger_depth)): contacts well
-        inside the fingers, deeper when the grasp needs more depth. required_depth: (K,) or scalar.
+        s = min(finger_depth, max(required_depth, fraction * finger_depth)): contacts that far along
+        the fingers, deeper when the grasp needs more depth. required_depth: (K,) or scalar.
         """
         d = np.asarray(required_depth, dtype=np.float64)
-        return np.minimum(self.finger_depth, np.maximum(d, CONTACT_FRACTION * self.finger_depth))
+        return np.minimum(self.finger_depth, np.maximum(d, fraction * self.finger_depth))
 
-    def tcp_offset(self, required_depth: np.ndarray | float) -> np.ndarray:
+    def tcp_offset(self, required_depth: np.ndarray | float, fraction: float = CONTACT_FRACTIONS[0]) -> np.ndarray:
         """Distance (m) from the base origin to the TCP along +z: palm_height + contact_offset."""
-        return self.palm_height + self.contact_offset(required_depth)
+        return self.palm_height + self.contact_offset(required_depth, fraction)
 
     def boxes(self, opening: float) -> np.ndarray:
         """Axis-aligned boxes of the gripper in its base frame at `opening` (m): (3, 2, 3) = [palm, left, right] x [min, max] x xyz."""

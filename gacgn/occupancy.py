@@ -62,6 +62,13 @@ class OccupancyScene:
             q = torch.from_numpy(((view - self.centre) / (0.5 * model.config.extent)).astype(np.float32))[None]
             return torch.sigmoid(model.decode(self.planes, q))[0].numpy()
 
+    def points_in_collision(self, points_world: np.ndarray) -> tuple[bool, float]:
+        """The largest predicted occupancy at (M, 3) points of another body, against the threshold."""
+        if len(points_world) == 0:
+            return False, 0.0
+        score = float(self.occupancy(points_world).max())
+        return score >= self.checker.threshold, score
+
     def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (len(T),))

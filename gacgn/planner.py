@@ -9,7 +9,8 @@ max_width - width_margin, d <= finger_depth), drops low scores, ranks, and
 walks the ranking in batches, suppressing near-duplicates and collision-checking
 the start pose (gripper at T_world_base) and the goal pose (gripper at
 T_target @ T_world_base against the scene without the target) until
-max_grasps are found.
+max_grasps are found. When the target itself, moved by T_target, would hit the
+rest of the scene, every candidate fails the goal check.
 
 Frames: all points and poses in the world frame; grasp frame R = [b, a x b, a],
 origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.grippers.
@@ -22,10 +23,11 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from gacgn.collision import CollisionChecker
 from gacgn.errors import InvalidInput
-from gacgn.grippers import GripperSpec
+from gacgn.grippers import CONTACT_FRACTIONS, GripperSpec
 from gacgn.pointcloud import check_mask, check_points
 from gacgn.transforms import check_rigid, frames_from_axes, translation
 
@@ -135,6 +137,9 @@ class PlanOptions:
     """Radians, see nms_distance."""
     collision_batch: int = 64
     """Candidates collision-checked per batch."""
+    resting_clearance: float = 0.01
+    """Target points within this (m) of other points at the start count as resting contacts and are
+    left out of the check of the moved target at the goal."""
 
 
 @dataclass(frozen=True)
@@ -180,9 +185,9 @@ def grasp_frames(candidates: GraspCandidates) -> np.ndarray:
     return frames_from_axes(origins, candidates.baselines, candidates.approaches)
 
 
-def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray) -> np.ndarray:
-    """T_world_base (K, 4, 4) = T_world_tcp @ Trans(0, 0, -gripper.tcp_offset(depths))."""
-    offsets = gripper.tcp_offset(depths)
+def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray, fraction: float = CONTACT_FRACTIONS[0]) -> np.ndarray:
+    """T_world_base (K, 4, 4) = T_world_tcp @ Trans(0, 0, -gripper.tcp_offset(depths, fraction))."""
+    offsets = gripper.tcp_offset(depths, fraction)
     T_tcp_base = np.repeat(translation()[None], len(offsets), axis=0)
     T_tcp_base[:, 2, 3] = -offsets
     return T_world_tcp @ T_tcp_base
@@ -195,6 +200,54 @@ def _nms_keep(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options:
     near = np.linalg.norm(kt - t, axis=1) < options.nms_distance
     similar = ka @ a > np.cos(options.nms_angle)
     return not np.any(near & similar)
+
+
+def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, options: PlanOptions) -> bool:
+    """Whether the target's observed points, moved by T_target, hit the scene without the target.
+
+    Target points already touching the rest of the scene at the start (where it rests on the table or
+    leans on a neighbour) are left out: after a planar move they touch the support again by design."""
+    target = scene.points_world[scene.target_mask].astype(np.float64)
+    others = scene.points_world[~scene.target_mask].astype(np.float64)
+    if len(others):
+        dist, _ = cKDTree(others).query(target, k=1, distance_upper_bound=options.resting_clearance)
+        target = target[~np.isfinite(dist)]
+    moved = target @ T_target[:3, :3].T + T_target[:3, 3]
+    hit, _ = goal_model.points_in_collision(moved)
+    return bool(hit)
+
+
+def _first_free_insertion(
+    idx, T_tcp, T_base, T_goal_base, T_target, openings, depths, gripper, start_model, goal_model, start_score, goal_score, rejected
+) -> np.ndarray:
+    """Collision-check candidates idx at each insertion of CONTACT_FRACTIONS in turn; a candidate keeps the
+    first one free at start and goal (T_base, T_goal_base and the scores are updated in place).
+    Returns (len(idx),) bool free; counts the rest by the check that failed at their last insertion."""
+    pending = np.ones(len(idx), dtype=bool)
+    cause = np.zeros(len(idx), dtype=np.int8)  # 1: start collision, 2: goal collision
+    for fraction in CONTACT_FRACTIONS if len(idx) else ():
+        rows = np.flatnonzero(pending)
+        sub = idx[rows]
+        if fraction != CONTACT_FRACTIONS[0]:
+            T_base[sub] = base_poses(T_tcp[sub], gripper, depths[sub], fraction)
+            T_goal_base[sub] = T_target @ T_base[sub]
+        ok = np.ones(len(sub), dtype=bool)
+        if start_model is not None:
+            res = start_model.check(T_base[sub], gripper, openings[sub])
+            start_score[sub] = res.score
+            cause[rows[res.in_collision]] = 1
+            ok &= ~res.in_collision
+        if goal_model is not None and ok.any():
+            res = goal_model.check(T_goal_base[sub[ok]], gripper, openings[sub[ok]])
+            goal_score[sub[ok]] = res.score
+            cause[rows[ok][res.in_collision]] = 2
+            ok[np.flatnonzero(ok)[res.in_collision]] = False
+        pending[rows[ok]] = False
+        if not pending.any():
+            break
+    rejected["start_collision"] += int((pending & (cause == 1)).sum())
+    rejected["goal_collision"] += int((pending & (cause == 2)).sum())
+    return ~pending
 
 
 def plan_grasps(
@@ -247,6 +300,11 @@ def plan_grasps(
     goal_model = (
         checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world) if check_goal else None
     )
+    if goal_model is not None and len(cands) and _target_collides_at_goal(scene, T_target, goal_model, options):
+        # The object itself would hit the scene at its goal: no grasp can make this move.
+        rejected["goal_collision"] += len(cands)
+        cands = cands.subset(np.zeros(0, dtype=np.int64))
+        T_tcp, T_base, T_goal_base, openings = T_tcp[:0], T_base[:0], T_goal_base[:0], openings[:0]
     kept: list[int] = []
     kept_t: list[np.ndarray] = []
     kept_a: list[np.ndarray] = []
@@ -258,19 +316,9 @@ def plan_grasps(
         position = batch[-1] + 1
         fresh = [i for i in batch if _nms_keep(T_tcp[i, :3, 3], cands.approaches[i], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(fresh)
-        free = np.ones(len(fresh), dtype=bool)
         idx = np.asarray(fresh, dtype=np.int64)
-        if len(idx) and start_model is not None:
-            res = start_model.check(T_base[idx], gripper, openings[idx])
-            start_score[idx] = res.score
-            rejected["start_collision"] += int(res.in_collision.sum())
-            free &= ~res.in_collision
-        if len(idx) and goal_model is not None:
-            sub = idx[free]
-            res = goal_model.check(T_goal_base[sub], gripper, openings[sub])
-            goal_score[sub] = res.score
-            rejected["goal_collision"] += int(res.in_collision.sum())
-            free[np.flatnonzero(free)[res.in_collision]] = False
+        free = _first_free_insertion(idx, T_tcp, T_base, T_goal_base, T_target, openings, cands.depths, gripper,
+                                     start_model, goal_model, start_score, goal_score, rejected)
         for i in idx[free]:
             if len(kept) >= options.max_grasps:
                 rejected["truncated"] += 1

@@ -52,16 +52,30 @@ def _across_long_side(sc, result) -> np.ndarray:
     return np.abs(result.grasps.T_world_tcp[:, :3, 0] @ box_x) > 0.95
 
 
+def _true_chord(mesh, T_world_tcp: np.ndarray) -> np.ndarray:
+    """Length of the object along each grasp's closing line through its TCP (from the true mesh)."""
+    b = T_world_tcp[:, :3, 0]
+    origins = T_world_tcp[:, :3, 3] - 0.3 * b
+    locations, index_ray, _ = mesh.ray.intersects_location(origins, b, multiple_hits=True)
+    chord = np.zeros(len(b))
+    for i in range(len(b)):
+        t = (locations[index_ray == i] - origins[i]) @ b[i]
+        chord[i] = t.max() - t.min() if len(t) else 0.0
+    return chord
+
+
 def test_12cm_box_fits_large_grippers_but_not_across_for_panda(table_scene):
     _, panda = plan(table_scene, 0, "panda", max_grasps=50)
     assert len(panda.grasps) > 0
-    assert not _across_long_side(table_scene, panda).any()
+    # No Panda grasp spans more of the box than the Panda opens (a closing line along the 12 cm side).
+    assert _true_chord(table_scene.meshes[0], panda.grasps.T_world_tcp).max() <= PRESETS["panda"].max_width
     assert panda.rejected["width"] > 0
     for gripper in ("panda_large", "robotiq_2f_140"):
         _, result = plan(table_scene, 0, gripper, max_grasps=50)
         across = _across_long_side(table_scene, result)
         assert across.any(), gripper
         np.testing.assert_allclose(np.median(result.grasps.widths[across]), 0.12, atol=0.005)
+        assert _true_chord(table_scene.meshes[0], result.grasps.T_world_tcp[across]).max() > 0.11
 
 
 def test_cylinder_width_is_its_diameter():
@@ -81,9 +95,14 @@ def test_same_seed_same_grasps(table_scene):
     np.testing.assert_array_equal(a.grasps.T_world_tcp, b.grasps.T_world_tcp)
 
 
-def test_goal_check_rejects_grasps_that_hit_an_obstacle_at_the_goal(table_scene):
-    scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
+def test_goal_check_rejects_grasps_that_hit_an_obstacle_at_the_goal():
+    """Moving the box onto a thin wall: at the goal every gripper holding it cuts through the wall."""
+    meshes = [synthetic.box((0.05, 0.05, 0.05), (0.0, 0.0)), synthetic.box((0.3, 0.01, 0.3), (0.0, 0.25))]
+    sc = synthetic.render(meshes, np.array([0.4, -0.35, 0.45]), resolution=(200, 150))
+    scene = Scene.create(sc.points_world, sc.mask(0), sc.T_world_camera[:3, 3])
+    args = (PRESETS["panda"], GeometricGraspGenerator(), PointCloudCollisionChecker())
+    assert len(plan_grasps(scene, np.eye(4), *args).grasps) > 0
     T_target = np.eye(4)
-    T_target[:3, 3] = (-0.16, 0.12, 0.0)  # move the box into the cereal box
-    result = plan_grasps(scene, T_target, PRESETS["panda"], GeometricGraspGenerator(), PointCloudCollisionChecker())
+    T_target[:3, 3] = (0.0, 0.25, 0.0)
+    result = plan_grasps(scene, T_target, *args)
     assert len(result.grasps) == 0 and result.rejected["goal_collision"] > 0

@@ -1,0 +1,317 @@
+"""The pick-and-place benchmark: trials over methods x grippers, per-trial JSONL, metrics, report and charts.
+
+Trial i uses the same scene (objects of the test split, settled), camera and T_target for every
+method and gripper, so the cells compare like with like. Each cell takes the method's top
+`grasps_per_trial` grasps, checks them with ground truth, and executes every feasible one from
+the same initial state (gacgn_sim_eval.trial). Records are appended to trials.jsonl as they finish;
+a rerun skips the (trial, gripper, method) records already there.
+
+Metrics per cell, each with a Wilson 95 % interval:
+  success_collision_free  successes / executed (ground-truth feasible) grasps      (paper Fig. 4)
+  success_overall         successes / proposed top grasps                         (paper Fig. 5)
+  trial_success           trials in which some proposed grasp succeeded
+  start_feasible, goal_feasible   proposed grasps ground truth finds collision-free at start / goal
+  coverage                share of the target's label contacts within 1 cm of a proposed contact
+  latency_ms              the planner's median latency
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as p
+from gacgn_client import GraspPlannerClient
+from gacgn_sim_eval import methods as M
+from gacgn_sim_eval.robot import pq_to_pose
+from gacgn_sim_eval.trial import FAILURES, TrialConfig, TrialWorld
+from scipy.spatial import cKDTree
+
+from gacgn.grippers import PRESETS
+from gacgn.objects import build_with_mass, library
+from gacgn.scenes import Simulator, UnstableScene
+
+METHODS = {
+    "labels_con": "Labels + CON",
+    "gacgn": "GACGN",
+    "gacgn_beyond_panda": "GACGN (>Panda)",
+    "panda_only_con": "Panda-only + CON (CGN + CON stand-in)",
+    "geometric": "Geometric (GPD-style)",
+}
+"""Rows of the tables."""
+GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
+"""Columns of the tables."""
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    trials: int = 60
+    """Trials per cell (the paper had 30)."""
+    grippers: tuple[str, ...] = GRIPPERS
+    methods: tuple[str, ...] = tuple(METHODS)
+    seed: int = 0
+    workers: int = 0
+    """Processes (0: all cores)."""
+    proposals: int = 50
+    """Grasps requested per call (coverage is measured on all of them; the top ones are executed)."""
+    trial: TrialConfig = field(default_factory=TrialConfig)
+
+
+def available_methods(info) -> dict[str, str]:
+    """Method -> "" when the server can run it, else why not."""
+    backends = {b.name for b in info.backends}
+    checkers = {c.name for c in info.collision_checkers}
+    default_checker = next((c.name for c in info.collision_checkers if c.is_default), "")
+    con = "" if "occupancy" in checkers else "the server has no occupancy checker (CON); it uses pointcloud"
+    return {
+        "labels_con": "",
+        "gacgn": "" if "gacgn" in backends else "no gacgn backend (bundled weights missing)",
+        "gacgn_beyond_panda": "" if "gacgn" in backends else "no gacgn backend (bundled weights missing)",
+        "panda_only_con": "" if "gacgn_panda" in backends else "no gacgn_panda backend (Panda-only weights missing)",
+        "geometric": "",
+        "_checker": default_checker,
+        "_con_note": con,
+    }
+
+
+def test_objects() -> list:
+    """Held-out objects: the test split of the library (procedural and named first, then random_urdfs)."""
+    return [s for s in library() if s.split == "test"]
+
+
+_state: dict = {}
+
+
+def _init(server: str, config: BenchmarkConfig, cache: str) -> None:
+    _state.update(server=server, config=config, cache=pathlib.Path(cache), client=None, sim=None)
+
+
+def run_cell(task: tuple[int, str, list[str]]) -> list[dict]:
+    """Trial `index` for `gripper` with each of `method_names`; returns one record per method."""
+    index, gripper_name, method_names = task
+    config: BenchmarkConfig = _state["config"]
+    if _state["client"] is None:
+        _state["client"] = GraspPlannerClient(_state["server"], timeout=600)
+        _state["sim"] = Simulator(_state["cache"] / "objects", config.trial.scene)
+    client, sim = _state["client"], _state["sim"]
+    gripper = PRESETS[gripper_name]
+    specs = test_objects()
+    rng = np.random.default_rng([config.seed, index])
+    n = int(rng.integers(config.trial.scene.min_objects, config.trial.scene.max_objects + 1))
+    models = [build_with_mass(specs[i]) for i in rng.choice(len(specs), n, replace=False)]
+    base = {"trial": index, "gripper": gripper_name, "objects": [m.spec.object_id for m in models]}
+    try:
+        world = TrialWorld(sim, models, gripper, rng, config.trial)
+    except UnstableScene as e:
+        return [{**base, "method": m, "status": "scene_failed", "reason": str(e)} for m in method_names]
+    alone = world.resting_alone()
+    if not alone:
+        return [{**base, "method": m, "status": "scene_failed", "reason": "no free-standing object"} for m in method_names]
+    target = alone[int(rng.integers(len(alone)))]
+    obs = world.observe(target, rng)
+    if obs is None:
+        return [{**base, "method": m, "status": "scene_failed", "reason": "target hidden or no free goal"} for m in method_names]
+    body = world.objects[target]
+    T_obj = pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
+    labels = M.object_labels(models[target], _state["cache"] / "labels")
+    label_contacts = labels.directed()[0] @ T_obj[:3, :3].T + T_obj[:3, 3]
+    records = []
+    for method in method_names:
+        record = {**base, "method": method, "target": models[target].spec.object_id, "status": "ok"}
+        mrng = np.random.default_rng([config.seed, index, len(method)])
+        if method == "labels_con":
+            proposal = M.labels_proposal(client, obs, labels, T_obj, gripper, config.proposals, mrng)
+        else:
+            backend = {"gacgn": "gacgn", "gacgn_beyond_panda": "gacgn", "panda_only_con": "gacgn_panda", "geometric": "geometric"}[method]
+            proposal = M.planner_proposal(client, obs, gripper, backend, config.proposals, seed=index)
+            if method == "gacgn_beyond_panda":
+                proposal = M.beyond_panda(proposal)
+        record["proposed"] = len(proposal)
+        record["latency_ms"] = proposal.latency_ms
+        if len(proposal):
+            dist, _ = cKDTree(proposal.contacts).query(label_contacts, k=1)
+            record["coverage"] = float(np.mean(dist < 0.01))
+        else:
+            record["coverage"] = 0.0
+        top = proposal.head(config.trial.grasps_per_trial)
+        outcomes = [world.execute(target, top.T_world_base[i], float(top.openings[i]), obs.T_target).as_dict() for i in range(len(top))]
+        for o, w, d in zip(outcomes, top.widths, top.depths, strict=True):
+            o["width"], o["depth"] = float(w), float(d)
+        record["grasps"] = outcomes
+        record["failure"] = "no_grasp" if not outcomes else ""
+        records.append(record)
+    return records
+
+
+def read_records(path: pathlib.Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool = True) -> list[dict]:
+    """Run (or resume) the benchmark against `server`; returns every record."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "trials.jsonl"
+    done = {(r["trial"], r["gripper"], r["method"]) for r in read_records(path)}
+    with GraspPlannerClient(server, timeout=60) as client:
+        client.wait_until_ready(120)
+        availability = available_methods(client.server_info())
+    methods = [m for m in config.methods if not availability.get(m)]
+    tasks = []
+    for i in range(config.trials):
+        for g in config.grippers:
+            todo = [m for m in methods if (i, g, m) not in done]
+            if todo:
+                tasks.append((i, g, todo))
+    workers = config.workers or os.cpu_count() or 1
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers, initializer=_init, initargs=(server, config, str(out / "cache"))) as pool, path.open("a") as f:
+        for records in tqdm(pool.imap_unordered(run_cell, tasks), total=len(tasks), desc="trials", disable=not progress):
+            for r in records:
+                f.write(json.dumps(r) + "\n")
+            f.flush()
+    (out / "availability.json").write_text(json.dumps(availability, indent=2))
+    return read_records(path)
+
+
+# --------------------------------------------------------------------------- metrics and report
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float]:
+    """(rate, low, high) of a binomial proportion with the Wilson score interval."""
+    if n == 0:
+        return float("nan"), float("nan"), float("nan")
+    phat = successes / n
+    denom = 1 + z * z / n
+    centre = (phat + z * z / (2 * n)) / denom
+    half = z * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
+    return phat, max(0.0, centre - half), min(1.0, centre + half)
+
+
+def cell_metrics(records: list[dict]) -> dict:
+    ok = [r for r in records if r.get("status") == "ok"]
+    grasps = [g for r in ok for g in r["grasps"]]
+    executed = [g for g in grasps if g["executed"]]
+    successes = sum(g["success"] for g in grasps)
+    failures = {f: sum(1 for r in ok if r.get("failure") == f) + sum(1 for g in grasps if g["failure"] == f) for f in FAILURES}
+    latencies = [r["latency_ms"] for r in ok if r.get("latency_ms") is not None and not math.isnan(r["latency_ms"])]
+    return {
+        "trials": len(ok),
+        "scene_failures": len(records) - len(ok),
+        "proposed": len(grasps),
+        "executed": len(executed),
+        "success_collision_free": wilson(successes, len(executed)),
+        "success_overall": wilson(successes, len(grasps)),
+        "trial_success": wilson(sum(any(g["success"] for g in r["grasps"]) for r in ok), len(ok)),
+        "start_feasible": wilson(sum(g["start_feasible"] for g in grasps), len(grasps)),
+        "goal_feasible": wilson(sum(g["goal_feasible"] for g in grasps), len(grasps)),
+        "coverage": float(np.mean([r["coverage"] for r in ok])) if ok else float("nan"),
+        "latency_ms": float(np.median(latencies)) if latencies else float("nan"),
+        "failures": failures,
+    }
+
+
+def summarise(records: list[dict]) -> dict:
+    cells: dict = {}
+    for r in records:
+        cells.setdefault(r["method"], {}).setdefault(r["gripper"], []).append(r)
+    return {m: {g: cell_metrics(rs) for g, rs in by_g.items()} for m, by_g in cells.items()}
+
+
+def _fmt(metric: tuple[float, float, float], n: int) -> str:
+    rate, lo, hi = metric
+    if math.isnan(rate):
+        return "– (0)"
+    return f"{100 * rate:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] ({n})"
+
+
+def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig, command: str) -> pathlib.Path:
+    """report.md with the paper's tables, metrics.json, and bar charts as PNG."""
+    summary = summarise(records)
+    availability = json.loads((out / "availability.json").read_text()) if (out / "availability.json").exists() else {}
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    grippers = [g for g in config.grippers]
+    lines = [
+        "# Pick-and-place benchmark",
+        "",
+        f"Command: `{command}`. {config.trials} trials per cell requested; seed {config.seed}; top "
+        f"{config.trial.grasps_per_trial} grasps executed per trial; success = object within "
+        f"{100 * config.trial.position_tolerance:.0f} cm and {config.trial.angle_tolerance_deg:.0f} deg of its target pose. "
+        "Cells: rate [Wilson 95 % interval] (n).",
+        f"Collision checker of the server: `{availability.get('_checker', '?')}`. {availability.get('_con_note', '')}",
+        "",
+    ]
+    tables = [
+        ("Execution success of collision-free grasps (paper Fig. 4)", "success_collision_free", "executed"),
+        ("Overall execution success (paper Fig. 5)", "success_overall", "proposed"),
+        ("Trials with a successful grasp", "trial_success", "trials"),
+        ("Start feasibility (ground truth)", "start_feasible", "proposed"),
+        ("Goal feasibility (ground truth)", "goal_feasible", "proposed"),
+    ]
+    header = "| method | " + " | ".join(grippers) + " |"
+    rule = "|---|" + "---|" * len(grippers)
+    for title, key, count in tables:
+        lines += [f"## {title}", "", header, rule]
+        for m in config.methods:
+            why = availability.get(m, "")
+            if why:
+                lines.append(f"| {METHODS[m]} | " + " | ".join(f"not available: {why}" for _ in grippers) + " |")
+                continue
+            cells = [
+                _fmt(summary[m][g][key], summary[m][g][count]) if g in summary.get(m, {}) else "– (no trials)" for g in grippers
+            ]
+            lines.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## Coverage and latency", "", "| method | " + " | ".join(f"{g} coverage / latency" for g in grippers) + " |", rule]
+    for m in config.methods:
+        if availability.get(m) or m not in summary:
+            continue
+        cells = [
+            f"{100 * summary[m][g]['coverage']:.0f}% / {summary[m][g]['latency_ms']:.0f} ms" if g in summary[m] else "–" for g in grippers
+        ]
+        lines.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
+    lines += ["", "## Failure causes (counts over proposed grasps; no_grasp over trials)", "", "| method | gripper | " + " | ".join(FAILURES) + " |", "|---|---|" + "---|" * len(FAILURES)]
+    for m, by_g in summary.items():
+        for g, cell in by_g.items():
+            lines.append(f"| {METHODS.get(m, m)} | {g} | " + " | ".join(str(cell["failures"][f]) for f in FAILURES) + " |")
+    lines += ["", "![success rates](success.png)", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    _bar_chart(out / "success.png", summary, config)
+    return report
+
+
+def _bar_chart(path: pathlib.Path, summary: dict, config: BenchmarkConfig) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
+    methods = [m for m in config.methods if m in summary]
+    width = 0.8 / max(1, len(methods))
+    for ax, (key, title) in zip(axes, (("success_collision_free", "collision-free grasps (Fig. 4)"), ("success_overall", "overall (Fig. 5)")), strict=True):
+        for k, m in enumerate(methods):
+            xs, ys, lo, hi = [], [], [], []
+            for j, g in enumerate(config.grippers):
+                if g in summary[m] and not math.isnan(summary[m][g][key][0]):
+                    rate, a, b = summary[m][g][key]
+                    xs.append(j + k * width)
+                    ys.append(100 * rate)
+                    lo.append(100 * (rate - a))
+                    hi.append(100 * (b - rate))
+            ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=METHODS[m])
+        ax.set_xticks(np.arange(len(config.grippers)) + 0.4 - width / 2, config.grippers)
+        ax.set(title=f"execution success, {title}", ylabel="%", ylim=(0, 100))
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+

@@ -1,0 +1,99 @@
+"""`gacgn-sim-eval`: run the pick-and-place benchmark against a server and write its report.
+
+  gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
+                     [--workers N] [--seed S] [--quick]
+  gacgn-sim-eval report [--out runs/sim_eval]
+
+Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
+the same --out resumes: finished trials are kept and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import shlex
+import socket
+import subprocess
+import sys
+import time
+
+import grpc
+from gacgn_sim_eval.benchmark import GRIPPERS, METHODS, BenchmarkConfig, read_records, run, write_report
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+
+def start_server() -> tuple[subprocess.Popen, str]:
+    """A gacgn-server on a free loopback port, once it reports SERVING."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    exe = pathlib.Path(sys.executable).with_name("gacgn-server")
+    proc = subprocess.Popen([str(exe), "--host", "127.0.0.1", "--port", str(port), "--log-level", "WARNING"])
+    target = f"127.0.0.1:{port}"
+    with grpc.insecure_channel(target) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        for _ in range(600):
+            try:
+                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status == health_pb2.HealthCheckResponse.SERVING:
+                    return proc, target
+            except grpc.RpcError:
+                pass
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("gacgn-server did not become SERVING")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="gacgn-sim-eval", description="PyBullet pick-and-place benchmark")
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run or resume the benchmark")
+    r.add_argument("--server", default="", help="HOST:PORT of a running server (default: start one)")
+    r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
+    r.add_argument("--trials", type=int, default=BenchmarkConfig().trials, help="trials per cell")
+    r.add_argument("--grippers", default=",".join(GRIPPERS))
+    r.add_argument("--methods", default=",".join(METHODS))
+    r.add_argument("--workers", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--quick", action="store_true", help="2 trials per cell (about 3 minutes), for CI")
+    r.add_argument("--quiet", action="store_true")
+    rep = sub.add_parser("report", help="write report.md and the charts from trials.jsonl")
+    rep.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
+    rep.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
+    args = parser.parse_args(argv)
+    command = "gacgn-sim-eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    if args.command == "report":
+        config = dataclasses.replace(BenchmarkConfig(), trials=args.trials)
+        print(f"wrote {write_report(args.out, read_records(args.out / 'trials.jsonl'), config, command)}")
+        return 0
+    unknown = set(args.methods.split(",")) - set(METHODS)
+    if unknown:
+        parser.error(f"unknown methods {sorted(unknown)}; known: {list(METHODS)}")
+    config = dataclasses.replace(
+        BenchmarkConfig(),
+        trials=2 if args.quick else args.trials,
+        grippers=tuple(args.grippers.split(",")),
+        methods=tuple(args.methods.split(",")),
+        workers=args.workers,
+        seed=args.seed,
+        proposals=20 if args.quick else BenchmarkConfig().proposals,
+    )
+    proc = None
+    server = args.server
+    if not server:
+        proc, server = start_server()
+    try:
+        t0 = time.perf_counter()
+        records = run(server, args.out, config, progress=not args.quiet)
+        report = write_report(args.out, records, config, command)
+        print(f"{len(records)} records in {args.out / 'trials.jsonl'}; {time.perf_counter() - t0:.0f} s; wrote {report}")
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(30)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
