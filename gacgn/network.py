@@ -4,8 +4,8 @@ Camera frame, metres. Input: a cloud of `num_points` points (B, N, 3). Predictio
 farthest-point samples c_i of it (B, M):
   stage one, per point: grasp confidence (a logit) and the baseline b (unit closing axis, from the
     contact towards the opposite contact);
-  stage two, per grasp: the points around the axis c_i + t b_i, t in [0, cylinder_length], within
-    cylinder_radius, are grouped in the grasp's own frame (t along b, the two radial offsets),
+  stage two, per grasp: the points around the axis c_i + t b_i, t in cylinder_positions (up to
+    cylinder_length, densest at small t), within cylinder_radius, are grouped in the grasp's own frame (t along b, the two radial offsets),
     passed with their features through a shared MLP and max-pooled; with the point's feature this
     predicts the width w, the approach as multi-label classification over K bins around b, and the
     finger depth d for each bin.
@@ -55,7 +55,8 @@ class NetworkConfig:
     num_approach_bins: int = 12
     cylinder_radius: float = 0.012
     cylinder_length: float = 0.25
-    cylinder_samples: int = 8
+    cylinder_positions: tuple[float, ...] = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.085, 0.1, 0.125, 0.15, 0.2, 0.25)
+    """Where along the baseline (m) the cylinder gathers points: densest where most widths lie."""
     cylinder_neighbours: int = 4
     cylinder_channels: int = 64
     max_width: float = 0.25
@@ -152,13 +153,13 @@ class GACGN(nn.Module):
         return levels_xyz[1], x
 
     def cylinder_index(self, contacts: torch.Tensor, baselines: torch.Tensor) -> torch.Tensor:
-        """(B, M, S * k) indices of the contacts around each grasp axis (missing ones: the contact itself)."""
+        """(B, M, S * k) indices (S = len(cylinder_positions)) of the contacts around each grasp axis (missing ones: the contact itself)."""
         cfg = self.config
-        t = np.linspace(0.0, cfg.cylinder_length, cfg.cylinder_samples)
+        t = np.asarray(cfg.cylinder_positions)
         out = []
         for c, b in zip(contacts.detach().cpu().numpy(), baselines.detach().cpu().numpy(), strict=True):
             axis = c[:, None, :] + t[None, :, None] * b[:, None, :]  # (M, S, 3)
-            own = np.repeat(np.arange(len(c)), cfg.cylinder_samples)
+            own = np.repeat(np.arange(len(c)), len(t))
             idx = ball_query(c, axis.reshape(-1, 3), cfg.cylinder_radius, cfg.cylinder_neighbours, fill=own)
             out.append(idx.reshape(len(c), -1))
         return torch.from_numpy(np.stack(out)).to(contacts.device)

@@ -36,7 +36,10 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
         fmt = lambda v: "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
         return f"| {key} | {fmt(val.get(key))} | {fmt(test.get(key))} |"
 
-    keys = ("samples", "contact_ap", "top50_precision", "object_top50_precision", "width_mae_m", "depth_mae_m", "approach_top1_accuracy")
+    keys = (
+        "samples", "contact_ap", "top50_precision", "object_top50_precision", "baseline_cos_median", "width_mae_m", "depth_mae_m",
+        "approach_top1_accuracy", "width_mae_given_baseline_m", "depth_mae_given_baseline_m", "approach_top1_given_baseline",
+    )
     text = "\n".join(
         [
             f"# Model card: {name}",
@@ -55,7 +58,8 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
             "`gacgn.train_grasp.validate` at the end of training: contact AP of the confidence against label",
             "positives at the prediction points; top-50 precision: share of the 50 most confident points that are",
             "label positives (within 1 cm of a label contact), over the scene and per object (`object_`);",
-            "width / depth MAE on positives; approach top-1: the best bin is a valid approach.",
+            "width / depth MAE on positives; approach top-1: the best bin is a valid approach; each end to end",
+            "(cylinders around the predicted baseline) and given the label's baseline.",
             "",
             "| metric | val | test |",
             "|---|---|---|",

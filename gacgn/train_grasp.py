@@ -173,15 +173,18 @@ def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
 def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train: TrainConfig, device: torch.device, top_k: int = 50) -> dict:
     """Metrics on held-out samples: contact AP, top-k precision overall and on each visible object
     (share of the top-k contacts of an object that are label positives, i.e. within 1 cm of a label
-    contact), width and depth MAE, approach top-1 accuracy."""
+    contact), the baseline's cosine to the label's, width and depth MAE and approach top-1 accuracy
+    end to end (cylinders around the predicted baseline) and given the label's baseline (a point
+    often has several valid baselines, each with its own width)."""
     model.eval()
     rng = np.random.default_rng(12345)
     aps, precisions, object_precisions = [], [], []
-    width_err, depth_err, top1 = [], [], []
+    errors: dict[str, list] = {k: [] for k in ("width", "depth", "top1", "width_given_b", "depth_given_b", "top1_given_b", "baseline_cos")}
     for path in paths:
         item = prepare_sample(path, net, train, rng, augment=False)
         batch = collate([item])
-        out = model(batch.xyz.to(device), batch.grouping.to(device))
+        xyz, grouping = batch.xyz.to(device), batch.grouping.to(device)
+        out = model(xyz, grouping)
         score = torch.sigmoid(out["confidence_logit"][0]).cpu().numpy()
         pos = item["positive"]
         aps.append(average_precision(score, pos))
@@ -191,24 +194,33 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
             if obj == 0 or len(on) < top_k or not pos[on].any():
                 continue
             object_precisions.append(pos[on[np.argsort(-score[on])[:top_k]]].mean())
-        if pos.any():
-            w = out["width"][0].cpu().numpy()[pos]
-            width_err.append(np.abs(w - item["width"][pos]))
-            d = out["depth"][0].cpu().numpy()[pos]
-            valid = item["valid_bins"][pos]
-            depth_err.append(np.abs(d - item["depth"][pos])[valid])
-            best = out["approach_logit"][0].cpu().numpy()[pos].argmax(axis=1)
-            top1.append(valid[np.arange(len(best)), best])
+        if not pos.any():
+            continue
+        # End to end (cylinders around the predicted baseline) and given the label's baseline.
+        given = model(xyz, grouping, teacher=(batch.baseline.to(device), batch.positive.to(device)))
+        valid = item["valid_bins"][pos]
+        for suffix, result in (("", out), ("_given_b", given)):
+            w = result["width"][0].cpu().numpy()[pos]
+            errors["width" + suffix].append(np.abs(w - item["width"][pos]))
+            d = result["depth"][0].cpu().numpy()[pos]
+            errors["depth" + suffix].append(np.abs(d - item["depth"][pos])[valid])
+            best = result["approach_logit"][0].cpu().numpy()[pos].argmax(axis=1)
+            errors["top1" + suffix].append(valid[np.arange(len(best)), best])
+        errors["baseline_cos"].append((out["baseline"][0].cpu().numpy()[pos] * item["baseline"][pos]).sum(axis=1))
     model.train()
-    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
+    mean = lambda k: float(np.concatenate(errors[k]).mean()) if errors[k] else float("nan")  # noqa: E731
     return {
         "samples": len(paths),
         "contact_ap": float(np.nanmean(aps)) if aps else float("nan"),
         f"top{top_k}_precision": float(np.mean(precisions)) if precisions else float("nan"),
         f"object_top{top_k}_precision": float(np.mean(object_precisions)) if object_precisions else float("nan"),
-        "width_mae_m": float(cat(width_err).mean()) if width_err else float("nan"),
-        "depth_mae_m": float(cat(depth_err).mean()) if depth_err else float("nan"),
-        "approach_top1_accuracy": float(cat(top1).mean()) if top1 else float("nan"),
+        "baseline_cos_median": float(np.median(np.concatenate(errors["baseline_cos"]))) if errors["baseline_cos"] else float("nan"),
+        "width_mae_m": mean("width"),
+        "depth_mae_m": mean("depth"),
+        "approach_top1_accuracy": mean("top1"),
+        "width_mae_given_baseline_m": mean("width_given_b"),
+        "depth_mae_given_baseline_m": mean("depth_given_b"),
+        "approach_top1_given_baseline": mean("top1_given_b"),
     }
 
 
