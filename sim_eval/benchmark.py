@@ -92,8 +92,17 @@ def _init(server: str, config: BenchmarkConfig, cache: str) -> None:
 
 
 def run_cell(task: tuple[int, str, list[str]]) -> list[dict]:
-    """Trial `index` for `gripper` with each of `method_names`; returns one record per method."""
+    """Trial `index` for `gripper` with each of `method_names`; returns one record per method.
+
+    A failed call is recorded (status "error" with the message) rather than stopping the benchmark."""
     index, gripper_name, method_names = task
+    try:
+        return _run_cell(index, gripper_name, method_names)
+    except Exception as e:  # noqa: BLE001 - recorded; the run goes on with the other trials
+        return [{"trial": index, "gripper": gripper_name, "method": m, "status": "error", "reason": f"{type(e).__name__}: {e}"} for m in method_names]
+
+
+def _run_cell(index: int, gripper_name: str, method_names: list[str]) -> list[dict]:
     config: BenchmarkConfig = _state["config"]
     if _state["client"] is None:
         _state["client"] = GraspPlannerClient(_state["server"], timeout=600)
@@ -172,7 +181,8 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
             if todo:
                 tasks.append((i, g, todo))
     workers = config.workers or os.cpu_count() or 1
-    ctx = mp.get_context("fork")
+    # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
+    ctx = mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init, initargs=(server, config, str(out / "cache"))) as pool, path.open("a") as f:
         for records in tqdm(pool.imap_unordered(run_cell, tasks), total=len(tasks), desc="trials", disable=not progress):
             for r in records:

@@ -273,3 +273,11 @@ def test_bad_input_loses_nothing(running_server):
         points, mask = box_cloud()
         assert client.server_info().version
         client.propose_grasps(points, mask, gripper="panda", max_grasps=2)
+
+
+def test_client_error_pickles():
+    import pickle
+
+    e = GraspPlannerError(grpc.StatusCode.INVALID_ARGUMENT, "points: bad", reason="NON_FINITE", field="points", request_id="r1")
+    back = pickle.loads(pickle.dumps(e))
+    assert (back.code, back.details, back.reason, back.field, back.request_id) == (e.code, e.details, "NON_FINITE", "points", "r1")

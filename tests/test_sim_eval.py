@@ -104,3 +104,45 @@ def test_label_grasp_executes_in_simulation(world, tmp_path):
     assert any(o.success for o in outcomes), [(o.failure, o.stage, o.position_error, o.angle_error_deg) for o in outcomes]
     # The scene is restored after every execution.
     np.testing.assert_allclose(p.getBasePositionAndOrientation(body, physicsClientId=sim.client)[0], pos, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def eval_server():
+    from gacgn_server.app import create_server
+    from gacgn_server.config import ServerConfig
+
+    running = create_server(ServerConfig(host="127.0.0.1", port=0, warmup=False))
+    yield running
+    running.stop(0).wait()
+
+
+def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
+    """A short benchmark through the gRPC client: records, resume, the report and the charts."""
+    import json
+    import subprocess
+    import sys
+
+    from gacgn_sim_eval.benchmark import BenchmarkConfig, read_records, run, wilson, write_report
+
+    config = BenchmarkConfig(trials=2, grippers=("panda_large",), methods=("labels_con", "geometric"), workers=1, proposals=10)
+    server = f"127.0.0.1:{eval_server.port}"
+    records = run(server, tmp_path, config, progress=False)
+    assert {(r["trial"], r["method"]) for r in records} == {(0, "labels_con"), (0, "geometric"), (1, "labels_con"), (1, "geometric")}
+    assert all(r["status"] != "error" for r in records), [r.get("reason") for r in records]
+    for r in records:
+        if r["status"] == "ok":
+            assert len(r["grasps"]) <= config.trial.grasps_per_trial and 0.0 <= r["coverage"] <= 1.0
+            for g in r["grasps"]:
+                assert g["failure"] in ("", "start_collision", "goal_collision", "unreachable", "slipped", "dropped", "misplaced")
+                assert g["success"] == (g["failure"] == "")
+    again = run(server, tmp_path, config, progress=False)
+    assert len(again) == len(records), "a rerun keeps finished trials and adds none"
+    report = write_report(tmp_path, read_records(tmp_path / "trials.jsonl"), config, "test")
+    text = report.read_text()
+    assert "paper Fig. 4" in text and "Labels + CON" in text and "Geometric" in text
+    assert (tmp_path / "success.png").stat().st_size > 5000
+    assert json.loads((tmp_path / "metrics.json").read_text())["geometric"]["panda_large"]["trials"] >= 0
+    rate, lo, hi = wilson(3, 10)
+    assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
+    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr

@@ -36,6 +36,10 @@ class GraspPlannerError(Exception):
         self.field = field
         self.request_id = request_id
 
+    def __reduce__(self):
+        # Picklable, so that it crosses process boundaries (multiprocessing pools) intact.
+        return (_rebuild, (self.code.name, self.details, self.reason, self.field, self.request_id))
+
     @classmethod
     def from_rpc_error(cls, error: grpc.RpcError) -> GraspPlannerError:
         """Wrap a grpc.RpcError raised by a stub call."""
@@ -53,3 +57,7 @@ class GraspPlannerError(Exception):
             field=meta.get(FIELD_KEY, ""),
             request_id=meta.get(REQUEST_ID_KEY, ""),
         )
+
+
+def _rebuild(code: str, details: str, reason: str, field: str, request_id: str) -> GraspPlannerError:
+    return GraspPlannerError(grpc.StatusCode[code], details, reason=reason, field=field, request_id=request_id)
