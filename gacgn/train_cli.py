@@ -74,6 +74,14 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
     return card
 
 
+def _bundle(args: argparse.Namespace, argv: list[str] | None) -> tuple[pathlib.Path, str]:
+    """Copy OUT/weights.pt to gacgn/weights/NAME.pt; returns it and the exact command line."""
+    WEIGHTS_DIR.mkdir(exist_ok=True)
+    target = WEIGHTS_DIR / f"{args.bundle}.pt"
+    shutil.copyfile(args.out / "weights.pt", target)
+    return target, "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+
+
 def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
     from gacgn.train_occupancy import train as train_occupancy
 
@@ -81,10 +89,7 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
     summary = train_occupancy(args.data, args.out, config=config, progress=not args.quiet)
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:
-        WEIGHTS_DIR.mkdir(exist_ok=True)
-        target = WEIGHTS_DIR / f"{args.bundle}.pt"
-        shutil.copyfile(args.out / "weights.pt", target)
-        command = "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+        target, command = _bundle(args, argv)
         manifest = json.loads((args.data / "manifest.json").read_text()) if (args.data / "manifest.json").exists() else {}
         val, test = summary["val"], summary["test"]
         keys = ("samples", "threshold", "iou", "accuracy", "iou_occluded", "accuracy_occluded", "occupied_fraction")
@@ -155,10 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = train(args.data, args.out, NetworkConfig(), config, progress=not args.quiet)
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:
-        WEIGHTS_DIR.mkdir(exist_ok=True)
-        target = WEIGHTS_DIR / f"{args.bundle}.pt"
-        shutil.copyfile(args.out / "weights.pt", target)
-        command = "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+        target, command = _bundle(args, argv)
         notes = (
             "Gripper-aware GACGN grasp network trained on all labels (any width up to 0.25 m, any finger depth)."
             if not args.label_filter

@@ -241,22 +241,15 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
         raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
     model = GACGN(net).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    step, elapsed = 0, 0.0
     ckpt_path = out / "checkpoint.pt"
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
+    step, elapsed = resume(ckpt_path, model, optimizer, device)
     rng = np.random.default_rng([config.seed, step])
     budget = config.minutes * 60.0
     metrics_path = out / "metrics.jsonl"
     bar = tqdm(total=config.max_steps, initial=step, desc="train grasp", disable=not progress)
     t_start = time.perf_counter() - elapsed
     while step < config.max_steps and (time.perf_counter() - t_start) < budget:
-        lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * min(1.0, (time.perf_counter() - t_start) / budget)))
-        for group in optimizer.param_groups:
-            group["lr"] = max(lr, 0.02 * config.learning_rate)
+        lr = set_cosine_lr(optimizer, config.learning_rate, (time.perf_counter() - t_start) / budget)
         picks = rng.choice(len(train_paths), config.batch_size)
         batch = collate([prepare_sample(train_paths[i], net, config, rng, augment=True) for i in picks])
         # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
@@ -293,6 +286,24 @@ def _to(batch: Batch, device: torch.device) -> Batch:
         batch.xyz.to(device), batch.grouping, batch.positive.to(device), batch.baseline.to(device), batch.width.to(device),
         batch.depth.to(device), batch.valid_bins.to(device), batch.segmentation.to(device),
     )
+
+
+def resume(path: pathlib.Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, device: torch.device) -> tuple[int, float]:
+    """Load model and optimizer state from a checkpoint when there is one; returns (step, elapsed seconds)."""
+    if not path.exists():
+        return 0, 0.0
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    return int(ckpt["step"]), float(ckpt["elapsed"])
+
+
+def set_cosine_lr(optimizer: torch.optim.Optimizer, base: float, progress: float) -> float:
+    """Cosine decay over the time budget (progress in [0, 1]), floored at 2 % of base; returns the rate."""
+    lr = max(base * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))), 0.02 * base)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
 
 
 def _save_checkpoint(path: pathlib.Path, model, optimizer, step: int, elapsed: float) -> None:

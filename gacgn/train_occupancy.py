@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import pathlib
 import time
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from gacgn.dataset import load_sample, sample_paths
 from gacgn.learned import viewing_frame
 from gacgn.occupancy_network import ConvOccupancyNetwork, OccupancyConfig
 from gacgn.pointcloud import FreeSpaceIndex
-from gacgn.train_grasp import _device, _save_checkpoint, plot_losses
+from gacgn.train_grasp import _device, _save_checkpoint, plot_losses, resume, set_cosine_lr
 
 THRESHOLDS = np.round(np.arange(0.1, 0.95, 0.05), 2)
 
@@ -119,22 +118,15 @@ def train(data: pathlib.Path, out: pathlib.Path, model_config: OccupancyConfig =
         raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
     model = ConvOccupancyNetwork(model_config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    step, elapsed = 0, 0.0
     ckpt_path = out / "checkpoint.pt"
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
+    step, elapsed = resume(ckpt_path, model, optimizer, device)
     rng = np.random.default_rng([config.seed, step])
     budget = config.minutes * 60.0
     t_start = time.perf_counter() - elapsed
     bar = tqdm(total=config.max_steps, initial=step, desc="train occupancy", disable=not progress)
     metrics_path = out / "metrics.jsonl"
     while step < config.max_steps and time.perf_counter() - t_start < budget:
-        lr = config.learning_rate * 0.5 * (1 + math.cos(math.pi * min(1.0, (time.perf_counter() - t_start) / budget)))
-        for group in optimizer.param_groups:
-            group["lr"] = max(lr, 0.02 * config.learning_rate)
+        lr = set_cosine_lr(optimizer, config.learning_rate, (time.perf_counter() - t_start) / budget)
         items = [prepare(train_paths[i], config, model_config, rng, augment=True) for i in rng.choice(len(train_paths), config.batch_size)]
         pts = torch.from_numpy(np.stack([it["points"] for it in items])).to(device)
         q = torch.from_numpy(np.stack([it["queries"] for it in items])).to(device)
