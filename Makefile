@@ -25,6 +25,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_service.py --out runs/bench/service.json
+	$(PY) bench/bench_collision.py --out runs/bench/collision.json
 
 proto: $(STAMP)
 	$(PY) scripts/gen_proto.py

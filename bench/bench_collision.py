@@ -1,0 +1,64 @@
+"""Collision checking speed: encode a 20,000-point scene and check 200 gripper poses, per checker, side by side.
+
+Usage: python bench/bench_collision.py [--points 20000] [--poses 200] [--repeats 10] [--out runs/bench/collision.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from gacgn import synthetic
+from gacgn.backends import default_registry
+from gacgn.grippers import PRESETS
+from gacgn.occupancy import gripper_query_points
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=20_000)
+    parser.add_argument("--poses", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--gripper", default="panda")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/collision.json"))
+    args = parser.parse_args(argv)
+    sc = synthetic.table_scene(seed=0, resolution=(200, 150))
+    rng = np.random.default_rng(0)
+    points = sc.points_world[np.sort(rng.choice(len(sc.points_world), args.points, replace=False))]
+    gripper = PRESETS[args.gripper]
+    poses = np.repeat(np.eye(4)[None], args.poses, axis=0)
+    poses[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
+    poses[:, :3, 3] = np.c_[rng.uniform(-0.15, 0.15, (args.poses, 2)), rng.uniform(0.1, 0.25, args.poses)]
+    camera = sc.T_world_camera[:3, 3]
+    results = {}
+    for name, checker in default_registry().checkers.items():
+        encode, check = [], []
+        for _ in range(args.repeats + 1):
+            t0 = time.perf_counter()
+            model = checker.encode(points, camera)
+            t1 = time.perf_counter()
+            model.check(poses, gripper, gripper.max_width)
+            t2 = time.perf_counter()
+            encode.append(t1 - t0)
+            check.append(t2 - t1)
+        encode_ms, check_ms = 1e3 * np.median(encode[1:]), 1e3 * np.median(check[1:])
+        results[name] = {"encode_ms_p50": float(encode_ms), "check_ms_p50": float(check_ms), "total_ms_p50": float(encode_ms + check_ms)}
+    query = len(gripper_query_points(gripper, gripper.max_width))
+    print(f"{args.points} points, {args.poses} poses of {args.gripper} ({query} occupancy query points each), median of {args.repeats}")
+    print(f"{'checker':12s}{'encode ms':>11s}{'check ms':>10s}{'total ms':>10s}")
+    for name, r in results.items():
+        print(f"{name:12s}{r['encode_ms_p50']:11.1f}{r['check_ms_p50']:10.1f}{r['total_ms_p50']:10.1f}")
+    if "occupancy" not in results:
+        print("occupancy: not available (gacgn/weights/gacgn_occupancy.pt is not bundled yet)")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"points": args.points, "poses": args.poses, "query_points_per_pose": query, "checkers": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
