@@ -12,7 +12,6 @@ from gacgn.learned import WEIGHTS_DIR, sha256_of
 from tests.conftest import camera_frame_request
 
 WEIGHTS = WEIGHTS_DIR / "gacgn_grasp.pt"
-pytestmark = pytest.mark.skipif(not WEIGHTS.exists(), reason="TEMPORARY: weights still training")
 
 
 def test_bundled_weights_are_small_and_carded():
