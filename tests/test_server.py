@@ -160,7 +160,7 @@ def test_concurrent_calls(running_server, table_scene):
 
     def one(seed: int) -> int:
         with GraspPlannerClient(f"127.0.0.1:{running_server.port}") as c:
-            return len(c.propose_grasps(**camera_frame_request(table_scene), gripper="panda", seed=seed))
+            return len(c.propose_grasps(**camera_frame_request(table_scene), gripper="panda", seed=seed, backend="geometric"))
 
     with ThreadPoolExecutor(4) as pool:
         assert all(n > 0 for n in pool.map(one, range(4)))
