@@ -64,7 +64,7 @@ def farthest_point_indices(points: np.ndarray, count: int, seed: int = 0) -> np.
         return np.arange(n)
     start = int(np.random.default_rng(seed).integers(n))
     pts = np.ascontiguousarray(points, dtype=np.float32)
-    return np.sort(fpsample.bucket_fps_kdline_sampling(pts, count, h=5 if n < 5000 else 7, start_idx=start)).astype(np.int64)
+    return np.sort(fpsample.bucket_fps_kdline_sampling(pts, count, h=5 if n < 8000 else 7, start_idx=start)).astype(np.int64)
 
 
 class FreeSpaceIndex:

@@ -9,21 +9,21 @@ Shapes: xyz (B, N, 3) metres; features (B, N, C) (channels last).
 
 from __future__ import annotations
 
-import fpsample
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
+from gacgn.pointcloud import farthest_point_indices as fps_subset
+
 
 def farthest_point_indices(xyz: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
-    """(count,) int64 indices of a farthest-point subset of (N, 3) xyz (with repeats when N < count)."""
+    """(count,) int64 indices of a farthest-point subset of (N, 3) xyz, padded with random repeats when N < count
+    (the network needs a fixed count; gacgn.pointcloud.farthest_point_indices does the sampling)."""
     n = len(xyz)
     if n <= count:
         return np.concatenate([np.arange(n), np.random.default_rng(seed).integers(0, n, count - n)]).astype(np.int64)
-    start = int(np.random.default_rng(seed).integers(n))
-    h = 7 if n > 8000 else 5
-    return fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(xyz, dtype=np.float32), count, h=h, start_idx=start).astype(np.int64)
+    return fps_subset(xyz, count, seed)
 
 
 def ball_query(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill: np.ndarray | None = None) -> np.ndarray:
