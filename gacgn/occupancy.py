@@ -3,7 +3,9 @@
 Gripper query points (base frame, metres) fill the finger and palm boxes of a GripperSpec on a
 regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side),
 cached per (gripper, opening). A pose collides when the largest predicted occupancy over its
-query points reaches the threshold chosen on validation data (stored with the weights).
+query points reaches the threshold chosen on validation data (stored with the weights). Query points
+the camera saw through (more than 1 cm in front of every observed surface near their ray) are free by
+observation and skip the decoder; occluded, unobserved and near-surface points go to the network.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from gacgn.collision import CollisionResult
 from gacgn.grippers import GripperSpec
 from gacgn.learned import ModelInfo, sha256_of, viewing_frame
 from gacgn.occupancy_network import ConvOccupancyNetwork, OccupancyConfig
+from gacgn.pointcloud import DepthBuffer
 
 
 @functools.lru_cache(maxsize=64)
@@ -48,19 +51,28 @@ class OccupancyScene:
         self.R = viewing_frame(points_world, self.camera)
         view = (np.asarray(points_world, np.float64) - self.camera) @ self.R
         self.centre = view.mean(axis=0)
+        self.free_space = DepthBuffer(points_world, self.camera, self.R) if checker.cull_free_space else None
         model = checker.model
+        if checker.input_points and len(view) > checker.input_points:
+            view = view[np.random.default_rng(0).choice(len(view), checker.input_points, replace=False)]
         with torch.no_grad():
             pts = torch.from_numpy(view.astype(np.float32))[None]
             centre = torch.from_numpy(self.centre.astype(np.float32))[None]
             self.planes = model.encode(model.normalise(pts, centre))
 
     def occupancy(self, points_world: np.ndarray) -> np.ndarray:
-        """Occupancy probability (M,) of world-frame points (M, 3)."""
+        """Occupancy probability (M,) of world-frame points (M, 3); 0 where the camera saw free space."""
         model = self.checker.model
-        view = (np.asarray(points_world, np.float64) - self.camera) @ self.R
+        points_world = np.asarray(points_world, np.float64)
+        out = np.zeros(len(points_world), dtype=np.float32)
+        todo = np.flatnonzero(~self.free_space.is_free(points_world)) if self.free_space is not None else np.arange(len(points_world))
+        if len(todo) == 0:
+            return out
+        view = (points_world[todo] - self.camera) @ self.R
         with torch.no_grad():
             q = torch.from_numpy(((view - self.centre) / (0.5 * model.config.extent)).astype(np.float32))[None]
-            return torch.sigmoid(model.decode(self.planes, q))[0].numpy()
+            out[todo] = torch.sigmoid(model.decode(self.planes, q))[0].numpy()
+        return out
 
     def points_in_collision(self, points_world: np.ndarray) -> tuple[bool, float]:
         """The largest predicted occupancy at (M, 3) points of another body, against the threshold."""
@@ -91,6 +103,10 @@ class OccupancyCollisionChecker:
     """Grid spacing of the gripper query points, m."""
     threshold: float = -1.0
     """Decision threshold on occupancy; -1 takes the one stored with the weights."""
+    input_points: int = 10_000
+    """Points the encoder sees (a random subset of larger clouds, as in training); 0 keeps all."""
+    cull_free_space: bool = True
+    """Skip the decoder for query points the camera saw through (gacgn.pointcloud.DepthBuffer): they are free."""
     name: str = "occupancy"
     description: str = "learned occupancy of the scene, occluded parts included, at points filling the gripper"
     models: tuple[ModelInfo, ...] = field(default=())

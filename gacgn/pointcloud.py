@@ -93,3 +93,50 @@ class FreeSpaceIndex:
         free = np.ones(len(rel), dtype=bool)
         free[hit] = self.ranges[idx[hit]] > r[hit] + margin
         return free
+
+
+class DepthBuffer:
+    """A conservative z-buffer of one depth view, for culling query points the camera saw through.
+
+    Built from a cloud (N, 3) and the camera's pose in the cloud's frame (`viewpoint` (3,) and a
+    rotation R (3, 3) whose z column looks into the scene, e.g. gacgn.learned.viewing_frame): points are
+    projected as (x/z, y/z) onto pixels of `pixel_factor` times the cloud's median angular spacing,
+    each pixel keeps its nearest depth, pixels with no point are unknown, and a 3 x 3 minimum filter
+    makes every pixel as near as its neighbours (a query is free only when all nearby rays passed it).
+    Unlike FreeSpaceIndex, rays that returned nothing count as unknown, never free: the cloud may be
+    cropped. Cost: O(N + M) numpy, a few ms for 200,000 queries.
+    """
+
+    def __init__(self, points: np.ndarray, viewpoint: np.ndarray, R: np.ndarray, pixel_factor: float = 2.0, max_side: int = 1024) -> None:
+        from scipy.ndimage import minimum_filter
+
+        self.viewpoint = np.asarray(viewpoint, dtype=np.float64)
+        self.R = np.asarray(R, dtype=np.float64)
+        rel = (np.asarray(points, dtype=np.float64) - self.viewpoint) @ self.R
+        rel = rel[rel[:, 2] > 1e-6]
+        uv = rel[:, :2] / rel[:, 2:3]
+        if len(uv) < 2:
+            self.lo, self.pixel, self.depth = np.zeros(2), 1.0, np.full((1, 1), -np.inf)
+            return
+        sub = uv[:: max(1, len(uv) // 2000)]
+        spacing = cKDTree(sub).query(sub, k=2)[0][:, 1] * np.sqrt(len(sub) / len(uv))
+        self.lo = uv.min(axis=0)
+        extent = uv.max(axis=0) - self.lo
+        self.pixel = max(pixel_factor * float(np.median(spacing)), float(extent.max()) / max_side, 1e-9)
+        shape = tuple(int(s) for s in np.floor(extent / self.pixel).astype(int) + 1)
+        ij = np.floor((uv - self.lo) / self.pixel).astype(np.int64)
+        depth = np.full(shape, np.inf)
+        np.minimum.at(depth, (ij[:, 0], ij[:, 1]), rel[:, 2])
+        depth[np.isinf(depth)] = -np.inf  # unobserved pixels: nothing is known to be free there
+        self.depth = minimum_filter(depth, size=3, mode="constant", cval=-np.inf).astype(np.float32)
+
+    def is_free(self, query: np.ndarray, margin: float = 0.01) -> np.ndarray:
+        """(M,) bool: query points (M, 3) at least `margin` metres in front of every observed surface near their ray."""
+        rel = (np.asarray(query, dtype=np.float32) - self.viewpoint.astype(np.float32)) @ self.R.astype(np.float32)
+        z = rel[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fij = np.floor((rel[:, :2] / z[:, None] - self.lo) / self.pixel)
+        shape = np.asarray(self.depth.shape)
+        valid = (z > 1e-6) & (fij >= 0).all(axis=1) & (fij < shape).all(axis=1)
+        ij = np.clip(np.nan_to_num(fij, nan=0.0, posinf=0.0, neginf=0.0), 0, shape - 1).astype(np.int64)
+        return valid & (z < self.depth[ij[:, 0], ij[:, 1]] - margin)

@@ -1,0 +1,75 @@
+"""The occupancy network's fast kernels and the free-space cull, against their plain definitions."""
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from gacgn import synthetic
+from gacgn.learned import viewing_frame
+from gacgn.occupancy_network import (
+    PLANES,
+    ConvOccupancyNetwork,
+    OccupancyConfig,
+    bilinear_lookup,
+    plane_cells,
+    scatter_max,
+)
+from gacgn.pointcloud import DepthBuffer
+
+
+def test_bilinear_lookup_matches_grid_sample():
+    torch.manual_seed(0)
+    B, C, R, Q = 2, 5, 8, 300
+    planes = torch.randn(B, 3, C, R, R)
+    q = torch.rand(B, Q, 3) * 2.4 - 1.2  # some outside the cube: border padding
+    expected = 0
+    for k, (a, b) in enumerate(PLANES):
+        grid = torch.stack([q[..., b], q[..., a]], dim=-1)[:, :, None, :]
+        expected = expected + F.grid_sample(planes[:, k], grid, mode="bilinear", padding_mode="border", align_corners=False)[..., 0]
+    table = planes.permute(0, 1, 3, 4, 2).reshape(B * 3 * R * R, C)
+    got = bilinear_lookup(table, q, R)
+    torch.testing.assert_close(got, expected.transpose(1, 2), atol=1e-5, rtol=1e-5)
+
+
+def test_scatter_max_matches_a_loop():
+    torch.manual_seed(1)
+    B, N, C, R = 2, 200, 4, 4
+    xyz = torch.rand(B, N, 3) * 2 - 1
+    feats = torch.randn(B, N, C)
+    cells = plane_cells(xyz, R)
+    got = scatter_max(feats, cells, B * 3 * R * R)
+    expected = torch.zeros(B * 3 * R * R, C)
+    seen = torch.zeros(B * 3 * R * R, dtype=torch.bool)
+    for b in range(B):
+        for n in range(N):
+            for k in range(3):
+                row = int(cells[b, n, k])
+                expected[row] = feats[b, n] if not seen[row] else torch.maximum(expected[row], feats[b, n])
+                seen[row] = True
+    torch.testing.assert_close(got, expected)
+    assert cells.min() >= 0 and cells.max() < B * 3 * R * R
+
+
+def test_network_shapes_and_gradients():
+    model = ConvOccupancyNetwork(OccupancyConfig(resolution=16, unet_depth=2))
+    pts, q = torch.rand(2, 100, 3) * 2 - 1, torch.rand(2, 50, 3) * 2 - 1
+    logits = model(pts, q)
+    assert logits.shape == (2, 50)
+    logits.sum().backward()
+    assert model.fc_pos.weight.grad.abs().sum() > 0  # through index_reduce and the lookup
+
+
+def test_depth_buffer_frees_only_what_the_camera_saw_through():
+    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
+    pts, cam = sc.points_world, sc.T_world_camera[:3, 3]
+    buf = DepthBuffer(pts, cam, viewing_frame(pts, cam))
+    rng = np.random.default_rng(0)
+    surface = pts[rng.choice(len(pts), 2000)]
+    ray = (surface - cam) / np.linalg.norm(surface - cam, axis=1, keepdims=True)
+    assert buf.is_free(surface - 0.1 * ray).mean() > 0.8  # in front of what it saw
+    assert not buf.is_free(surface + 0.05 * ray).any()  # behind a surface: occluded
+    assert not buf.is_free(surface).any()  # on it
+    assert not buf.is_free(cam - 5.0 * ray[:10]).any()  # behind the camera
+    assert not buf.is_free(pts.mean(axis=0) + np.array([[5.0, 0.0, 0.0]])).any()  # outside the view
+    cropped = DepthBuffer(pts[pts[:, 0] < 0.0], cam, viewing_frame(pts, cam))
+    assert not cropped.is_free((surface - 0.1 * ray)[surface[:, 0] > 0.05]).any()  # rays that returned nothing are unknown
