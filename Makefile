@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PORT ?= 50051
 STAMP := $(VENV)/.installed
 
-.PHONY: venv serve test bench proto lint clean
+.PHONY: venv serve test bench proto lint image clean
 
 venv: $(STAMP)
 
@@ -21,6 +21,7 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m ruff check .
+	$(VENV)/bin/hadolint Dockerfile
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
@@ -32,6 +33,11 @@ proto: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
+	$(VENV)/bin/hadolint Dockerfile
+
+# Build the gacgn-server image (podman, or docker), run it, wait for SERVING, get grasps from it, stop it.
+image: $(STAMP)
+	scripts/image_check.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,49 @@
+# GACGN grasp-planning server: `docker build -t gacgn-server .` then `docker run -p 50051:50051 gacgn-server`.
+# Build arguments choose where wheels come from, so the same file builds anywhere:
+#   PIP_INDEX_URL        the main index (default PyPI)
+#   PIP_EXTRA_INDEX_URL  where CPU torch comes from (default the PyTorch CPU index; empty to skip it)
+#   PIP_FIND_LINKS       a folder of local wheels mounted into the build (e.g. a CPU torch wheel)
+ARG PYTHON_IMAGE=python:3.11-slim
+
+FROM ${PYTHON_IMAGE} AS build
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG PIP_FIND_LINKS=
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_INDEX_URL=${PIP_INDEX_URL} \
+    PIP_EXTRA_INDEX_URL=${PIP_EXTRA_INDEX_URL} \
+    PIP_FIND_LINKS=${PIP_FIND_LINKS}
+# A C++ compiler for the wheels PyPI ships only as sources (fpsample); the final stage has none.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends g++ \
+    && rm -rf /var/lib/apt/lists/*
+RUN python -m venv /opt/venv && /opt/venv/bin/pip install --quiet pip==26.3
+WORKDIR /src
+# The tested pins (requirements.txt) constrain the server's own, smaller dependency set (pyproject.toml).
+COPY requirements.txt pyproject.toml ./
+COPY client ./client
+COPY gacgn ./gacgn
+COPY server ./server
+COPY sim_eval ./sim_eval
+RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
+    && /opt/venv/bin/python -c "import gacgn.backends as b; r = b.default_registry(); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))"
+
+FROM ${PYTHON_IMAGE}
+LABEL org.opencontainers.image.title="gacgn-server" \
+      org.opencontainers.image.description="Gripper-Aware GraspNet grasp planning over gRPC (CPU)"
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin gacgn
+COPY --from=build /opt/venv /opt/venv
+# Configuration: any GACGN_* variable of `gacgn-server --help` (GACGN_BACKEND, GACGN_COLLISION_CHECKER,
+# GACGN_WORKERS, GACGN_MAX_POINTS, GACGN_LOG_LEVEL, ...); OMP_NUM_THREADS caps torch's threads per replica.
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    GACGN_HOST=0.0.0.0 \
+    GACGN_PORT=50051 \
+    OMP_NUM_THREADS=2
+USER 10001
+WORKDIR /home/gacgn
+EXPOSE 50051
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 CMD ["gacgn-healthcheck"]
+ENTRYPOINT ["gacgn-server"]

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# `make image`: build the gacgn-server image, run it, wait for gRPC health SERVING, get grasps from the
+# container through the Python client (examples/python_client.py), stop it; write runs/image/image.json.
+# Uses podman where it is installed (with this machine's workarounds, scripts/container/), else docker.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+TAG=${TAG:-gacgn-server}
+PORT=${IMAGE_PORT:-50061}
+NAME=gacgn-image-check-$$
+OUT=runs/image
+mkdir -p "$OUT"
+
+if command -v podman >/dev/null; then
+  ENGINE=podman
+  export CONTAINERS_CONF=${CONTAINERS_CONF:-$PWD/scripts/container/containers.conf}
+  export BUILDAH_FORMAT=docker  # podman 4.3 drops HEALTHCHECK from OCI-format images
+  ENGINE=$ENGINE scripts/container/standin_base.sh
+elif command -v docker >/dev/null; then
+  ENGINE=docker
+else
+  echo "make image: neither podman nor docker is installed (.ci/run installs podman)" >&2
+  exit 1
+fi
+
+build_args=()
+wheels=${WHEELS:-/opt/wheels}
+if compgen -G "$wheels/torch-2.13.0+cpu-*.whl" >/dev/null; then
+  # A local CPU torch wheel: mount it and skip the PyTorch index (this machine cannot reach it).
+  build_args+=(--volume "$wheels:/opt/wheels:ro" --build-arg PIP_FIND_LINKS=/opt/wheels --build-arg PIP_EXTRA_INDEX_URL=)
+fi
+
+t0=$(date +%s%N)
+$ENGINE build -t "$TAG" "${build_args[@]}" .
+t1=$(date +%s%N)
+size=$($ENGINE image inspect "$TAG" --format '{{.Size}}')
+healthcheck=$($ENGINE image inspect "$TAG" --format '{{json .Config.Healthcheck}}')
+secs() { printf '%d.%03d' $(( ($2 - $1) / 1000000000 )) $(( ($2 - $1) / 1000000 % 1000 )); }
+echo "built $TAG in $(secs "$t0" "$t1") s, $((size / 1000000)) MB; HEALTHCHECK $healthcheck"
+[[ "$healthcheck" == *gacgn-healthcheck* ]] || { echo "make image: the image lost its HEALTHCHECK" >&2; exit 1; }
+
+cleanup() { $ENGINE rm -f -t 15 "$NAME" >/dev/null 2>&1 || true; }
+trap cleanup EXIT
+$ENGINE run -d --name "$NAME" -p "127.0.0.1:$PORT:50051" "$TAG" >/dev/null
+t2=$(date +%s%N)
+for _ in $(seq 240); do
+  if .venv/bin/gacgn-healthcheck --address "127.0.0.1:$PORT" --timeout 1 >/dev/null 2>&1; then break; fi
+  if [ "$($ENGINE inspect -f '{{.State.Running}}' "$NAME")" != "true" ]; then $ENGINE logs "$NAME"; exit 1; fi
+  sleep 0.5
+done
+t3=$(date +%s%N)
+.venv/bin/gacgn-healthcheck --address "127.0.0.1:$PORT"
+$ENGINE exec "$NAME" gacgn-healthcheck  # the HEALTHCHECK command, inside the container
+GACGN_TARGET="127.0.0.1:$PORT" $PY examples/python_client.py
+t4=$(date +%s%N)
+$ENGINE stop -t 15 "$NAME" >/dev/null
+t5=$(date +%s%N)
+$ENGINE logs "$NAME" 2>&1 | tail -n 3
+cat > "$OUT/image.json" <<JSON
+{"engine": "$ENGINE", "tag": "$TAG", "build_s": $(secs "$t0" "$t1"), "image_bytes": $size,
+ "start_to_serving_s": $(secs "$t2" "$t3"), "client_example_s": $(secs "$t3" "$t4"), "stop_s": $(secs "$t4" "$t5")}
+JSON
+cat "$OUT/image.json"

@@ -1,0 +1,40 @@
+"""`gacgn-healthcheck`: exit 0 when the server's gRPC health service reports SERVING, else 1.
+
+For container HEALTHCHECKs and Kubernetes exec probes. Address: --address, else GACGN_HEALTH_ADDRESS,
+else localhost:$GACGN_PORT (default 50051). Service: "" (the whole server) unless --service is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+
+def check(address: str, service: str = "", timeout: float = 3.0) -> str:
+    """The health status name (SERVING, NOT_SERVING, ...) of `service` at `address`, or the gRPC error code name."""
+    with grpc.insecure_channel(address) as channel:
+        try:
+            reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout)
+        except grpc.RpcError as err:
+            return err.code().name
+    return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+
+
+def main(argv: list[str] | None = None) -> int:
+    default = os.environ.get("GACGN_HEALTH_ADDRESS") or f"localhost:{os.environ.get('GACGN_PORT', '50051')}"
+    parser = argparse.ArgumentParser(prog="gacgn-healthcheck", description=__doc__.splitlines()[0])
+    parser.add_argument("--address", default=default, help=f"host:port (default {default})")
+    parser.add_argument("--service", default="", help="service name; empty = the whole server")
+    parser.add_argument("--timeout", type=float, default=3.0, help="seconds")
+    args = parser.parse_args(argv)
+    status = check(args.address, args.service, args.timeout)
+    print(f"{args.address} {args.service or '(server)'}: {status}")
+    return 0 if status == "SERVING" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
