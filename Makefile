@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PORT ?= 50051
 STAMP := $(VENV)/.installed
 
-.PHONY: venv serve test bench proto lint image clean
+.PHONY: venv serve test bench proto proto-lint lint image clean
 
 venv: $(STAMP)
 
@@ -30,6 +30,12 @@ bench: $(STAMP)
 
 proto: $(STAMP)
 	$(PY) scripts/gen_proto.py
+
+# buf lint and the breaking-change check against the released API (proto/released/gacgn-v1.binpb).
+proto-lint:
+	test -d node_modules || npm ci --no-audit --no-fund
+	npx buf lint proto
+	npx buf breaking proto --against proto/released/gacgn-v1.binpb
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
