@@ -103,10 +103,10 @@ def table_mesh() -> trimesh.Trimesh:
 
 
 class Simulator:
-    """A PyBullet DIRECT client that settles scenes; collision OBJs are cached in cache_dir."""
+    """A PyBullet client (DIRECT, or GUI to watch) that settles scenes; collision OBJs are cached in cache_dir."""
 
-    def __init__(self, cache_dir: pathlib.Path, config: SceneConfig = SceneConfig()) -> None:
-        self.client = p.connect(p.DIRECT)
+    def __init__(self, cache_dir: pathlib.Path, config: SceneConfig = SceneConfig(), gui: bool = False) -> None:
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
         self.cache_dir = pathlib.Path(cache_dir)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         self.config = config

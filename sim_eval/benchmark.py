@@ -102,11 +102,15 @@ def run_cell(task: tuple[int, str, list[str]]) -> list[dict]:
         return [{"trial": index, "gripper": gripper_name, "method": m, "status": "error", "reason": f"{type(e).__name__}: {e}"} for m in method_names]
 
 
-def _run_cell(index: int, gripper_name: str, method_names: list[str]) -> list[dict]:
-    config: BenchmarkConfig = _state["config"]
+def _connect(gui: bool = False) -> None:
     if _state["client"] is None:
         _state["client"] = GraspPlannerClient(_state["server"], timeout=600)
-        _state["sim"] = Simulator(_state["cache"] / "objects", config.trial.scene)
+        _state["sim"] = Simulator(_state["cache"] / "objects", _state["config"].trial.scene, gui=gui)
+
+
+def _run_cell(index: int, gripper_name: str, method_names: list[str]) -> list[dict]:
+    config: BenchmarkConfig = _state["config"]
+    _connect()
     client, sim = _state["client"], _state["sim"]
     gripper = PRESETS[gripper_name]
     specs = test_objects()
@@ -155,6 +159,34 @@ def _run_cell(index: int, gripper_name: str, method_names: list[str]) -> list[di
         record["failure"] = "no_grasp" if not outcomes else ""
         records.append(record)
     return records
+
+
+def watch_trial(server: str, out: pathlib.Path, config: BenchmarkConfig, index: int, gripper: str, method: str,
+                gif: pathlib.Path | None = None, gui: bool = False, speed: float = 1.0) -> dict:
+    """Run trial `index` for one gripper and method in this process, in the PyBullet GUI and/or recorded
+    as a GIF of every executed grasp (gacgn_sim_eval.recording); returns its record."""
+    from gacgn_sim_eval.recording import GifRecorder, RealTime, add_hook
+
+    _init(server, config, str(out / "cache"))
+    _connect(gui=gui)
+    client_id = _state["sim"].client
+    recorder = GifRecorder(client_id) if gif is not None else None
+    if recorder is not None:
+        add_hook(client_id, recorder)
+    if gui:
+        add_hook(client_id, RealTime(speed))
+    try:
+        (record,) = run_cell((index, gripper, [method]))
+        if recorder is not None and recorder.frames:
+            record["gif"] = str(recorder.save(gif))
+            record["gif_frames"] = len(recorder.frames)
+        elif recorder is not None:
+            record["gif"] = ""  # nothing moved: no grasp was feasible, or the trial failed before it
+        return record
+    finally:
+        _state["client"].close()
+        _state["sim"].close()
+        _state.clear()
 
 
 def read_records(path: pathlib.Path) -> list[dict]:

@@ -3,6 +3,7 @@
   gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
                      [--workers N] [--seed S] [--quick]
   gacgn-sim-eval report [--out runs/sim_eval]
+  gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
 
 Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
 the same --out resumes: finished trials are kept and skipped.
@@ -61,12 +62,24 @@ def main(argv: list[str] | None = None) -> int:
     rep = sub.add_parser("report", help="write report.md and the charts from trials.jsonl")
     rep.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
     rep.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
+    t = sub.add_parser("trial", help="run one trial in this process, to watch it (--gui) or record it (--gif)")
+    t.add_argument("--server", default="", help="HOST:PORT of a running server (default: start one)")
+    t.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"), help="its cache/ is shared with run")
+    t.add_argument("--index", type=int, default=0, help="trial number (the same scene as in run)")
+    t.add_argument("--gripper", default=GRIPPERS[0], choices=GRIPPERS)
+    t.add_argument("--method", default="gacgn", choices=list(METHODS))
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
+    t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
+    t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")
     args = parser.parse_args(argv)
     command = "gacgn-sim-eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     if args.command == "report":
         config = dataclasses.replace(BenchmarkConfig(), trials=args.trials)
         print(f"wrote {write_report(args.out, read_records(args.out / 'trials.jsonl'), config, command)}")
         return 0
+    if args.command == "trial":
+        return _trial(args, parser)
     unknown = set(args.methods.split(",")) - set(METHODS)
     if unknown:
         parser.error(f"unknown methods {sorted(unknown)}; known: {list(METHODS)}")
@@ -92,6 +105,32 @@ def main(argv: list[str] | None = None) -> int:
         if proc is not None:
             proc.terminate()
             proc.wait(30)
+    return 0
+
+
+def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import json
+    import os
+
+    from gacgn_sim_eval.benchmark import watch_trial
+
+    if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
+        parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")
+    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed)
+    proc = None
+    server = args.server
+    if not server:
+        proc, server = start_server()
+    try:
+        record = watch_trial(server, args.out, config, args.index, args.gripper, args.method, gif=args.gif, gui=args.gui, speed=args.speed)
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(30)
+    grasps = record.get("grasps", [])
+    print(json.dumps({k: v for k, v in record.items() if k != "grasps"}))
+    for i, g in enumerate(grasps):
+        print(f"grasp {i}: width {g['width']:.3f} m, " + ("success" if g["success"] else f"failed: {g['failure']} {g['stage']}".rstrip()))
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as p
+from gacgn_sim_eval.recording import step
 from gacgn_sim_eval.robot import Robot, pose_to_pq, pq_to_pose
 from ompl import base as ob
 from ompl import geometric as og
@@ -85,10 +86,8 @@ def follow(robot: Robot, path: list[np.ndarray], steps_per_waypoint: int = 12, s
     c = robot.client
     for q in path:
         robot.command_arm(q)
-        for _ in range(steps_per_waypoint):
-            p.stepSimulation(physicsClientId=c)
-    for _ in range(settle_steps):
-        p.stepSimulation(physicsClientId=c)
+        step(c, steps_per_waypoint)
+    step(c, settle_steps)
 
 
 def cartesian_path(robot: Robot, T_from: np.ndarray, T_to: np.ndarray, step: float = 0.01) -> list[np.ndarray] | None:

@@ -16,6 +16,7 @@ import numpy as np
 import pybullet as p
 from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from gacgn_sim_eval.motion import CollisionWorld, cartesian_path, follow, plan_joint_path
+from gacgn_sim_eval.recording import step
 from gacgn_sim_eval.robot import HOME, Robot, pose_to_pq, pq_to_pose
 
 from gacgn.objects import ObjectModel
@@ -175,8 +176,7 @@ class TrialWorld:
             return
         follow(robot, approach, steps_per_waypoint=8)
         robot.command_fingers(0.0)
-        for _ in range(180):
-            p.stepSimulation(physicsClientId=c)
+        step(c, 180)
         lifted = robot.base_pose()
         lifted[2, 3] += cfg.lift
         up = cartesian_path(robot, robot.base_pose(), lifted)
@@ -212,14 +212,12 @@ class TrialWorld:
             return
         follow(robot, down, steps_per_waypoint=8)
         robot.command_fingers(self.gripper.max_width)  # release wide, so that no finger drags the object along
-        for _ in range(120):
-            p.stepSimulation(physicsClientId=c)
+        step(c, 120)
         retreat = robot.base_pose() @ back
         away = cartesian_path(robot, robot.base_pose(), retreat)
         if away is not None:
             follow(robot, away, steps_per_waypoint=8)
-        for _ in range(120):
-            p.stepSimulation(physicsClientId=c)
+        step(c, 120)
         T_final = pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         T_goal_obj = T_target @ T_obj0
         outcome.position_error = float(np.linalg.norm(T_final[:3, 3] - T_goal_obj[:3, 3]))

@@ -146,3 +146,24 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
     assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
     out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+
+
+def test_watch_trial_records_a_gif(eval_server, tmp_path):
+    """`gacgn-sim-eval trial --gif`: one trial in-process, every executed grasp in an animated GIF."""
+    from gacgn_sim_eval.benchmark import BenchmarkConfig, watch_trial
+    from PIL import Image
+
+    config = BenchmarkConfig(proposals=6)
+    record = watch_trial(f"127.0.0.1:{eval_server.port}", tmp_path, config, 2, "panda", "labels_con", gif=tmp_path / "t.gif")
+    assert record["status"] == "ok" and any(g["executed"] for g in record["grasps"]), record
+    with Image.open(record["gif"]) as im:
+        assert 10 < im.n_frames <= record["gif_frames"] and im.size == (320, 240)  # identical frames merge
+
+
+def test_gui_without_a_display_fails_clearly():
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in __import__("os").environ.items() if k != "DISPLAY"}
+    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "trial", "--gui"], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 2 and "--gui needs a display" in out.stderr
