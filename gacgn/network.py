@@ -6,8 +6,9 @@ farthest-point samples c_i of it (B, M):
     contact towards the opposite contact);
   stage two, per grasp: the points around the axis c_i + t b_i, t in cylinder_positions (up to
     cylinder_length, densest at small t), within cylinder_radius, are grouped in the grasp's own frame (t along b, the two radial offsets),
-    passed with their features through a shared MLP and max-pooled; with the point's feature this
-    predicts the width w, the approach as multi-label classification over K bins around b, and the
+    passed with their features through a shared MLP and max-pooled; so are the raw input points
+    within surface_radius of the same axis positions (their grasp-frame geometry only), which show
+    how far the visible surface extends along b; with the point's feature this predicts the width w, the approach as multi-label classification over K bins around b, and the
     finger depth d for each bin.
 Approach bins: gacgn.labels.approach_directions(b, K, helper=APPROACH_HELPER), i.e. starting at
 normalize(b x y_camera).
@@ -22,6 +23,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 
@@ -59,6 +61,14 @@ class NetworkConfig:
     """Where along the baseline (m) the cylinder gathers points: densest where most widths lie."""
     cylinder_neighbours: int = 4
     cylinder_channels: int = 64
+    surface_radius: float = 0.04
+    """> 0: stage two also pools the raw input points within this distance (m) of the cylinder's axis
+    positions (their geometry in the grasp frame), which shows how far the visible surface extends
+    along b: the axis itself runs through the object, where a single view has no points, so the
+    prediction points near it are mostly the contact itself (93-97 % of the cylinder's slots in the
+    first bundled model). 0: off, as in configs saved before this field existed."""
+    surface_neighbours: int = 4
+    surface_channels: int = 32
     max_width: float = 0.25
     max_depth: float = 0.2
 
@@ -68,6 +78,7 @@ class NetworkConfig:
     @staticmethod
     def from_dict(d: dict) -> NetworkConfig:
         fields = {k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v for k, v in d.items()}
+        fields.setdefault("surface_radius", 0.0)  # saved before surface pooling existed
         return NetworkConfig(**fields)
 
 
@@ -135,8 +146,10 @@ class GACGN(nn.Module):
         self.stage_one = nn.Sequential(SharedMLP([f, 128]), nn.Dropout(0.3), nn.Linear(128, 4))
         cc = config.cylinder_channels
         self.cylinder = SharedMLP([f + 3, cc, cc])
+        sc = config.surface_channels if config.surface_radius > 0 else 0
+        self.surface = SharedMLP([4, 32, sc]) if sc else None
         K = config.num_approach_bins
-        self.stage_two = nn.Sequential(SharedMLP([f + cc, 128, 128]), nn.Linear(128, 1 + 2 * K))
+        self.stage_two = nn.Sequential(SharedMLP([f + cc + sc, 128, 128]), nn.Linear(128, 1 + 2 * K))
 
     def encode(self, xyz: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
         """Contact positions (B, M, 3) and their features (B, M, F)."""
@@ -164,6 +177,45 @@ class GACGN(nn.Module):
             out.append(idx.reshape(len(c), -1))
         return torch.from_numpy(np.stack(out)).to(contacts.device)
 
+    def surface_index(self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, M, S * k) indices into the input points xyz (B, N, 3) of the k nearest within surface_radius
+        of each axis position c + t b, and (B, M, S * k) bool: the slot is empty."""
+        cfg = self.config
+        t = np.asarray(cfg.cylinder_positions)
+        k = cfg.surface_neighbours
+        idx_out, miss_out = [], []
+        for x, c, b in zip(xyz.detach().cpu().numpy(), contacts.detach().cpu().numpy(), axis.detach().cpu().numpy(), strict=True):
+            centres = (c[:, None, :] + t[None, :, None] * b[:, None, :]).reshape(-1, 3)
+            dist, idx = cKDTree(x).query(centres, k=k, distance_upper_bound=cfg.surface_radius, workers=-1)
+            missing = ~np.isfinite(dist)
+            idx_out.append(np.where(missing, 0, idx).reshape(len(c), -1))
+            miss_out.append(missing.reshape(len(c), -1))
+        device = contacts.device
+        return torch.from_numpy(np.stack(idx_out)).to(device), torch.from_numpy(np.stack(miss_out)).to(device)
+
+    def surface_features(self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
+        """(B, M, surface_channels): max-pooled grasp-frame geometry of the points near each grasp axis."""
+        cfg = self.config
+        index, missing = self.surface_index(xyz, contacts, axis)
+        rel = gather(xyz, index) - contacts[:, :, None, :]  # (B, M, S*k, 3)
+        view = torch.zeros_like(axis)
+        view[..., 2] = 1.0  # the viewing axis: u, v = a frame about b that keeps its roll with the view
+        u = torch.cross(axis, view, dim=2)
+        u = torch.where(u.norm(dim=2, keepdim=True) > 1e-3, u, torch.cross(axis, torch.roll(view, 1, dims=2), dim=2))
+        u = F.normalize(u, dim=2)
+        v = torch.cross(axis, u, dim=2)
+        coords = torch.stack(
+            [
+                (rel * axis[:, :, None, :]).sum(dim=3) / cfg.cylinder_length,
+                (rel * u[:, :, None, :]).sum(dim=3) / cfg.surface_radius,
+                (rel * v[:, :, None, :]).sum(dim=3) / cfg.surface_radius,
+            ],
+            dim=3,
+        )
+        present = (~missing)[..., None].to(coords.dtype)
+        geometry = torch.cat([coords * present, 1.0 - present], dim=3)
+        return self.surface(geometry).max(dim=2).values
+
     def forward(
         self, xyz: torch.Tensor, grouping: Grouping, teacher: tuple[torch.Tensor, torch.Tensor] | None = None
     ) -> dict[str, torch.Tensor]:
@@ -184,7 +236,10 @@ class GACGN(nn.Module):
         radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
         geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
         pooled = self.cylinder(torch.cat([geometry, gather(feat, index)], dim=3)).max(dim=2).values  # (B, M, cc)
-        two = self.stage_two(torch.cat([feat, pooled], dim=2))
+        parts = [feat, pooled]
+        if self.surface is not None:
+            parts.append(self.surface_features(xyz, contacts, axis))
+        two = self.stage_two(torch.cat(parts, dim=2))
         K = cfg.num_approach_bins
         return {
             "contacts": contacts,

@@ -81,6 +81,24 @@ def test_network_output_shapes_and_ranges():
     assert (out["width"] >= 0).all() and (out["width"] <= SMALL.max_width).all()
 
 
+def test_surface_pooling_sees_the_points_along_the_axis_and_old_configs_load():
+    net = GACGN(SMALL).eval()
+    assert SMALL.surface_radius > 0 and net.surface is not None
+    # A flat patch along x: a grasp axis along +x from its edge finds points; one along +z (off the patch) does not.
+    x, y = np.meshgrid(np.linspace(0, 0.1, 51), np.linspace(-0.01, 0.01, 11))
+    xyz = torch.from_numpy(np.c_[x.ravel(), y.ravel(), np.full(x.size, 0.8)].astype(np.float32))[None]
+    contacts = torch.tensor([[[0.0, 0.0, 0.8], [0.0, 0.0, 0.8]]])
+    axis = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])
+    _, missing = net.surface_index(xyz, contacts, axis)
+    positions = np.asarray(SMALL.cylinder_positions)
+    along_x = ~missing[0, 0].reshape(len(positions), -1).numpy().all(axis=1)
+    assert along_x[positions <= 0.1].all() and not along_x[positions > 0.1 + SMALL.surface_radius].any()
+    assert missing[0, 1].reshape(len(positions), -1)[positions > SMALL.surface_radius].all()
+    assert net.surface_features(xyz, contacts, axis).shape == (1, 2, SMALL.surface_channels)
+    old = {k: v for k, v in SMALL.as_dict().items() if k != "surface_radius"}
+    assert NetworkConfig.from_dict(old).surface_radius == 0.0 and GACGN(NetworkConfig.from_dict(old)).surface is None
+
+
 def test_panda_label_filter():
     widths = np.array([0.05, 0.1])
     depths = np.array([[0.01, 0.06], [0.01, 0.02]])
