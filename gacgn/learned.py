@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from gacgn.grippers import GripperSpec
 from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud
@@ -107,35 +108,40 @@ class LearnedGraspGenerator:
         )
         centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts)
         grouping = collate_groupings([(centres, groups)])
-        with torch.no_grad():
-            out = self._model(torch.from_numpy(xyz)[None].to(self.device), grouping.to(self.device))
-        conf = torch.sigmoid(out["confidence_logit"][0]).cpu().numpy().astype(np.float64)
-        b = out["baseline"][0].cpu().numpy().astype(np.float64)
-        w = out["width"][0].cpu().numpy().astype(np.float64)
-        p_app = torch.sigmoid(out["approach_logit"][0]).cpu().numpy()
-        depth = out["depth"][0].cpu().numpy().astype(np.float64)
+        model = self._model
         point = centres[0]
-        sel = np.flatnonzero(on_target[point])
+        sel = np.flatnonzero(on_target[point])  # stage two runs for the contacts on the target only
+        with torch.no_grad():
+            x = torch.from_numpy(xyz)[None].to(self.device)
+            contacts_t, feat = model.encode(x, grouping.to(self.device))
+            one = model.stage_one(feat)
+            select = torch.from_numpy(sel)[None].to(self.device)
+            baseline_t = F.normalize(one[0, sel, 1:4], dim=1)[None]
+            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select)
+        conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
+        b = baseline_t[0].cpu().numpy().astype(np.float64)
+        w = heads["width"][0].cpu().numpy().astype(np.float64)
+        p_app = torch.sigmoid(heads["approach_logit"][0]).cpu().numpy()
+        depth = heads["depth"][0].cpu().numpy().astype(np.float64)
         K = cfg.num_approach_bins
-        order = np.argsort(-p_app[sel], axis=1)[:, : self.max_approaches]
+        order = np.argsort(-p_app, axis=1)[:, : self.max_approaches]
         rows = np.repeat(np.arange(len(sel)), order.shape[1])
         bins = order.ravel()
-        prob = p_app[sel][rows, bins]
+        prob = p_app[rows, bins]
         take = (prob >= self.approach_threshold) | (np.tile(np.arange(order.shape[1]), len(sel)) == 0)
         rows, bins, prob = rows[take], bins[take], prob[take]
-        idx = sel[rows]
-        b_view = b[idx] / np.linalg.norm(b[idx], axis=1, keepdims=True)
-        a_view = camera_approaches(b_view, K)[np.arange(len(idx)), bins]
-        original = keep[point[idx]]
+        b_view = b[rows] / np.linalg.norm(b[rows], axis=1, keepdims=True)
+        a_view = camera_approaches(b_view, K)[np.arange(len(rows)), bins]
+        original = keep[point[sel[rows]]]
         return GraspCandidates(
             contact_indices=original,
             contacts=scene.points_world[original].astype(np.float64),
             baselines=b_view @ R.T,
             approaches=a_view @ R.T,
-            widths=w[idx],
-            depths=depth[idx, bins],
-            scores=conf[idx] * prob,
-            width_verified=np.ones(len(idx), dtype=bool),
+            widths=w[rows],
+            depths=depth[rows, bins],
+            scores=conf[rows] * prob,
+            width_verified=np.ones(len(rows), dtype=bool),
         )
 
 

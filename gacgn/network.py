@@ -165,16 +165,21 @@ class GACGN(nn.Module):
         x = self.fp[2](levels_xyz[1], levels_xyz[2], levels_feat[1], x)
         return levels_xyz[1], x
 
-    def cylinder_index(self, contacts: torch.Tensor, baselines: torch.Tensor) -> torch.Tensor:
-        """(B, M, S * k) indices (S = len(cylinder_positions)) of the contacts around each grasp axis (missing ones: the contact itself)."""
+    def cylinder_index(
+        self, contacts: torch.Tensor, baselines: torch.Tensor, centres: torch.Tensor | None = None, select: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, M', S * k) indices (S = len(cylinder_positions)) of the contacts (B, M, 3) around each grasp
+        axis: from centres (B, M', 3) (default the contacts themselves, M' = M) along baselines (B, M', 3).
+        Missing neighbours: the centre's own contact (select (B, M'), its index; default 0..M-1)."""
         cfg = self.config
         t = np.asarray(cfg.cylinder_positions)
+        centres = contacts if centres is None else centres
         out = []
-        for c, b in zip(contacts.detach().cpu().numpy(), baselines.detach().cpu().numpy(), strict=True):
-            axis = c[:, None, :] + t[None, :, None] * b[:, None, :]  # (M, S, 3)
-            own = np.repeat(np.arange(len(c)), len(t))
-            idx = ball_query(c, axis.reshape(-1, 3), cfg.cylinder_radius, cfg.cylinder_neighbours, fill=own)
-            out.append(idx.reshape(len(c), -1))
+        for i, (c, o, b) in enumerate(zip(contacts.detach().cpu().numpy(), centres.detach().cpu().numpy(), baselines.detach().cpu().numpy(), strict=True)):
+            axis = o[:, None, :] + t[None, :, None] * b[:, None, :]  # (M', S, 3)
+            own_index = np.arange(len(o)) if select is None else select[i].detach().cpu().numpy()
+            idx = ball_query(c, axis.reshape(-1, 3), cfg.cylinder_radius, cfg.cylinder_neighbours, fill=np.repeat(own_index, len(t)))
+            out.append(idx.reshape(len(o), -1))
         return torch.from_numpy(np.stack(out)).to(contacts.device)
 
     def surface_index(self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -222,29 +227,39 @@ class GACGN(nn.Module):
         """xyz (B, N, 3). teacher: (baselines (B, M, 3), mask (B, M)) to pool the cylinders around those
         baselines where mask is set instead of the predicted ones (training, with the labels). Returns contacts (B, M, 3), confidence_logit (B, M),
         baseline (B, M, 3), width (B, M) m, approach_logit (B, M, K), depth (B, M, K) m."""
-        cfg = self.config
         contacts, feat = self.encode(xyz, grouping)
         one = self.stage_one(feat)  # (B, M, 4)
-        confidence = one[..., 0]
         baseline = F.normalize(one[..., 1:4], dim=2)
         axis = baseline.detach()
         if teacher is not None:
             axis = torch.where(teacher[1][..., None], teacher[0], axis)
-        index = self.cylinder_index(contacts, axis)  # (B, M, S*k)
-        rel = gather(contacts, index) - contacts[:, :, None, :]  # (B, M, S*k, 3)
+        return {"contacts": contacts, "confidence_logit": one[..., 0], "baseline": baseline, **self.grasp_heads(xyz, contacts, feat, axis)}
+
+    def grasp_heads(
+        self, xyz: torch.Tensor, contacts: torch.Tensor, feat: torch.Tensor, axis: torch.Tensor, select: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Stage two: input points xyz (B, N, 3), all contacts (B, M, 3) with their features (B, M, F);
+        select (B, M') the contacts to predict for (default all) and axis (B, M', 3) their grasp axes
+        -> width (B, M') m, approach_logit (B, M', K), depth (B, M', K) m. Cylinders gather among all contacts."""
+        cfg = self.config
+        if select is not None:
+            own = gather(contacts, select[..., None])[:, :, 0]
+            own_feat = gather(feat, select[..., None])[:, :, 0]
+        else:
+            own, own_feat = contacts, feat
+        index = self.cylinder_index(contacts, axis, own if select is not None else None, select)  # (B, M', S*k)
+        rel = gather(contacts, index) - own[:, :, None, :]  # (B, M', S*k, 3)
         along = (rel * axis[:, :, None, :]).sum(dim=3, keepdim=True)
         radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
         geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
-        pooled = self.cylinder(torch.cat([geometry, gather(feat, index)], dim=3)).max(dim=2).values  # (B, M, cc)
+        pooled = self.cylinder(torch.cat([geometry, gather(feat, index)], dim=3)).max(dim=2).values  # (B, M', cc)
+        feat, contacts = own_feat, own
         parts = [feat, pooled]
         if self.surface is not None:
             parts.append(self.surface_features(xyz, contacts, axis))
         two = self.stage_two(torch.cat(parts, dim=2))
         K = cfg.num_approach_bins
         return {
-            "contacts": contacts,
-            "confidence_logit": confidence,
-            "baseline": baseline,
             "width": torch.sigmoid(two[..., 0]) * cfg.max_width,
             "approach_logit": two[..., 1 : 1 + K],
             "depth": torch.sigmoid(two[..., 1 + K :]) * cfg.max_depth,

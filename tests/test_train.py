@@ -99,6 +99,21 @@ def test_surface_pooling_sees_the_points_along_the_axis_and_old_configs_load():
     assert NetworkConfig.from_dict(old).surface_radius == 0.0 and GACGN(NetworkConfig.from_dict(old)).surface is None
 
 
+def test_grasp_heads_on_a_subset_match_the_full_forward():
+    """The backend runs stage two for the target's contacts only: same numbers as for all contacts."""
+    net = GACGN(SMALL).eval()
+    xyz = np.random.default_rng(1).uniform(-0.2, 0.2, (4000, 3)).astype(np.float32) + np.float32([0, 0, 0.8])
+    grouping = collate_groupings([group_cloud(xyz, SMALL)])
+    x = torch.from_numpy(xyz)[None]
+    with torch.no_grad():
+        full = net(x, grouping)
+        contacts, feat = net.encode(x, grouping)
+        select = torch.tensor([[3, 17, 200, 511]])
+        sub = net.grasp_heads(x, contacts, feat, full["baseline"][:, select[0]], select)
+    for key in ("width", "approach_logit", "depth"):
+        torch.testing.assert_close(sub[key], full[key][:, select[0]], atol=1e-5, rtol=1e-5)
+
+
 def test_panda_label_filter():
     widths = np.array([0.05, 0.1])
     depths = np.array([[0.01, 0.06], [0.01, 0.02]])
