@@ -1,11 +1,15 @@
 """Collision checking speed: encode a 20,000-point scene and check 200 gripper poses, per checker, side by side.
 
+The poses are grasp-like (bench_collision.grasp_like_poses): TCPs near object points, approaching
+from above, so that most query points lie near surfaces, as in ProposeGrasps' checks.
+
 Usage: python bench/bench_collision.py [--points 20000] [--poses 200] [--repeats 10] [--out runs/bench/collision.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -17,6 +21,22 @@ from gacgn import synthetic
 from gacgn.backends import default_registry
 from gacgn.grippers import PRESETS
 from gacgn.occupancy import gripper_query_points
+
+
+def grasp_like_poses(object_points: np.ndarray, gripper, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 4, 4) base poses as a grasp check sees them: the TCP (3/4 down the fingers) 0-2 cm from an
+    object point, approaching within 60 degrees of straight down, any roll about the approach."""
+    poses = np.repeat(np.eye(4)[None], count, axis=0)
+    for k in range(count):
+        tilt, azimuth, roll = np.arccos(rng.uniform(0.5, 1.0)), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)
+        a = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)])
+        x = np.cross(a, [0.0, 0.0, 1.0]) if abs(a[2]) < 0.999 else np.array([1.0, 0.0, 0.0])
+        x /= np.linalg.norm(x)
+        x = np.cos(roll) * x + np.sin(roll) * np.cross(a, x)
+        tcp = object_points[rng.integers(len(object_points))] + rng.uniform(0.0, 0.02) * -a
+        poses[k, :3, :3] = np.column_stack([x, np.cross(a, x), a])
+        poses[k, :3, 3] = tcp - a * (gripper.palm_height + 0.75 * gripper.finger_depth)
+    return poses
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,12 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     points = sc.points_world[np.sort(rng.choice(len(sc.points_world), args.points, replace=False))]
     gripper = PRESETS[args.gripper]
-    poses = np.repeat(np.eye(4)[None], args.poses, axis=0)
-    poses[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
-    poses[:, :3, 3] = np.c_[rng.uniform(-0.15, 0.15, (args.poses, 2)), rng.uniform(0.1, 0.25, args.poses)]
+    poses = grasp_like_poses(sc.points_world[sc.labels > 0], gripper, args.poses, rng)
     camera = sc.T_world_camera[:3, 3]
     results = {}
-    for name, checker in default_registry().checkers.items():
+    checkers = dict(default_registry().checkers)
+    if "occupancy" in checkers:  # the same network without the free-space cull, to show what the cull saves
+        checkers["occupancy (no cull)"] = dataclasses.replace(checkers["occupancy"], cull_free_space=False)
+    for name, checker in checkers.items():
         encode, check = [], []
         for _ in range(args.repeats + 1):
             t0 = time.perf_counter()
@@ -50,9 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = {"encode_ms_p50": float(encode_ms), "check_ms_p50": float(check_ms), "total_ms_p50": float(encode_ms + check_ms)}
     query = len(gripper_query_points(gripper, gripper.max_width))
     print(f"{args.points} points, {args.poses} poses of {args.gripper} ({query} occupancy query points each), median of {args.repeats}")
-    print(f"{'checker':12s}{'encode ms':>11s}{'check ms':>10s}{'total ms':>10s}")
+    print(f"{'checker':22s}{'encode ms':>11s}{'check ms':>10s}{'total ms':>10s}")
     for name, r in results.items():
-        print(f"{name:12s}{r['encode_ms_p50']:11.1f}{r['check_ms_p50']:10.1f}{r['total_ms_p50']:10.1f}")
+        print(f"{name:22s}{r['encode_ms_p50']:11.1f}{r['check_ms_p50']:10.1f}{r['total_ms_p50']:10.1f}")
     if "occupancy" not in results:
         print("occupancy: not available (gacgn/weights/gacgn_occupancy.pt is not bundled yet)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
