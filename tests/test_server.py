@@ -164,3 +164,17 @@ def test_concurrent_calls(running_server, table_scene):
 
     with ThreadPoolExecutor(4) as pool:
         assert all(n > 0 for n in pool.map(one, range(4)))
+
+
+def test_healthcheck_command_reports_serving_and_failure(running_server):
+    """`gacgn-healthcheck` (the image's HEALTHCHECK): exit 0 on SERVING, 1 when nothing answers."""
+    import pathlib
+    import subprocess
+    import sys
+
+    exe = pathlib.Path(sys.executable).with_name("gacgn-healthcheck")
+    ok = subprocess.run([str(exe), "--address", f"127.0.0.1:{running_server.port}"], capture_output=True, text=True, timeout=30)
+    assert ok.returncode == 0 and "SERVING" in ok.stdout
+    env = {"GACGN_PORT": "1", "PATH": ""}
+    down = subprocess.run([str(exe), "--timeout", "1"], capture_output=True, text=True, timeout=30, env=env)
+    assert down.returncode == 1 and "localhost:1" in down.stdout and "UNAVAILABLE" in down.stdout
