@@ -117,16 +117,21 @@ def eval_server():
 
 
 def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
-    """A short benchmark through the gRPC client: records, resume, the report and the charts."""
+    """`gacgn-sim-eval run --quick` through the gRPC client (one gripper, two methods, to keep CI short):
+    records, resume, the report and the charts."""
     import json
     import subprocess
     import sys
 
     from gacgn_sim_eval.benchmark import BenchmarkConfig, read_records, run, wilson, write_report
 
-    config = BenchmarkConfig(trials=2, grippers=("panda_large",), methods=("labels_con", "geometric"), workers=1, proposals=10)
+    config = BenchmarkConfig(trials=2, grippers=("panda_large",), methods=("labels_con", "geometric"), workers=1, proposals=20)
     server = f"127.0.0.1:{eval_server.port}"
-    records = run(server, tmp_path, config, progress=False)
+    cli = [sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--quick", "--server", server, "--out", str(tmp_path),
+           "--grippers", "panda_large", "--methods", "labels_con,geometric", "--workers", "1", "--quiet"]
+    done = subprocess.run(cli, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    records = read_records(tmp_path / "trials.jsonl")
     assert {(r["trial"], r["method"]) for r in records} == {(0, "labels_con"), (0, "geometric"), (1, "labels_con"), (1, "geometric")}
     assert all(r["status"] != "error" for r in records), [r.get("reason") for r in records]
     for r in records:
@@ -135,6 +140,7 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
             for g in r["grasps"]:
                 assert g["failure"] in ("", "start_collision", "goal_collision", "unreachable", "slipped", "dropped", "misplaced")
                 assert g["success"] == (g["failure"] == "")
+    assert (tmp_path / "report.md").exists()
     again = run(server, tmp_path, config, progress=False)
     assert len(again) == len(records), "a rerun keeps finished trials and adds none"
     report = write_report(tmp_path, read_records(tmp_path / "trials.jsonl"), config, "test")
