@@ -6,6 +6,7 @@ cached per (gripper, opening). A pose collides when the largest predicted occupa
 query points reaches the threshold chosen on validation data (stored with the weights). Query points
 the camera saw through (more than 1 cm in front of every observed surface near their ray) are free by
 observation and skip the decoder; occluded, unobserved and near-surface points go to the network.
+Observed points inside the gripper's boxes also make a collision (they are what the camera saw).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from gacgn.collision import CollisionResult
+from gacgn.collision import CollisionResult, PointCloudScene
 from gacgn.grippers import GripperSpec
 from gacgn.learned import ModelInfo, sha256_of, viewing_frame
 from gacgn.occupancy_network import ConvOccupancyNetwork, OccupancyConfig
@@ -35,11 +36,13 @@ def gripper_query_points(gripper: GripperSpec, opening: float, spacing: float = 
 
 
 def load_occupancy_network(path: pathlib.Path, device: str = "cpu") -> tuple[ConvOccupancyNetwork, float]:
-    """The network and its decision threshold from a weights file (torch.load with weights_only=True)."""
+    """The network and its collision threshold from a weights file (torch.load with weights_only=True): the one
+    calibrated on ground-truth pose collisions (bench/eval_collision.py --calibrate) when stored, else the
+    occupancy threshold that maximised validation IoU in training."""
     blob = torch.load(path, map_location=device, weights_only=True)
     model = ConvOccupancyNetwork(OccupancyConfig(**blob["config"]))
     model.load_state_dict(blob["state_dict"])
-    return model.eval().to(device), float(blob.get("threshold", 0.5))
+    return model.eval().to(device), float(blob.get("collision_threshold", blob.get("threshold", 0.5)))
 
 
 class OccupancyScene:
@@ -51,7 +54,9 @@ class OccupancyScene:
         self.R = viewing_frame(points_world, self.camera)
         view = (np.asarray(points_world, np.float64) - self.camera) @ self.R
         self.centre = view.mean(axis=0)
+        self.half = 0.5 * checker.model.config.extent
         self.free_space = DepthBuffer(points_world, self.camera, self.R) if checker.cull_free_space else None
+        self.observed = PointCloudScene(points_world, min_points=1, score_points=10) if checker.observed_points else None
         model = checker.model
         if checker.input_points and len(view) > checker.input_points:
             view = view[np.random.default_rng(0).choice(len(view), checker.input_points, replace=False)]
@@ -60,38 +65,58 @@ class OccupancyScene:
             centre = torch.from_numpy(self.centre.astype(np.float32))[None]
             self.planes = model.encode(model.normalise(pts, centre))
 
-    def occupancy(self, points_world: np.ndarray) -> np.ndarray:
-        """Occupancy probability (M,) of world-frame points (M, 3); 0 where the camera saw free space."""
-        model = self.checker.model
-        points_world = np.asarray(points_world, np.float64)
-        out = np.zeros(len(points_world), dtype=np.float32)
-        todo = np.flatnonzero(~self.free_space.is_free(points_world)) if self.free_space is not None else np.arange(len(points_world))
-        if len(todo) == 0:
-            return out
-        view = (points_world[todo] - self.camera) @ self.R
-        with torch.no_grad():
-            q = torch.from_numpy(((view - self.centre) / (0.5 * model.config.extent)).astype(np.float32))[None]
-            out[todo] = torch.sigmoid(model.decode(self.planes, q))[0].numpy()
+    def to_normalised(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (3, 3), b (3,)): normalised network coordinates = world @ A + b."""
+        A = self.R / self.half
+        return A, -(self.camera @ self.R + self.centre) / self.half
+
+    def decode(self, q: np.ndarray) -> np.ndarray:
+        """Occupancy probability (M,) at normalised points q (M, 3) float32; 0 where the camera saw free space."""
+        out = np.zeros(len(q), dtype=np.float32)
+        todo = np.arange(len(q))
+        if self.free_space is not None:
+            todo = np.flatnonzero(~self.free_space.is_free_in_frame(q * np.float32(self.half) + self.centre.astype(np.float32)))
+        if len(todo):
+            with torch.no_grad():
+                out[todo] = torch.sigmoid(self.checker.model.decode(self.planes, torch.from_numpy(q[todo])[None]))[0].numpy()
         return out
 
+    def occupancy(self, points_world: np.ndarray) -> np.ndarray:
+        """Occupancy probability (M,) of world-frame points (M, 3); 0 where the camera saw free space."""
+        A, b = self.to_normalised()
+        return self.decode((np.asarray(points_world, np.float64) @ A + b).astype(np.float32))
+
     def points_in_collision(self, points_world: np.ndarray) -> tuple[bool, float]:
-        """The largest predicted occupancy at (M, 3) points of another body, against the threshold."""
+        """Whether (M, 3) points of another body (the moved target) collide: predicted occupancy at them
+        reaches the threshold, or (observed_points) they cross observed points; and the larger score."""
         if len(points_world) == 0:
             return False, 0.0
         score = float(self.occupancy(points_world).max())
-        return score >= self.checker.threshold, score
+        hit = score >= self.checker.threshold
+        if self.observed is not None:
+            seen_hit, seen_score = self.observed.points_in_collision(points_world)
+            hit, score = hit or seen_hit, max(score, seen_score)
+        return hit, score
 
     def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (len(T),))
         score = np.zeros(len(T), dtype=np.float32)
+        A, b = self.to_normalised()
+        rotations = np.einsum("kji,jl->kil", T[:, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
+        offsets = (T[:, :3, 3] @ A + b).astype(np.float32)
         for value in np.unique(openings):
             sel = np.flatnonzero(openings == value)
-            q = gripper_query_points(gripper, float(value), self.checker.spacing)
-            world = np.einsum("kij,qj->kqi", T[sel, :3, :3], q) + T[sel, None, :3, 3]
-            occ = self.occupancy(world.reshape(-1, 3)).reshape(len(sel), len(q))
+            q = gripper_query_points(gripper, float(value), self.checker.spacing).astype(np.float32)
+            normalised = np.einsum("qj,kjl->kql", q, rotations[sel]) + offsets[sel, None, :]
+            occ = self.decode(normalised.reshape(-1, 3)).reshape(len(sel), len(q))
             score[sel] = occ.max(axis=1)
-        return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
+        hit = score >= self.checker.threshold
+        if self.observed is not None:  # what the camera saw is a fact: observed points inside the gripper collide
+            seen = self.observed.check(T, gripper, openings)
+            hit |= seen.in_collision
+            score = np.maximum(score, seen.score)
+        return CollisionResult(in_collision=hit, score=score)
 
 
 @dataclass
@@ -99,16 +124,20 @@ class OccupancyCollisionChecker:
     """Convolutional occupancy network collision checker."""
 
     weights: pathlib.Path
-    spacing: float = 0.01
-    """Grid spacing of the gripper query points, m."""
+    spacing: float = 0.015
+    """Grid spacing of the gripper query points, m: about the 1.4 cm the network's planes resolve
+    (extent / resolution), at least two points per box side (600 points for the Panda hand)."""
     threshold: float = -1.0
     """Decision threshold on occupancy; -1 takes the one stored with the weights."""
     input_points: int = 10_000
     """Points the encoder sees (a random subset of larger clouds, as in training); 0 keeps all."""
     cull_free_space: bool = True
     """Skip the decoder for query points the camera saw through (gacgn.pointcloud.DepthBuffer): they are free."""
+    observed_points: bool = True
+    """Also reject poses with observed points inside the gripper's boxes (the pointcloud checker's test):
+    the network's 1.4 cm planes blur thin visible geometry that the points show exactly."""
     name: str = "occupancy"
-    description: str = "learned occupancy of the scene, occluded parts included, at points filling the gripper"
+    description: str = "learned occupancy of the scene, occluded parts included, at points filling the gripper, plus the observed points"
     models: tuple[ModelInfo, ...] = field(default=())
 
     def __post_init__(self) -> None:

@@ -132,7 +132,10 @@ class DepthBuffer:
 
     def is_free(self, query: np.ndarray, margin: float = 0.01) -> np.ndarray:
         """(M,) bool: query points (M, 3) at least `margin` metres in front of every observed surface near their ray."""
-        rel = (np.asarray(query, dtype=np.float32) - self.viewpoint.astype(np.float32)) @ self.R.astype(np.float32)
+        return self.is_free_in_frame((np.asarray(query, dtype=np.float32) - self.viewpoint.astype(np.float32)) @ self.R.astype(np.float32), margin)
+
+    def is_free_in_frame(self, rel: np.ndarray, margin: float = 0.01) -> np.ndarray:
+        """is_free for points (M, 3) already in the buffer's frame: (query - viewpoint) @ R."""
         z = rel[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             fij = np.floor((rel[:, :2] / z[:, None] - self.lo) / self.pixel)

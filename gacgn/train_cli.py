@@ -93,7 +93,10 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
         manifest = json.loads((args.data / "manifest.json").read_text()) if (args.data / "manifest.json").exists() else {}
         val, test = summary["val"], summary["test"]
         keys = ("samples", "threshold", "iou", "accuracy", "iou_occluded", "accuracy_occluded", "occupied_fraction")
-        rows = [f"| {k} | {val.get(k, 'n/a')} | {test.get(k, 'n/a')} |" for k in keys]
+        def cell(v: object) -> str:
+            return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+        rows = [f"| {k} | {cell(val.get(k, 'n/a'))} | {cell(test.get(k, 'n/a'))} |" for k in keys]
         card = WEIGHTS_DIR / f"{args.bundle}.md"
         card.write_text("\n".join([
             f"# Model card: {args.bundle}",
@@ -113,6 +116,8 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
             "| metric | val | test |",
             "|---|---|---|",
             *rows,
+            "",
+            f"Loss and validation curves: `{args.out}/loss.png` (copied to docs/figures/occupancy_loss.png for the README).",
             "",
         ]))
         print(f"bundled {target} and {card}")

@@ -57,3 +57,41 @@ def test_learned_grasps_follow_the_gripper(client, wide_scene):
 def test_registry_without_weights_falls_back_to_geometric(tmp_path):
     registry = default_registry(weights_dir=tmp_path)
     assert registry.default_backend == "geometric" and "gacgn" not in registry.backends
+
+
+OCCUPANCY = WEIGHTS_DIR / "gacgn_occupancy.pt"
+
+
+def test_bundled_occupancy_model_is_small_carded_and_calibrated():
+    import torch
+
+    assert OCCUPANCY.exists() and OCCUPANCY.stat().st_size < 20 * 2**20
+    card = OCCUPANCY.with_suffix(".md").read_text()
+    assert sha256_of(OCCUPANCY) in card and "command: `gacgn-train occupancy " in card
+    blob = torch.load(OCCUPANCY, weights_only=True)
+    assert 0.0 < blob["threshold"] < 1.0 and 0.0 < blob["collision_threshold"] < 1.0
+    assert default_registry().checkers["occupancy"].threshold == blob["collision_threshold"]
+
+
+def test_occupancy_is_the_default_checker(client):
+    info = client.server_info()
+    assert [c.name for c in info.collision_checkers if c.is_default] == ["occupancy"]
+    assert any(m.sha256 == sha256_of(OCCUPANCY) for m in info.models)
+
+
+def test_occupancy_checker_sees_occluded_collisions(tmp_path):
+    """A small run of the ground-truth evaluation: the learned checker catches more of the collisions with
+    geometry the camera never saw than the point-cloud checker, and keeps most free poses."""
+    import json
+    import sys
+
+    sys.path.insert(0, str(WEIGHTS_DIR.parents[1] / "bench"))
+    import eval_collision
+
+    assert eval_collision.main(["--scenes", "4", "--poses", "120", "--seed", "0", "--out", str(tmp_path)]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["occluded_collisions"] >= 30
+    occ, pc = metrics["checkers"]["occupancy"], metrics["checkers"]["pointcloud"]
+    assert occ["occluded_recall"] > pc["occluded_recall"] + 0.2
+    assert occ["visible_recall"] >= pc["visible_recall"] - 0.01  # observed points count too
+    assert occ["overall"]["free_rejected"] < 0.3 and occ["overall"]["accuracy"] > pc["overall"]["accuracy"]

@@ -10,6 +10,7 @@ from gacgn_server.app import SERVICE_NAME, create_server, mark_ready
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from gacgn.backends import default_registry
 from gacgn.grippers import PRESETS
 from gacgn.transforms import check_rigid_batch
 from tests.conftest import camera_frame_request
@@ -24,7 +25,7 @@ def test_propose_grasps_camera_frame(client, table_scene):
     target = table_scene.points_world[table_scene.mask(0)]
     dist = np.linalg.norm(grasps.contacts[:, None] - target[None], axis=2).min(axis=1)
     assert dist.max() < 1e-4
-    assert grasps.start_checked and grasps.goal_checked and grasps.collision_checker == "pointcloud"
+    assert grasps.start_checked and grasps.goal_checked and grasps.collision_checker == default_registry().default_checker
     assert grasps.backend == "geometric" and grasps.request_id
     assert set(grasps.timings_ms) >= {"decode", "candidates", "filter", "collision", "encode"}
     assert grasps.rejected["candidates"] >= len(grasps)
@@ -101,7 +102,8 @@ def test_server_info(client):
     names = {b.name for b in info.backends}
     assert "geometric" in names
     assert [b.name for b in info.backends if b.is_default] == ["gacgn" if "gacgn" in names else "geometric"]
-    assert [c.name for c in info.collision_checkers if c.is_default] == ["pointcloud"]
+    checkers = [c.name for c in info.collision_checkers]
+    assert [c.name for c in info.collision_checkers if c.is_default] == ["occupancy" if "occupancy" in checkers else "pointcloud"]
     presets = {p.name: p for p in info.gripper_presets}
     assert set(presets) == set(PRESETS)
     assert presets["robotiq_2f_140"].max_width == pytest.approx(0.14)

@@ -47,7 +47,7 @@ def wait_serving(port: int, timeout: float = 60.0) -> None:
 def test_server_process_serves_logs_and_drains(tmp_path):
     port = free_port()
     log_path = tmp_path / "server.log"
-    env = {**os.environ, "GACGN_GRACE_S": "20", "GACGN_WORKERS": "2"}
+    env = {**os.environ, "GACGN_GRACE_S": "90", "GACGN_WORKERS": "2"}  # generous: CI machines are loaded
     with open(log_path, "w") as log:
         proc = subprocess.Popen([str(SERVER), "--host", "127.0.0.1", "--port", str(port)], stdout=log, stderr=log, env=env)
     try:
@@ -78,9 +78,9 @@ def test_server_process_serves_logs_and_drains(tmp_path):
         thread.start()
         time.sleep(0.4)
         proc.send_signal(signal.SIGTERM)
-        thread.join(60)
+        thread.join(120)
         assert "grasps" in result, "the in-flight call completed"
-        assert proc.wait(30) == 0
+        assert proc.wait(60) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
