@@ -94,8 +94,8 @@ class OccupancyScene:
         score = float(self.occupancy(points_world).max())
         hit = score >= self.checker.threshold
         if self.observed is not None:
-            seen_hit, seen_score = self.observed.points_in_collision(points_world)
-            hit, score = hit or seen_hit, max(score, seen_score)
+            seen_hit, _ = self.observed.points_in_collision(points_world)
+            hit, score = hit or seen_hit, 1.0 if seen_hit else score
         return hit, score
 
     def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
@@ -113,9 +113,9 @@ class OccupancyScene:
             score[sel] = occ.max(axis=1)
         hit = score >= self.checker.threshold
         if self.observed is not None:  # what the camera saw is a fact: observed points inside the gripper collide
-            seen = self.observed.check(T, gripper, openings)
-            hit |= seen.in_collision
-            score = np.maximum(score, seen.score)
+            seen = self.observed.check(T, gripper, openings).in_collision
+            hit |= seen
+            score = np.where(seen, np.float32(1.0), score)  # keeps in_collision == (score >= threshold)
         return CollisionResult(in_collision=hit, score=score)
 
 
