@@ -40,6 +40,7 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
         start = time.perf_counter()
         status = None
         note = ""
+        log.debug("%s request_id=%s started peer=%s", method, request_id, context.peer())
         try:
             if not self.ready.is_set():
                 raise NotReady("the server is loading its models; retry shortly")

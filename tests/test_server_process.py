@@ -23,6 +23,11 @@ from gacgn import synthetic
 SERVER = pathlib.Path(sys.executable).with_name("gacgn-server")
 
 
+def started_calls(log_path: pathlib.Path) -> int:
+    """ProposeGrasps calls the server has logged as started (DEBUG)."""
+    return sum(1 for line in log_path.read_text().splitlines() if "ProposeGrasps request_id=" in line and " started " in line)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -49,7 +54,7 @@ def test_server_process_serves_logs_and_drains(tmp_path):
     log_path = tmp_path / "server.log"
     env = {**os.environ, "GACGN_GRACE_S": "90", "GACGN_WORKERS": "2"}  # generous: CI machines are loaded
     with open(log_path, "w") as log:
-        proc = subprocess.Popen([str(SERVER), "--host", "127.0.0.1", "--port", str(port)], stdout=log, stderr=log, env=env)
+        proc = subprocess.Popen([str(SERVER), "--host", "127.0.0.1", "--port", str(port), "--log-level", "DEBUG"], stdout=log, stderr=log, env=env)
     try:
         wait_serving(port)
         scene = synthetic.table_scene(seed=1, resolution=(400, 300))  # ~84k points: a call of about a second
@@ -76,7 +81,11 @@ def test_server_process_serves_logs_and_drains(tmp_path):
 
         thread = threading.Thread(target=slow_call)
         thread.start()
-        time.sleep(0.4)
+        # SIGTERM once the server has started the call (its DEBUG line), however loaded the machine is.
+        deadline = time.monotonic() + 120
+        while started_calls(log_path) < 2:
+            assert time.monotonic() < deadline, "the slow call never reached the server"
+            time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         thread.join(120)
         assert "grasps" in result, "the in-flight call completed"
@@ -86,6 +95,6 @@ def test_server_process_serves_logs_and_drains(tmp_path):
             proc.kill()
     text = log_path.read_text()
     assert "SERVING" in text and "draining" in text
-    lines = [line for line in text.splitlines() if "ProposeGrasps request_id=" in line]
+    lines = [line for line in text.splitlines() if "ProposeGrasps request_id=" in line and " started " not in line]
     assert len(lines) >= 2 and all(re.search(r"code=OK latency_ms=\d+\.\d", line) for line in lines)
     assert text.index("draining") < text.index(lines[-1]), "the drained call finished after SIGTERM"
