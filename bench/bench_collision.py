@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
             check.append(t2 - t1)
         encode_ms, check_ms = 1e3 * np.median(encode[1:]), 1e3 * np.median(check[1:])
         results[name] = {"encode_ms_p50": float(encode_ms), "check_ms_p50": float(check_ms), "total_ms_p50": float(encode_ms + check_ms)}
-    query = len(gripper_query_points(gripper, gripper.max_width))
+    spacing = getattr(checkers.get("occupancy"), "spacing", 0.015)
+    query = len(gripper_query_points(gripper, gripper.max_width, spacing))
     print(f"{args.points} points, {args.poses} poses of {args.gripper} ({query} occupancy query points each), median of {args.repeats}")
     print(f"{'checker':22s}{'encode ms':>11s}{'check ms':>10s}{'total ms':>10s}")
     for name, r in results.items():
