@@ -51,7 +51,7 @@ def _generate(args: argparse.Namespace) -> int:
 def dataset_stats(root: pathlib.Path, max_samples: int = 300) -> dict:
     """Label counts and width / depth distributions of a dataset (object labels and per-point labels)."""
     widths, depths, positives, points = [], [], [], []
-    for path in sorted((root / "objects").glob("*.npz")):
+    for path in sorted(p for p in (root / "objects").glob("*.npz") if not p.name.startswith(".")):
         labels = GraspLabels.load(path)
         _, _, w, d = labels.directed()
         reachable = np.isfinite(d).any(axis=1)

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gacgn.files import temporary_sibling
 from gacgn.labels import GraspLabels, LabelConfig, generate_labels
 from gacgn.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library
 from gacgn.scene_labels import SceneLabelConfig, assign_point_labels, occupancy_queries, scene_grasp_labels
@@ -88,13 +89,13 @@ def object_pool(config: DatasetConfig) -> list[ObjectSpec]:
 
 
 def _atomic_savez(path: pathlib.Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = temporary_sibling(path, ".npz")
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
 
 
 def _atomic_json(path: pathlib.Path, data) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = temporary_sibling(path)
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
 
@@ -223,7 +224,7 @@ def object_task(spec: ObjectSpec) -> dict:
         labels = generate_labels(model.mesh, config.labels, seed=seed)
         if len(labels) == 0:
             return {**record, "status": "rejected", "reason": f"{spec.object_id}: no antipodal pair found"}
-        tmp = path.with_name(path.name + ".tmp.npz")
+        tmp = temporary_sibling(path, ".npz")
         labels.save(tmp)
         os.replace(tmp, path)
     with np.load(path) as z:

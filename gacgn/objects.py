@@ -27,6 +27,8 @@ import numpy as np
 import pybullet_data
 import trimesh
 
+from gacgn.files import temporary_sibling
+
 PYBULLET_DATA = pathlib.Path(pybullet_data.getDataPath())
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
@@ -325,6 +327,6 @@ def write_collision_obj(model: ObjectModel, path: pathlib.Path) -> None:
         lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in piece.vertices]
         lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in piece.faces]
         offset += len(piece.vertices)
-    tmp = path.with_suffix(".tmp")
+    tmp = temporary_sibling(path)  # workers may build the same object at once
     tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(path)

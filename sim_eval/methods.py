@@ -15,6 +15,7 @@ import numpy as np
 from gacgn_client import GraspPlannerClient
 from gacgn_sim_eval.trial import Observation
 
+from gacgn.files import temporary_sibling
 from gacgn.grippers import PRESETS, GripperSpec
 from gacgn.labels import GraspLabels, LabelConfig, approach_directions, generate_labels
 from gacgn.objects import ObjectModel
@@ -74,7 +75,7 @@ def object_labels(model: ObjectModel, cache: pathlib.Path, num_pairs: int = 5000
     if path.exists():
         return GraspLabels.load(path)
     labels = generate_labels(model.mesh, LabelConfig(num_pairs=num_pairs), seed=0)
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = temporary_sibling(path, ".npz")
     labels.save(tmp)
     tmp.replace(path)
     return labels
