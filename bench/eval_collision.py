@@ -154,10 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         occ = np.concatenate(scores["occupancy"])
         for t in THRESHOLDS:
             r = rates(occ >= t, truth_a)
-            sweep.append({"threshold": float(t), "recall": r["recall"], "occluded_recall": float((occ[occluded_a] >= t).mean()) if occluded_a.any() else float("nan"),
-                          "free_rejected": r["free_rejected"], "accuracy": r["accuracy"], "balanced_accuracy": 0.5 * (r["recall"] + 1.0 - r["free_rejected"])})
-            row = sweep[-1]
-            row["occluded_balanced_accuracy"] = 0.5 * (row["occluded_recall"] + 1.0 - row["free_rejected"])
+            occluded_recall = float((occ[occluded_a] >= t).mean()) if occluded_a.any() else float("nan")
+            kept = 1.0 - r["free_rejected"]
+            sweep.append({"threshold": float(t), "recall": r["recall"], "occluded_recall": occluded_recall, "free_rejected": r["free_rejected"],
+                          "accuracy": r["accuracy"], "balanced_accuracy": 0.5 * (r["recall"] + kept), "occluded_balanced_accuracy": 0.5 * (occluded_recall + kept)})
         metrics["occupancy_sweep"] = sweep
         if args.calibrate:
             best = max(sweep, key=lambda row: row["occluded_balanced_accuracy"])

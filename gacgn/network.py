@@ -247,16 +247,15 @@ class GACGN(nn.Module):
             own_feat = gather(feat, select[..., None])[:, :, 0]
         else:
             own, own_feat = contacts, feat
-        index = self.cylinder_index(contacts, axis, own if select is not None else None, select)  # (B, M', S*k)
+        index = self.cylinder_index(contacts, axis, own, select)  # (B, M', S*k)
         rel = gather(contacts, index) - own[:, :, None, :]  # (B, M', S*k, 3)
         along = (rel * axis[:, :, None, :]).sum(dim=3, keepdim=True)
         radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
         geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
         pooled = self.cylinder(torch.cat([geometry, gather(feat, index)], dim=3)).max(dim=2).values  # (B, M', cc)
-        feat, contacts = own_feat, own
-        parts = [feat, pooled]
+        parts = [own_feat, pooled]
         if self.surface is not None:
-            parts.append(self.surface_features(xyz, contacts, axis))
+            parts.append(self.surface_features(xyz, own, axis))
         two = self.stage_two(torch.cat(parts, dim=2))
         K = cfg.num_approach_bins
         return {
