@@ -99,24 +99,45 @@ class OccupancyScene:
         return hit, score
 
     def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
+        """Collision of the gripper at poses T_world_base (K, 4, 4), fingers at `opening` (m, scalar or (K,)).
+
+        Cheapest test first: poses with observed points inside the gripper collide (score 1) and skip the
+        network; the others decode a coarse quarter of their query points, and only those still below the
+        threshold decode the rest. in_collision is exactly that of decoding every point; the score of a
+        network collision is the largest occupancy found before the decision (>= threshold)."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (len(T),))
         score = np.zeros(len(T), dtype=np.float32)
-        A, b = self.to_normalised()
-        rotations = np.einsum("kji,jl->kil", T[:, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
-        offsets = (T[:, :3, 3] @ A + b).astype(np.float32)
-        for value in np.unique(openings):
-            sel = np.flatnonzero(openings == value)
-            q = gripper_query_points(gripper, float(value), self.checker.spacing).astype(np.float32)
-            normalised = np.einsum("qj,kjl->kql", q, rotations[sel]) + offsets[sel, None, :]
-            occ = self.decode(normalised.reshape(-1, 3)).reshape(len(sel), len(q))
-            score[sel] = occ.max(axis=1)
-        hit = score >= self.checker.threshold
+        todo = np.arange(len(T))
         if self.observed is not None:  # what the camera saw is a fact: observed points inside the gripper collide
             seen = self.observed.check(T, gripper, openings).in_collision
-            hit |= seen
-            score = np.where(seen, np.float32(1.0), score)  # keeps in_collision == (score >= threshold)
-        return CollisionResult(in_collision=hit, score=score)
+            score[seen] = 1.0
+            todo = np.flatnonzero(~seen)
+        A, b = self.to_normalised()
+        rotations = np.einsum("kji,jl->kil", T[todo, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
+        offsets = (T[todo, :3, 3] @ A + b).astype(np.float32)
+        for value in np.unique(openings[todo]):
+            sel = np.flatnonzero(openings[todo] == value)
+            q = gripper_query_points(gripper, float(value), self.checker.spacing).astype(np.float32)
+            score[todo[sel]] = self._max_occupancy(q, rotations[sel], offsets[sel])
+        return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
+
+    def _max_occupancy(self, q: np.ndarray, rotations: np.ndarray, offsets: np.ndarray, stride: int = 4) -> np.ndarray:
+        """(K,) largest occupancy over query points q (Q, 3, base frame) at K poses (rotations (K, 3, 3) and
+        offsets (K, 3): base frame -> normalised), coarse to fine: every stride-th point first, the rest only
+        for poses still below the threshold."""
+        coarse = np.zeros(len(q), dtype=bool)
+        coarse[::stride] = True
+        out = np.zeros(len(rotations), dtype=np.float32)
+        pending = np.arange(len(rotations))
+        for part in (q[coarse], q[~coarse]):
+            if not len(pending) or not len(part):
+                break
+            normalised = np.einsum("qj,kjl->kql", part, rotations[pending]) + offsets[pending, None, :]
+            occ = self.decode(normalised.reshape(-1, 3)).reshape(len(pending), len(part)).max(axis=1)
+            out[pending] = np.maximum(out[pending], occ)
+            pending = pending[out[pending] < self.checker.threshold]
+        return out
 
 
 @dataclass

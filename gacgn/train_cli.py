@@ -18,6 +18,8 @@ import shlex
 import shutil
 import sys
 
+import torch
+
 from gacgn.learned import WEIGHTS_DIR, sha256_of
 from gacgn.network import NetworkConfig, parameter_count
 from gacgn.train_grasp import TrainConfig, train
@@ -124,6 +126,16 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
     return 0
 
 
+def _network_of(weights: pathlib.Path) -> NetworkConfig:
+    """The NetworkConfig saved in grasp weights (a `torch.save` dict with a "config" entry)."""
+    if not weights.is_file():
+        raise SystemExit(f"--network-like: no weights file at {weights}")
+    blob = torch.load(weights, map_location="cpu", weights_only=True)
+    if "config" not in blob:
+        raise SystemExit(f"--network-like: {weights} holds no network config (not grasp weights)")
+    return NetworkConfig.from_dict(blob["config"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gacgn-train", description="train GACGN models")
     sub = parser.add_subparsers(dest="model", required=True)
@@ -139,6 +151,12 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--seed", type=int, default=base.seed)
     g.add_argument("--validate-every", type=int, default=base.validate_every)
     g.add_argument("--bundle", default="", help="copy the weights to gacgn/weights/NAME.pt with a model card")
+    g.add_argument(
+        "--network-like",
+        type=pathlib.Path,
+        default=None,
+        help="train the architecture saved in these weights (e.g. gacgn/weights/gacgn_grasp.pt) instead of the default",
+    )
     g.add_argument("--quiet", action="store_true")
     o = sub.add_parser("occupancy", help="the occupancy network (learned collision checker)")
     o.add_argument("--data", required=True, type=pathlib.Path)
@@ -162,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         validate_every=args.validate_every,
     )
-    summary = train(args.data, args.out, NetworkConfig(), config, progress=not args.quiet)
+    network = NetworkConfig() if args.network_like is None else _network_of(args.network_like)
+    summary = train(args.data, args.out, network, config, progress=not args.quiet)
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:
         target, command = _bundle(args, argv)

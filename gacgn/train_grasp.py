@@ -249,7 +249,7 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
     bar = tqdm(total=config.max_steps, initial=step, desc="train grasp", disable=not progress)
     t_start = time.perf_counter() - elapsed
     while step < config.max_steps and (time.perf_counter() - t_start) < budget:
-        lr = set_cosine_lr(optimizer, config.learning_rate, (time.perf_counter() - t_start) / budget)
+        lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
         picks = rng.choice(len(train_paths), config.batch_size)
         batch = collate([prepare_sample(train_paths[i], net, config, rng, augment=True) for i in picks])
         # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
@@ -299,7 +299,8 @@ def resume(path: pathlib.Path, model: torch.nn.Module, optimizer: torch.optim.Op
 
 
 def set_cosine_lr(optimizer: torch.optim.Optimizer, base: float, progress: float) -> float:
-    """Cosine decay over the time budget (progress in [0, 1]), floored at 2 % of base; returns the rate."""
+    """Cosine decay over the budget (progress in [0, 1]: the larger of the time and step fractions used),
+    floored at 2 % of base; returns the rate."""
     lr = max(base * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))), 0.02 * base)
     for group in optimizer.param_groups:
         group["lr"] = lr

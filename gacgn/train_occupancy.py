@@ -126,7 +126,7 @@ def train(data: pathlib.Path, out: pathlib.Path, model_config: OccupancyConfig =
     bar = tqdm(total=config.max_steps, initial=step, desc="train occupancy", disable=not progress)
     metrics_path = out / "metrics.jsonl"
     while step < config.max_steps and time.perf_counter() - t_start < budget:
-        lr = set_cosine_lr(optimizer, config.learning_rate, (time.perf_counter() - t_start) / budget)
+        lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
         items = [prepare(train_paths[i], config, model_config, rng, augment=True) for i in rng.choice(len(train_paths), config.batch_size)]
         pts = torch.from_numpy(np.stack([it["points"] for it in items])).to(device)
         q = torch.from_numpy(np.stack([it["queries"] for it in items])).to(device)

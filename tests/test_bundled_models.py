@@ -95,3 +95,33 @@ def test_occupancy_checker_sees_occluded_collisions(tmp_path):
     assert occ["occluded_recall"] > pc["occluded_recall"] + 0.2
     assert occ["visible_recall"] >= pc["visible_recall"] - 0.01  # observed points count too
     assert occ["overall"]["free_rejected"] < 0.3 and occ["overall"]["accuracy"] > pc["overall"]["accuracy"]
+
+
+def test_occupancy_check_decides_as_decoding_every_query_point():
+    """The checker's shortcuts (observed points first, coarse query points before the rest, free-space cull)
+    give exactly the decisions of decoding all of a pose's query points and adding the observed-point test."""
+    import sys
+
+    from gacgn.occupancy import gripper_query_points
+
+    sys.path.insert(0, str(WEIGHTS_DIR.parents[1] / "bench"))
+    from bench_collision import grasp_like_poses
+
+    sc = synthetic.table_scene(seed=1, resolution=(120, 90))
+    checker = default_registry().checkers["occupancy"]
+    gripper = PRESETS["panda"]
+    model = checker.encode(sc.points_world, sc.T_world_camera[:3, 3])
+    poses = grasp_like_poses(sc.points_world[sc.labels > 0], gripper, 60, np.random.default_rng(1))
+    poses[:10, 2, 3] += 0.3  # some poses well above the table: free
+    openings = np.where(np.arange(60) % 2 == 0, gripper.max_width, 0.05)
+    result = model.check(poses, gripper, openings)
+
+    expected = np.zeros(len(poses), dtype=bool)
+    for k, (T, opening) in enumerate(zip(poses, openings, strict=True)):
+        q = gripper_query_points(gripper, float(opening), checker.spacing)
+        occupancy = model.occupancy(q @ T[:3, :3].T + T[:3, 3]).max()
+        expected[k] = occupancy >= checker.threshold
+    expected |= model.observed.check(poses, gripper, openings).in_collision
+    assert 0 < expected.sum() < len(poses), "the poses mix free and colliding ones"
+    np.testing.assert_array_equal(result.in_collision, expected)
+    assert np.all(result.score[expected] >= checker.threshold) and np.all(result.score[~expected] < checker.threshold)

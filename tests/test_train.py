@@ -57,6 +57,22 @@ def test_weights_load_with_weights_only(trained):
     assert NetworkConfig.from_dict(blob["config"]) == SMALL
 
 
+def test_learning_rate_anneals_over_a_step_budget(trained):
+    _, out, config, _ = trained
+    lr = [json.loads(line)["lr"] for line in (out / "metrics.jsonl").read_text().splitlines()][:3]
+    assert lr[0] == pytest.approx(config.learning_rate)
+    assert lr[2] == pytest.approx(0.25 * config.learning_rate, rel=0.02)  # 2 of 3 steps done: cos(2 pi / 3)
+
+
+def test_train_cli_takes_the_architecture_of_saved_weights(trained, tmp_path):
+    from gacgn.train_cli import _network_of
+
+    _, out, _, _ = trained
+    assert _network_of(out / "weights.pt") == SMALL
+    with pytest.raises(SystemExit, match="--network-like: no weights file"):
+        _network_of(tmp_path / "missing.pt")
+
+
 def test_learned_backend_plans_on_the_target(trained):
     _, out, _, _ = trained
     generator = LearnedGraspGenerator(out / "weights.pt")
