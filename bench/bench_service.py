@@ -1,12 +1,14 @@
 """ProposeGrasps latency over gRPC vs in-process, and throughput with concurrent clients.
 
-Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend gacgn,geometric] [--out FILE]
+Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend gacgn,geometric] [--move DX,DY,YAW] [--out FILE]
 
 Starts `gacgn-server` on loopback in its own process, then, interleaving the two
 so that machine noise hits both alike, times the same request (same scene,
 gripper and seed) through the Python client and as a direct call of
-gacgn.planner.plan_grasps in this process. Prints the figures side by side and
-writes them as JSON.
+gacgn.planner.plan_grasps in this process. The request is a pick-and-place task: the
+target (a 12 x 5 x 5 cm box) is to be moved on the table by --move (start and goal checks both
+run). Prints the figures side by side, with the grasps returned and the server's stage timings,
+and writes them as JSON.
 """
 
 from __future__ import annotations
@@ -72,6 +74,15 @@ def percentiles(samples: list[float]) -> dict[str, float]:
     return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)), "mean_ms": float(a.mean())}
 
 
+def planar_move(centre: np.ndarray, dx: float, dy: float, yaw_deg: float) -> np.ndarray:
+    """T_target (4, 4), world frame: rotate by yaw_deg about the vertical through centre (3,), then shift by (dx, dy) m."""
+    c, s = np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg))
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = centre - T[:3, :3] @ centre + np.array([dx, dy, 0.0])
+    return T
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=20_000, help="scene size")
@@ -81,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         "--backend", default="", help="backends, comma-separated, timed side by side (default: every one the server has)"
     )
     parser.add_argument("--gripper", default="panda")
+    parser.add_argument(
+        "--move", default="-0.15,-0.15,30", help="T_target: the target's planar move DX,DY (m) and yaw (deg) about its centre"
+    )
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/service.json"))
     args = parser.parse_args(argv)
 
@@ -95,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     checker = registry.checker("")
     gripper = PRESETS[args.gripper]
     options = PlanOptions(max_grasps=20, seed=0)
+    T_target = planar_move(sc.meshes[0].centroid, *(float(v) for v in args.move.split(",")))
     points_world = (points_camera.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]).astype(np.float32)
 
     proc, port = start_server(backends[0])
@@ -106,11 +121,17 @@ def main(argv: list[str] | None = None) -> int:
 
             def in_process(generator=generator) -> int:
                 scene = Scene.create(points_world, mask, T_world_camera[:3, 3])
-                return len(plan_grasps(scene, np.eye(4), gripper, generator, checker, options).grasps)
+                return len(plan_grasps(scene, T_target, gripper, generator, checker, options).grasps)
 
             def over_grpc(client, backend=backend):
                 return client.propose_grasps(
-                    points_camera, mask, gripper=args.gripper, camera_pose=T_world_camera, seed=0, backend=backend
+                    points_camera,
+                    mask,
+                    gripper=args.gripper,
+                    camera_pose=T_world_camera,
+                    T_target=T_target,
+                    seed=0,
+                    backend=backend,
                 )
 
             with GraspPlannerClient(target, timeout=300) as client:
@@ -177,10 +198,14 @@ def main(argv: list[str] | None = None) -> int:
         "gripper": args.gripper,
         "points": args.points,
         "repeats": args.repeats,
+        "move": args.move,
         "backends": results,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
     }
-    print(f"ProposeGrasps, {args.points} points, gripper={args.gripper}, {args.repeats} calls per path and backend")
+    print(
+        f"ProposeGrasps, {args.points} points, gripper={args.gripper}, move {args.move} (dx, dy m, yaw deg), "
+        f"{args.repeats} calls per path and backend"
+    )
     print(f"{'backend':12s}{'path':18s}{'p50 ms':>9s}{'p95 ms':>9s}{'mean ms':>9s}")
     for backend, r in results.items():
         for name, key in (("in-process", "in_process"), ("gRPC (loopback)", "grpc")):
@@ -194,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['grpc_transport_ms_p50']:9.1f} ms {100 * r['grpc_transport_fraction_p50']:4.1f}%"
             f"{rps[0]:8.2f} r/s{rps[1]:8.2f} r/s{r['server_peak_rss_mb']:7.0f} MB"
         )
+    print(f"{'backend':12s}{'grasps':>7s}  server stage ms (last call)")
+    for backend, r in results.items():
+        stages = "  ".join(f"{k} {v:.0f}" for k, v in r["server_stage_ms_last"].items())
+        print(f"{backend:12s}{r['grasps_returned']:7d}  {stages}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2))
