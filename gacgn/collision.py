@@ -59,7 +59,7 @@ class PointCloudScene:
         self.score_points = score_points
 
     def count_inside(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> np.ndarray:
-        """Number of points inside the gripper at each pose, (K,) int64."""
+        """Number of points inside the gripper (its boxes and body mesh) at each pose, (K,) int64."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
@@ -83,6 +83,8 @@ class PointCloudScene:
             inside = np.zeros(len(local), dtype=bool)
             for lo, hi in boxes:
                 inside |= np.all((local > lo) & (local < hi), axis=1)
+            if gripper.body_mesh is not None:
+                inside |= gripper.body_mesh.contains(local)
             counts[sel] = np.bincount(pose_idx[inside], minlength=len(sel))
         return counts
 

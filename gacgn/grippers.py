@@ -7,6 +7,9 @@ the palm face z = palm_height to the fingertips z = palm_height + finger_depth,
 their inner faces at x = +-opening / 2. The grasp (TCP) frame has the same axes
 and sits at the midpoint of the two contacts, `tcp_offset(d)` in front of the base.
 
+An optional `body_mesh` (gacgn.gripper_mesh.BodyMesh, base frame) adds rigid geometry the boxes do not
+cover (a wrist camera, the real palm shape); the collision checkers test it with the boxes.
+
 The simulator's gripper models (sim_eval) are generated from PRESETS, so the
 simulated and the requested gripper never disagree.
 """
@@ -19,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gacgn.errors import InvalidInput
+from gacgn.gripper_mesh import BodyMesh
 
 CONTACT_FRACTIONS = (0.75, 0.9)
 """Insertions tried in turn: contacts at this fraction of the finger depth from the palm face (or
@@ -47,11 +51,15 @@ class GripperSpec:
     """Palm size along y."""
     palm_height: float
     """Palm size along z: base (flange) to palm face."""
+    body_mesh: BodyMesh | None = None
+    """Optional closed mesh rigidly attached to the base (base frame), checked with the boxes. To let it
+    replace the palm box, make palm_width and palm_depth a few millimetres (palm_height still places the
+    fingers)."""
 
     def validate(self, field: str = "gripper") -> GripperSpec:
         """Check every size is finite and positive (min_width >= 0) and min_width <= max_width. Returns self."""
         for f in dataclasses.fields(self):
-            if f.name == "name":
+            if f.name in ("name", "body_mesh"):  # a BodyMesh is validated when created
                 continue
             value = getattr(self, f.name)
             if not np.isfinite(value):
@@ -102,12 +110,14 @@ class GripperSpec:
         """Centre (3,) in the base frame and radius (m) of a sphere containing the gripper at `opening`."""
         boxes = self.boxes(opening)
         lo, hi = boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)
+        if self.body_mesh is not None:
+            lo, hi = np.minimum(lo, self.body_mesh.bounds[0]), np.maximum(hi, self.body_mesh.bounds[1])
         centre = 0.5 * (lo + hi)
         return centre, float(np.linalg.norm(hi - centre))
 
     def as_dict(self) -> dict[str, float | str]:
-        """All fields by name."""
-        return dataclasses.asdict(self)
+        """The name and the box sizes by field name (the body mesh, if any, is left out)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "body_mesh"}
 
 
 # The Panda hand's sizes come from pybullet_data's franka_panda model (palm face at z = 0.066,

@@ -1,8 +1,8 @@
 """The learned collision checker: gripper query points decoded by the occupancy network.
 
 Gripper query points (base frame, metres) fill the finger and palm boxes of a GripperSpec on a
-regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side),
-cached per (gripper, opening). A pose collides when the largest predicted occupancy over its
+regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side), and
+its optional body mesh (grid points inside plus surface samples), cached per (gripper, opening). A pose collides when the largest predicted occupancy over its
 query points reaches the threshold chosen on validation data (stored with the weights). Query points
 the camera saw through (more than 1 cm in front of every observed surface near their ray) are free by
 observation and skip the decoder; occluded, unobserved and near-surface points go to the network.
@@ -27,11 +27,14 @@ from gacgn.pointcloud import DepthBuffer
 
 @functools.lru_cache(maxsize=64)
 def gripper_query_points(gripper: GripperSpec, opening: float, spacing: float = 0.01) -> np.ndarray:
-    """(Q, 3) points on and inside the gripper's boxes at `opening` (m), base frame, about `spacing` apart."""
+    """(Q, 3) points on and inside the gripper's boxes at `opening` (m), base frame, about `spacing` apart,
+    then those filling its body mesh if it has one (gacgn.gripper_mesh.BodyMesh.query_points)."""
     out = []
     for lo, hi in gripper.boxes(float(opening)):
         axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / spacing)) + 1)) for a, b in zip(lo, hi, strict=True)]
         out.append(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3))
+    if gripper.body_mesh is not None:
+        out.append(gripper.body_mesh.query_points(spacing))
     return np.concatenate(out)
 
 

@@ -15,6 +15,7 @@ from gacgn_server.errors import LimitExceeded
 
 from gacgn.collision import CollisionResult
 from gacgn.errors import InvalidInput
+from gacgn.gripper_mesh import BodyMesh
 from gacgn.grippers import GripperSpec, preset
 from gacgn.planner import PlanOptions, PlanResult, Scene
 from gacgn.transforms import check_rigid, check_rigid_batch, transform_points
@@ -62,11 +63,17 @@ def decode_gripper(gripper: pb.Gripper) -> GripperSpec:
         return preset(gripper.preset, "gripper.preset")
     spec = gripper.spec
     values = {name: float(getattr(spec, name)) for name in codec.GRIPPER_FIELDS}
-    return GripperSpec(name=spec.name or "custom", **values).validate("gripper.spec")
+    body = None
+    if spec.HasField("body_mesh"):
+        body = BodyMesh.create(*codec.decode_mesh(spec.body_mesh, "gripper.spec.body_mesh"), "gripper.spec.body_mesh")
+    return GripperSpec(name=spec.name or "custom", **values, body_mesh=body).validate("gripper.spec")
 
 
 def encode_gripper(gripper: GripperSpec) -> pb.GripperSpec:
-    return pb.GripperSpec(**gripper.as_dict())
+    message = pb.GripperSpec(**gripper.as_dict())
+    if gripper.body_mesh is not None:
+        message.body_mesh.CopyFrom(codec.encode_mesh(gripper.body_mesh.vertices, gripper.body_mesh.faces))
+    return message
 
 
 def _decode_cloud(request, config: ServerConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -46,3 +46,52 @@ def test_invalid_specs_name_the_field():
     with pytest.raises(InvalidInput) as e:
         preset("shadow_hand")
     assert e.value.reason == "UNKNOWN_PRESET"
+
+
+def wrist_camera(gripper=PRESETS["panda"]):
+    """A 4 x 6 x 3 cm box mesh beside the palm (base frame), where no gripper box reaches."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.04, 0.06, 0.03))
+    box.apply_translation((0.0, 0.5 * gripper.palm_depth + 0.03, 0.03))
+    return box
+
+
+def test_body_mesh_adds_geometry_beside_the_boxes():
+    from gacgn.gripper_mesh import BodyMesh
+    from gacgn.occupancy import gripper_query_points
+
+    g = PRESETS["panda"]
+    cam = wrist_camera(g)
+    body = BodyMesh.create(cam.vertices, cam.faces[:, ::-1])  # reversed winding is repaired
+    assert body.mesh.volume == pytest.approx(0.04 * 0.06 * 0.03)
+    spec = dataclasses.replace(g, body_mesh=body).validate()
+    assert spec.as_dict() == g.as_dict(), "as_dict keeps the box sizes only"
+    inside = body.contains(np.array([[0.0, 0.0615, 0.03], [0.0, 0.0, 0.03], [0.0, 0.0615, 0.05]]))
+    assert inside.tolist() == [True, False, False]
+    q_boxes, q_all = gripper_query_points(g, 0.08, 0.015), gripper_query_points(spec, 0.08, 0.015)
+    extra = q_all[len(q_boxes):]
+    assert len(extra) >= 8 and np.all((extra >= cam.bounds[0] - 1e-9) & (extra <= cam.bounds[1] + 1e-9))
+    centre, radius = spec.bounding_radius(0.08)
+    assert np.linalg.norm(cam.vertices - centre, axis=1).max() <= radius + 1e-12
+
+
+def test_invalid_body_meshes_name_the_field():
+    import trimesh
+
+    from gacgn.gripper_mesh import BodyMesh
+
+    cam = wrist_camera()
+    cases = [
+        (cam.vertices[:, :2], cam.faces, "body_mesh.vertices", "BAD_SHAPE"),
+        (np.where(np.arange(len(cam.vertices))[:, None] == 0, np.nan, cam.vertices), cam.faces, "body_mesh.vertices", "NON_FINITE"),
+        (cam.vertices * 1000.0, cam.faces, "body_mesh.vertices", "SIZE_TOO_LARGE"),
+        (cam.vertices, cam.faces + len(cam.vertices), "body_mesh.triangles", "INDEX_OUT_OF_RANGE"),
+        (cam.vertices, cam.faces[:-2], "body_mesh", "NOT_WATERTIGHT"),
+    ]
+    sphere = trimesh.creation.icosphere(subdivisions=6)
+    cases.append((sphere.vertices * 0.05, sphere.faces, "body_mesh.triangles", "TOO_MANY_TRIANGLES"))
+    for vertices, faces, field, reason in cases:
+        with pytest.raises(InvalidInput) as e:
+            BodyMesh.create(vertices, faces)
+        assert (e.value.field, e.value.reason) == (field, reason)

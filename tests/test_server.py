@@ -96,6 +96,28 @@ def test_check_collision_agrees_with_geometry(client, table_scene):
     assert ignored.in_collision.tolist() == [False]
 
 
+def test_body_mesh_collides_where_the_boxes_do_not(client, table_scene):
+    """A wrist camera beside the palm (a closed mesh sent with the gripper): a pose whose fingers and palm
+    clear an object but whose camera goes through it collides with both checkers, only with the mesh."""
+    from tests.test_grippers import wrist_camera
+
+    g = PRESETS["panda"]
+    camera = wrist_camera(g)
+    pose = np.eye(4)
+    pose[:3, 3] = (0.3, 0.3, 0.2)
+    rng = np.random.default_rng(0)
+    centre = pose[:3, 3] + camera.centroid
+    blob = centre + rng.uniform(-0.008, 0.008, (300, 3))  # observed points inside the camera's volume
+    points = np.concatenate([table_scene.points_world, blob]).astype(np.float32)
+    spec = {**g.as_dict(), "name": "panda_with_camera", "body_mesh": camera}
+    for checker in ("pointcloud", "occupancy"):
+        kwargs = dict(camera_pose=table_scene.T_world_camera, points_in_world=True, collision_checker=checker)
+        plain = client.check_collision(points, pose[None], g.as_dict(), **kwargs)
+        with_mesh = client.check_collision(points, pose[None], spec, **kwargs)
+        assert plain.in_collision.tolist() == [False], checker
+        assert with_mesh.in_collision.tolist() == [True], checker
+
+
 def test_server_info(client):
     info = client.server_info()
     assert info.version

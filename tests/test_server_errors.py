@@ -168,6 +168,21 @@ def test_gripper_non_positive_size(running_server):
     assert_error(call_error(running_server, "ProposeGrasps", request), INVALID, "gripper.spec.finger_depth", "NON_POSITIVE_SIZE")
 
 
+def test_bad_body_meshes(running_server):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.04, 0.06, 0.03))
+    open_box = _spec()
+    open_box.spec.body_mesh.CopyFrom(pb.Mesh(vertices=box.vertices.ravel().tolist(), triangles=box.faces[:-2].ravel().tolist()))
+    ragged = _spec()
+    ragged.spec.body_mesh.CopyFrom(pb.Mesh(vertices=[0.0] * 10, triangles=[0, 1, 2]))
+    for gripper, field, reason in (
+        (open_box, "gripper.spec.body_mesh", "NOT_WATERTIGHT"),
+        (ragged, "gripper.spec.body_mesh.vertices", "BAD_SHAPE"),
+    ):
+        assert_error(call_error(running_server, "ProposeGrasps", propose_request(gripper=gripper)), INVALID, field, reason)
+
+
 def test_unknown_preset(running_server):
     request = propose_request(gripper=pb.Gripper(preset="barrett_hand"))
     err = call_error(running_server, "ProposeGrasps", request)

@@ -72,7 +72,10 @@ class CollisionCheck:
 
 
 def gripper_message(gripper: str | dict | pb.GripperSpec | pb.Gripper) -> pb.Gripper:
-    """A pb.Gripper from a preset name, a dict of GripperSpec fields (metres) or a GripperSpec message."""
+    """A pb.Gripper from a preset name, a dict of GripperSpec fields (metres) or a GripperSpec message.
+
+    A dict may carry "body_mesh": a closed mesh in the gripper's base frame, as a (vertices (V, 3),
+    triangles (F, 3)) pair or any object with `vertices` and `faces` (e.g. a trimesh.Trimesh)."""
     if isinstance(gripper, pb.Gripper):
         return gripper
     if isinstance(gripper, str):
@@ -80,10 +83,17 @@ def gripper_message(gripper: str | dict | pb.GripperSpec | pb.Gripper) -> pb.Gri
     if isinstance(gripper, pb.GripperSpec):
         return pb.Gripper(spec=gripper)
     if isinstance(gripper, dict):
-        unknown = set(gripper) - set(codec.GRIPPER_FIELDS) - {"name"}
+        fields = dict(gripper)
+        body = fields.pop("body_mesh", None)
+        unknown = set(fields) - set(codec.GRIPPER_FIELDS) - {"name"}
         if unknown:
-            raise ValueError(f"unknown gripper fields {sorted(unknown)}; known: {list(codec.GRIPPER_FIELDS)}")
-        return pb.Gripper(spec=pb.GripperSpec(**gripper))
+            known = [*codec.GRIPPER_FIELDS, "name", "body_mesh"]
+            raise ValueError(f"unknown gripper fields {sorted(unknown)}; known: {known}")
+        spec = pb.GripperSpec(**fields)
+        if body is not None:
+            vertices, triangles = (body.vertices, body.faces) if hasattr(body, "faces") else body
+            spec.body_mesh.CopyFrom(codec.encode_mesh(vertices, triangles))
+        return pb.Gripper(spec=spec)
     raise TypeError(f"gripper must be a preset name, a dict or a GripperSpec, got {type(gripper).__name__}")
 
 

@@ -130,6 +130,28 @@ def decode_vector(vector: pb.Vector3) -> np.ndarray:
     return np.array([vector.x, vector.y, vector.z], dtype=np.float64)
 
 
+def encode_mesh(vertices: np.ndarray, triangles: np.ndarray) -> pb.Mesh:
+    """A Mesh from vertices (V, 3) in metres and triangles (F, 3) of vertex indices."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(triangles)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"mesh needs vertices (V, 3) and triangles (F, 3), got {v.shape} and {f.shape}")
+    if f.size and f.min() < 0:
+        raise ValueError("triangle indices must be >= 0")
+    return pb.Mesh(vertices=v.ravel().tolist(), triangles=f.astype(np.int64).ravel().tolist())
+
+
+def decode_mesh(mesh: pb.Mesh, field: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float64 m, triangles (F, 3) int64) of a Mesh; raises CodecError naming `field`."""
+    if len(mesh.vertices) % 3:
+        raise CodecError(f"{field}.vertices", f"{len(mesh.vertices)} values is not a multiple of 3", "BAD_SHAPE")
+    if len(mesh.triangles) % 3:
+        raise CodecError(f"{field}.triangles", f"{len(mesh.triangles)} indices is not a multiple of 3", "BAD_SHAPE")
+    vertices = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
+    triangles = np.asarray(mesh.triangles, dtype=np.int64).reshape(-1, 3)
+    return vertices, triangles
+
+
 GRIPPER_FIELDS = (
     "finger_depth",
     "min_width",

@@ -83,7 +83,7 @@ class Vector3(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
 
 class GripperSpec(_message.Message):
-    __slots__ = ("name", "finger_depth", "min_width", "max_width", "finger_width", "finger_thickness", "palm_width", "palm_depth", "palm_height")
+    __slots__ = ("name", "finger_depth", "min_width", "max_width", "finger_width", "finger_thickness", "palm_width", "palm_depth", "palm_height", "body_mesh")
     NAME_FIELD_NUMBER: _ClassVar[int]
     FINGER_DEPTH_FIELD_NUMBER: _ClassVar[int]
     MIN_WIDTH_FIELD_NUMBER: _ClassVar[int]
@@ -93,6 +93,7 @@ class GripperSpec(_message.Message):
     PALM_WIDTH_FIELD_NUMBER: _ClassVar[int]
     PALM_DEPTH_FIELD_NUMBER: _ClassVar[int]
     PALM_HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    BODY_MESH_FIELD_NUMBER: _ClassVar[int]
     name: str
     finger_depth: float
     min_width: float
@@ -102,7 +103,16 @@ class GripperSpec(_message.Message):
     palm_width: float
     palm_depth: float
     palm_height: float
-    def __init__(self, name: _Optional[str] = ..., finger_depth: _Optional[float] = ..., min_width: _Optional[float] = ..., max_width: _Optional[float] = ..., finger_width: _Optional[float] = ..., finger_thickness: _Optional[float] = ..., palm_width: _Optional[float] = ..., palm_depth: _Optional[float] = ..., palm_height: _Optional[float] = ...) -> None: ...
+    body_mesh: Mesh
+    def __init__(self, name: _Optional[str] = ..., finger_depth: _Optional[float] = ..., min_width: _Optional[float] = ..., max_width: _Optional[float] = ..., finger_width: _Optional[float] = ..., finger_thickness: _Optional[float] = ..., palm_width: _Optional[float] = ..., palm_depth: _Optional[float] = ..., palm_height: _Optional[float] = ..., body_mesh: _Optional[_Union[Mesh, _Mapping]] = ...) -> None: ...
+
+class Mesh(_message.Message):
+    __slots__ = ("vertices", "triangles")
+    VERTICES_FIELD_NUMBER: _ClassVar[int]
+    TRIANGLES_FIELD_NUMBER: _ClassVar[int]
+    vertices: _containers.RepeatedScalarFieldContainer[float]
+    triangles: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, vertices: _Optional[_Iterable[float]] = ..., triangles: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class Gripper(_message.Message):
     __slots__ = ("preset", "spec")
