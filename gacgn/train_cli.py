@@ -22,6 +22,7 @@ import torch
 
 from gacgn.learned import WEIGHTS_DIR, sha256_of
 from gacgn.network import NetworkConfig, parameter_count
+from gacgn.occupancy_network import OccupancyConfig
 from gacgn.train_grasp import TrainConfig, train
 from gacgn.train_occupancy import OccupancyTrainConfig
 
@@ -88,7 +89,9 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
     from gacgn.train_occupancy import train as train_occupancy
 
     config = dataclasses.replace(OccupancyTrainConfig(), minutes=args.minutes, max_steps=args.max_steps, batch_size=args.batch_size, seed=args.seed)
-    summary = train_occupancy(args.data, args.out, config=config, progress=not args.quiet)
+    sizes = {k: getattr(args, k) for k in ("resolution", "channels", "hidden", "encoder_blocks", "decoder_blocks", "unet_depth")}
+    model_config = OccupancyConfig(**{k: v for k, v in sizes.items() if v is not None})
+    summary = train_occupancy(args.data, args.out, model_config, config, progress=not args.quiet)
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:
         target, command = _bundle(args, argv)
@@ -103,7 +106,8 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
         card.write_text("\n".join([
             f"# Model card: {args.bundle}",
             "",
-            "Convolutional occupancy network (3 x 64^2 planes, 32 channels) on single-view scene clouds: the learned",
+            f"Convolutional occupancy network (3 x {model_config.resolution}^2 planes, {model_config.channels} channels, decoder "
+            f"{model_config.decoder_blocks} x {model_config.hidden}) on single-view scene clouds: the learned",
             "collision checker. Occupancy of the table and the objects visible from the camera, occluded parts included.",
             "",
             f"- weights: `gacgn/weights/{args.bundle}.pt` ({target.stat().st_size / 2**20:.1f} MiB), `torch.load(weights_only=True)`",
@@ -166,6 +170,16 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--batch-size", type=int, default=OccupancyTrainConfig().batch_size)
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--bundle", default="", help="copy the weights to gacgn/weights/NAME.pt with a model card")
+    defaults = OccupancyConfig()
+    for name, help_text in (
+        ("resolution", "plane resolution (cells per side)"),
+        ("channels", "plane feature channels"),
+        ("hidden", "point encoder / decoder width"),
+        ("encoder_blocks", "point encoder blocks"),
+        ("decoder_blocks", "decoder blocks (cost per query point)"),
+        ("unet_depth", "U-Net levels"),
+    ):
+        o.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=f"{help_text} (default {getattr(defaults, name)})")
     o.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.model == "occupancy":

@@ -158,3 +158,13 @@ def test_occupancy_training_and_checker(trained, tmp_path):
     q = gripper_query_points(PRESETS["panda"], 0.08)
     lo, hi = PRESETS["panda"].boxes(0.08)[:, 0].min(axis=0), PRESETS["panda"].boxes(0.08)[:, 1].max(axis=0)
     assert (q >= lo - 1e-9).all() and (q <= hi + 1e-9).all() and len(q) > 100
+
+
+def test_occupancy_cli_takes_the_network_sizes(trained, tmp_path):
+    from gacgn.train_cli import main
+
+    root = trained[0]
+    argv = ["occupancy", "--data", str(root), "--out", str(tmp_path), "--max-steps", "1", "--batch-size", "1"]
+    assert main([*argv, "--hidden", "16", "--decoder-blocks", "1", "--quiet"]) == 0
+    config = torch.load(tmp_path / "weights.pt", weights_only=True)["config"]
+    assert config["hidden"] == 16 and config["decoder_blocks"] == 1 and config["channels"] == 32
