@@ -1,0 +1,119 @@
+"""How well the learned backends' widths match the geometry: signed error and MAE against ray-cast truth.
+
+On synthetic table scenes (gacgn.synthetic.table_scene, known meshes) or, with --data, on a
+generated dataset's held-out views (its object meshes at their recorded poses), each object in turn is the
+target; the backend's candidates on it (before any gripper filter) get a true width by casting a
+ray from the contact along the predicted baseline b into the object's mesh (the distance to where
+the ray leaves the object: what the fingers must span along that b). Reports, per backend, the
+median signed error (prediction - truth), the MAE, and the share of candidates that the Panda's
+width filter keeps against the share it would keep with true widths.
+
+Usage: python bench/eval_widths.py [--scenes 4] [--data data/default --split test] [--backends gacgn,gacgn_panda]
+       [--out runs/eval_widths/widths.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+import trimesh
+
+from gacgn import synthetic
+from gacgn.backends import default_registry
+from gacgn.grippers import PRESETS
+from gacgn.planner import GraspCandidates, PlanOptions, Scene
+
+
+def true_widths(candidates: GraspCandidates, mesh) -> np.ndarray:
+    """(K,) distance (m) from each contact along its baseline to where the ray leaves `mesh`; NaN when it
+    misses (the baseline points away from the object)."""
+    start = candidates.contacts + 0.002 * candidates.baselines  # just inside the surface
+    locations, index, _ = mesh.ray.intersects_location(start, candidates.baselines, multiple_hits=False)
+    out = np.full(len(candidates), np.nan)
+    out[index] = np.linalg.norm(locations - candidates.contacts[index], axis=1)
+    return out
+
+
+def synthetic_targets(scenes: int):
+    """(seed, Scene, mesh) for every object of synthetic table scenes 0..scenes-1 (world frame)."""
+    for seed in range(scenes):
+        sc = synthetic.table_scene(seed=seed, resolution=(320, 240))
+        for obj, mesh in enumerate(sc.meshes):
+            yield seed, Scene.create(sc.points_world, sc.mask(obj), sc.T_world_camera[:3, 3]), mesh
+
+
+def dataset_targets(data: pathlib.Path, split: str, samples: int):
+    """(index, Scene, mesh) for every visible object of the first `samples` views of a dataset split."""
+    from gacgn.dataset import load_sample
+
+    paths = sorted((data / "samples" / split).glob("*.npz"))[:samples]
+    if not paths:
+        raise SystemExit(f"--data: no samples in {data / 'samples' / split}")
+    for k, path in enumerate(paths):
+        sample = load_sample(path)
+        T = sample.T_world_camera
+        points = (sample.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        for i, object_id in enumerate(sample.object_ids):
+            mask = sample.segmentation == i + 1
+            if mask.sum() < 50:
+                continue
+            mesh = trimesh.load(data / "objects" / f"{object_id}.obj", force="mesh")
+            mesh.apply_transform(sample.object_poses[i])
+            yield k, Scene.create(points, mask, T[:3, 3]), mesh
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=4, help="synthetic scenes (seeds 0..n-1), every object a target")
+    parser.add_argument("--data", type=pathlib.Path, default=None, help="a generated dataset instead of synthetic scenes")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--samples", type=int, default=20, help="views of the split (with --data)")
+    parser.add_argument("--backends", default="", help="comma-separated (default: every learned backend the registry has)")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/eval_widths/widths.json"))
+    args = parser.parse_args(argv)
+    registry = default_registry()
+    names = [b for b in args.backends.split(",") if b] or [b for b in registry.backends if b.startswith("gacgn")]
+    panda = PRESETS["panda"]
+    limit = panda.max_width - PlanOptions().width_margin
+    results = {}
+    for name in names:
+        generator = registry.backend(name)
+        errors, truths, preds = [], [], []
+        targets = synthetic_targets(args.scenes) if args.data is None else dataset_targets(args.data, args.split, args.samples)
+        for seed, scene, mesh in targets:
+            cands = generator.generate(scene, panda, np.random.default_rng(seed))
+            cands = cands.subset(scene.target_mask[cands.contact_indices])
+            truth = true_widths(cands, mesh)
+            ok = np.isfinite(truth)
+            errors.append(cands.widths[ok] - truth[ok])
+            truths.append(truth[ok])
+            preds.append(cands.widths[ok])
+        e, t, p = np.concatenate(errors), np.concatenate(truths), np.concatenate(preds)
+        results[name] = {
+            "candidates": int(len(e)),
+            "median_signed_error_m": float(np.median(e)),
+            "mae_m": float(np.abs(e).mean()),
+            "true_width_median_m": float(np.median(t)),
+            "panda_kept_predicted": float((p <= limit).mean()),
+            "panda_kept_if_true": float((t <= limit).mean()),
+        }
+    source = f"{args.scenes} synthetic scenes" if args.data is None else f"{args.samples} {args.split} views of {args.data}"
+    print(f"{source}, every object a target; widths along the predicted baseline vs ray-cast truth")
+    print(f"{'backend':14s}{'n':>7s}{'bias cm':>9s}{'MAE cm':>8s}{'true med cm':>12s}{'Panda keeps':>12s}{'if true':>9s}")
+    for name, r in results.items():
+        print(
+            f"{name:14s}{r['candidates']:7d}{100 * r['median_signed_error_m']:9.1f}{100 * r['mae_m']:8.1f}"
+            f"{100 * r['true_width_median_m']:12.1f}{100 * r['panda_kept_predicted']:11.0f}%{100 * r['panda_kept_if_true']:8.0f}%"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"source": source, "backends": results}, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
