@@ -1,12 +1,14 @@
 """The learned collision checker: gripper query points decoded by the occupancy network.
 
 Gripper query points (base frame, metres) fill the finger and palm boxes of a GripperSpec on a
-regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side), and
-its optional body mesh (grid points inside plus surface samples), cached per (gripper, opening). A pose collides when the largest predicted occupancy over its
-query points reaches the threshold chosen on validation data (stored with the weights). Query points
-the camera saw through (more than 1 cm in front of every observed surface near their ray) are free by
+regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side) and its
+optional body mesh (grid points inside plus surface samples), cached per (gripper, opening). A pose
+collides when the largest predicted occupancy over its query points reaches the threshold chosen on
+validation data (stored with the weights), or when observed points lie inside the gripper (what the
+camera saw). The observed-point test runs first; the network then decodes a coarse quarter of each
+remaining pose's points and the rest only for poses still below the threshold. Query points the
+camera saw through (more than 1 cm in front of every observed surface near their ray) are free by
 observation and skip the decoder; occluded, unobserved and near-surface points go to the network.
-Observed points inside the gripper's boxes also make a collision (they are what the camera saw).
 """
 
 from __future__ import annotations
