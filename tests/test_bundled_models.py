@@ -22,6 +22,29 @@ def test_bundled_weights_are_small_and_carded():
     assert re.search(r"command: `gacgn-train grasp ", card)
 
 
+PANDA_WEIGHTS = WEIGHTS_DIR / "gacgn_grasp_panda.pt"
+
+
+def test_panda_only_model_is_bundled_carded_and_trained_like_the_main_one():
+    """The paper's CGN stand-in: the same architecture as gacgn_grasp, trained on Panda-feasible labels only."""
+    import torch
+
+    assert PANDA_WEIGHTS.exists() and PANDA_WEIGHTS.stat().st_size < 20 * 2**20
+    card = PANDA_WEIGHTS.with_suffix(".md").read_text()
+    assert sha256_of(PANDA_WEIGHTS) in card and "--label-filter panda" in card
+    main, panda = (torch.load(w, weights_only=True)["config"] for w in (WEIGHTS, PANDA_WEIGHTS))
+    assert main == panda
+    assert "gacgn_panda" in default_registry().backends
+
+
+def test_panda_only_model_proposes_panda_widths(client, wide_scene):
+    grasps = client.propose_grasps(
+        **camera_frame_request(wide_scene, 0), gripper="robotiq_2f_140", max_grasps=50, backend="gacgn_panda"
+    )
+    assert len(grasps) > 0 and grasps.backend == "gacgn_panda"
+    assert np.median(grasps.widths) < PRESETS["panda"].max_width, "trained on grasps the Panda can make"
+
+
 def test_gacgn_is_the_default_backend(client):
     info = client.server_info()
     assert [b.name for b in info.backends if b.is_default] == ["gacgn"]
