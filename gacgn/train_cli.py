@@ -203,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
             "Gripper-aware GACGN grasp network trained on all labels (any width up to 0.25 m, any finger depth)."
             if not args.label_filter
             else f"GACGN network trained the same way on labels restricted to the `{args.label_filter}` gripper's extents "
-            "(our stand-in for Contact-GraspNet trained on ACRONYM, the paper's CGN baseline)."
+            "(our stand-in for Contact-GraspNet trained on ACRONYM, the paper's CGN baseline). The metrics below are "
+            "against the restricted labels (only grasps that gripper can make are positives), so they do not compare "
+            "with the gripper-aware model's card."
         )
         card = write_model_card(args.bundle, target, args.data, summary, command, notes)
         print(f"bundled {target} and {card}")

@@ -32,7 +32,9 @@ def test_panda_only_model_is_bundled_carded_and_trained_like_the_main_one():
     assert PANDA_WEIGHTS.exists() and PANDA_WEIGHTS.stat().st_size < 20 * 2**20
     card = PANDA_WEIGHTS.with_suffix(".md").read_text()
     assert sha256_of(PANDA_WEIGHTS) in card and "--label-filter panda" in card
-    main, panda = (torch.load(w, weights_only=True)["config"] for w in (WEIGHTS, PANDA_WEIGHTS))
+    from gacgn.network import NetworkConfig
+
+    main, panda = (NetworkConfig.from_dict(torch.load(w, weights_only=True)["config"]) for w in (WEIGHTS, PANDA_WEIGHTS))
     assert main == panda
     assert "gacgn_panda" in default_registry().backends
 
