@@ -65,7 +65,7 @@ class BodyMesh:
     def mesh(self) -> trimesh.Trimesh:
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
-    @property
+    @functools.cached_property
     def bounds(self) -> np.ndarray:
         """(2, 3) axis-aligned [min, max] in the base frame, m."""
         return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])

@@ -121,8 +121,9 @@ class OccupancyScene:
         A, b = self.to_normalised()
         rotations = np.einsum("kji,jl->kil", T[todo, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
         offsets = (T[todo, :3, 3] @ A + b).astype(np.float32)
-        for value in np.unique(openings[todo]):
-            sel = np.flatnonzero(openings[todo] == value)
+        remaining = openings[todo]
+        for value in np.unique(remaining):
+            sel = np.flatnonzero(remaining == value)
             q = gripper_query_points(gripper, float(value), self.checker.spacing).astype(np.float32)
             score[todo[sel]] = self._max_occupancy(q, rotations[sel], offsets[sel])
         return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
