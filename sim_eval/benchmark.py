@@ -6,6 +6,11 @@ method and gripper, so the cells compare like with like. Each cell takes the met
 the same initial state (gacgn_sim_eval.trial). Records are appended to trials.jsonl as they finish;
 a rerun skips the (trial, gripper, method) records already there.
 
+`trials` counts valid trials: a scene index whose scene fails (objects still moving after settling,
+no free-standing target, the target hidden or no free goal) is recorded as `scene_failed` and
+replaced by the next index, until each gripper has `trials` indices with a usable scene. The
+indices a cell uses therefore depend only on the seed, not on the order trials finish in.
+
 Metrics per cell, each with a Wilson 95 % interval:
   success_collision_free  successes / executed (ground-truth feasible) grasps      (paper Fig. 4)
   success_overall         successes / proposed top grasps                         (paper Fig. 5)
@@ -51,7 +56,9 @@ GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
 @dataclass(frozen=True)
 class BenchmarkConfig:
     trials: int = 60
-    """Trials per cell (the paper had 30)."""
+    """Valid trials per cell (the paper had 30): scene indices whose scene failed are replaced."""
+    max_indices: int = 0
+    """Most scene indices tried per gripper while replacing failed scenes (0: 3 x trials)."""
     grippers: tuple[str, ...] = GRIPPERS
     methods: tuple[str, ...] = tuple(METHODS)
     seed: int = 0
@@ -195,31 +202,75 @@ def read_records(path: pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def scene_status(records: list[dict]) -> dict[tuple[str, int], bool]:
+    """(gripper, trial index) -> whether its scene was usable (no record of it says scene_failed)."""
+    usable: dict[tuple[str, int], bool] = {}
+    for r in records:
+        key = (r["gripper"], r["trial"])
+        usable[key] = usable.get(key, True) and r["status"] != "scene_failed"
+    return usable
+
+
+def trial_indices(records: list[dict], gripper: str, trials: int) -> list[int]:
+    """The first `trials` scene indices with a usable scene for `gripper`, in order (fewer if not run yet)."""
+    usable = scene_status(records)
+    return sorted(i for (g, i), ok in usable.items() if g == gripper and ok)[:trials]
+
+
+def select_trials(records: list[dict], trials: int) -> list[dict]:
+    """The records a report of `trials` valid trials per cell uses: per gripper, those of the first
+    `trials` usable scene indices and of the failed scenes before the last of them."""
+    keep: dict[str, int] = {}
+    for g in {r["gripper"] for r in records}:
+        indices = trial_indices(records, g, trials)
+        keep[g] = indices[-1] if len(indices) == trials else max(r["trial"] for r in records if r["gripper"] == g)
+    return [r for r in records if r["trial"] <= keep[r["gripper"]]]
+
+
+def _schedule(records: list[dict], config: BenchmarkConfig, methods: list[str]) -> list[tuple[int, str, list[str]]]:
+    """Tasks still to run: per gripper, every method on indices 0, 1, ... until `trials` of them have
+    a usable scene (indices whose scene is not known yet count as usable until they are run)."""
+    done = {(r["trial"], r["gripper"], r["method"]) for r in records}
+    usable = scene_status(records)
+    limit = config.max_indices or 3 * config.trials
+    tasks = []
+    for g in config.grippers:
+        valid = 0
+        for i in range(limit):
+            if valid == config.trials:
+                break
+            if not usable.get((g, i), True):
+                continue
+            valid += 1
+            todo = [m for m in methods if (i, g, m) not in done]
+            if todo:
+                tasks.append((i, g, todo))
+    return sorted(tasks)
+
+
 def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool = True) -> list[dict]:
-    """Run (or resume) the benchmark against `server`; returns every record."""
+    """Run (or resume) the benchmark against `server` until every cell has `config.trials` valid
+    trials (or `max_indices` scene indices were tried); returns every record."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "trials.jsonl"
-    done = {(r["trial"], r["gripper"], r["method"]) for r in read_records(path)}
+    records = read_records(path)
     with GraspPlannerClient(server, timeout=60) as client:
         client.wait_until_ready(120)
         availability = available_methods(client.server_info())
     methods = [m for m in config.methods if not availability.get(m)]
-    tasks = []
-    for i in range(config.trials):
-        for g in config.grippers:
-            todo = [m for m in methods if (i, g, m) not in done]
-            if todo:
-                tasks.append((i, g, todo))
     workers = config.workers or os.cpu_count() or 1
     # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init, initargs=(server, config, str(out / "cache"))) as pool, path.open("a") as f:
-        for records in tqdm(pool.imap_unordered(run_cell, tasks), total=len(tasks), desc="trials", disable=not progress):
-            for r in records:
-                f.write(json.dumps(r) + "\n")
-            f.flush()
+        # Rounds: a failed scene found in one round is replaced by a further index in the next.
+        while tasks := _schedule(records, config, methods):
+            for new in tqdm(pool.imap_unordered(run_cell, tasks), total=len(tasks), desc="trials", disable=not progress):
+                for r in new:
+                    f.write(json.dumps(r) + "\n")
+                f.flush()
+                records += new
     (out / "availability.json").write_text(json.dumps(availability, indent=2))
     return read_records(path)
 
@@ -240,6 +291,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float
 
 def cell_metrics(records: list[dict]) -> dict:
     ok = [r for r in records if r.get("status") == "ok"]
+    scene_failures = sum(r.get("status") == "scene_failed" for r in records)
     grasps = [g for r in ok for g in r["grasps"]]
     executed = [g for g in grasps if g["executed"]]
     successes = sum(g["success"] for g in grasps)
@@ -247,7 +299,8 @@ def cell_metrics(records: list[dict]) -> dict:
     latencies = [r["latency_ms"] for r in ok if r.get("latency_ms") is not None and not math.isnan(r["latency_ms"])]
     return {
         "trials": len(ok),
-        "scene_failures": len(records) - len(ok),
+        "scene_failures": scene_failures,
+        "errors": len(records) - len(ok) - scene_failures,
         "proposed": len(grasps),
         "executed": len(executed),
         "success_collision_free": wilson(successes, len(executed)),
@@ -277,6 +330,7 @@ def _fmt(metric: tuple[float, float, float], n: int) -> str:
 
 def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig, command: str) -> pathlib.Path:
     """report.md with the paper's tables, metrics.json, and bar charts as PNG."""
+    records = select_trials(records, config.trials)
     summary = summarise(records)
     availability = json.loads((out / "availability.json").read_text()) if (out / "availability.json").exists() else {}
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
@@ -284,13 +338,21 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     lines = [
         "# Pick-and-place benchmark",
         "",
-        f"Command: `{command}`. {config.trials} trials per cell requested; seed {config.seed}; top "
+        f"Command: `{command}`. {config.trials} valid trials per cell requested (a scene index whose scene failed "
+        f"to settle, had no free-standing target, or hid it is replaced by the next index); seed {config.seed}; top "
         f"{config.trial.grasps_per_trial} grasps executed per trial; success = object within "
         f"{100 * config.trial.position_tolerance:.0f} cm and {config.trial.angle_tolerance_deg:.0f} deg of its target pose. "
         "Cells: rate [Wilson 95 % interval] (n).",
         f"Collision checker of the server: `{availability.get('_checker', '?')}`. {availability.get('_con_note', '')}",
         "",
     ]
+    usable = scene_status(records)
+    for g in grippers:
+        indices = sorted(i for (gg, i) in usable if gg == g)
+        if indices:
+            failed = sum(not usable[(g, i)] for i in indices)
+            lines.append(f"- {g}: scene indices 0-{indices[-1]}, {len(indices) - failed} valid, {failed} failed scenes replaced")
+    lines.append("")
     tables = [
         ("Execution success of collision-free grasps (paper Fig. 4)", "success_collision_free", "executed"),
         ("Overall execution success (paper Fig. 5)", "success_overall", "proposed"),

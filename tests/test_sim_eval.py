@@ -132,7 +132,9 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
     done = subprocess.run(cli, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
     records = read_records(tmp_path / "trials.jsonl")
-    assert {(r["trial"], r["method"]) for r in records} == {(0, "labels_con"), (0, "geometric"), (1, "labels_con"), (1, "geometric")}
+    # Scene 1 of seed 0 fails (no free-standing target), so index 2 replaces it: two valid trials per cell.
+    assert {(r["trial"], r["method"]) for r in records} == {(i, m) for i in (0, 1, 2) for m in ("labels_con", "geometric")}
+    assert {r["trial"] for r in records if r["status"] == "scene_failed"} == {1}
     assert all(r["status"] != "error" for r in records), [r.get("reason") for r in records]
     for r in records:
         if r["status"] == "ok":
@@ -147,11 +149,38 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
     text = report.read_text()
     assert "paper Fig. 4" in text and "Labels + CON" in text and "Geometric" in text
     assert (tmp_path / "success.png").stat().st_size > 5000
-    assert json.loads((tmp_path / "metrics.json").read_text())["geometric"]["panda_large"]["trials"] >= 0
+    cell = json.loads((tmp_path / "metrics.json").read_text())["geometric"]["panda_large"]
+    assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, 1, 0)
+    assert "panda_large: scene indices 0-2, 2 valid, 1 failed scenes replaced" in text
     rate, lo, hi = wilson(3, 10)
     assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
     out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+
+
+def test_failed_scenes_are_replaced_by_further_indices():
+    """--trials N means N valid trials per gripper: scheduling and the report's selection skip failed scenes."""
+    from gacgn_sim_eval.benchmark import BenchmarkConfig, _schedule, select_trials
+
+    config = BenchmarkConfig(trials=3, grippers=("panda", "robotiq_2f_140"), methods=("geometric", "gacgn"))
+    methods = list(config.methods)
+    assert [(i, g) for i, g, _ in _schedule([], config, methods)] == [(i, g) for i in range(3) for g in config.grippers]
+
+    def rec(i, g, m, status="ok"):
+        return {"trial": i, "gripper": g, "method": m, "status": status}
+
+    records = [rec(i, "panda", m, "scene_failed" if i == 1 else "ok") for i in range(3) for m in methods]
+    records += [rec(0, "robotiq_2f_140", "geometric")]
+    tasks = _schedule(records, config, methods)
+    assert tasks == [(0, "robotiq_2f_140", ["gacgn"]), (1, "robotiq_2f_140", methods), (2, "robotiq_2f_140", methods), (3, "panda", methods)]
+    records += [rec(i, g, m) for i, g, todo in tasks for m in todo] + [rec(4, "panda", m) for m in methods]
+    assert _schedule(records, config, methods) == []
+    kept = select_trials(records, 3)
+    assert {r["trial"] for r in kept if r["gripper"] == "panda"} == {0, 1, 2, 3}  # index 4 is beyond three valid trials
+    assert {r["trial"] for r in kept if r["gripper"] == "robotiq_2f_140"} == {0, 1, 2}
+    never = BenchmarkConfig(trials=2, grippers=("panda",), methods=("geometric",), max_indices=3)
+    failing = [rec(i, "panda", "geometric", "scene_failed") for i in range(3)]
+    assert _schedule(failing, never, ["geometric"]) == [], "gives up after max_indices scene indices"
 
 
 def test_watch_trial_records_a_gif(eval_server, tmp_path):
