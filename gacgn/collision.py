@@ -18,6 +18,23 @@ from scipy.spatial import cKDTree
 from gacgn.grippers import GripperSpec
 
 
+def box_cells(boxes: np.ndarray, max_aspect: float = 1.5) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Split boxes (B, 2, 3) = [min, max] x xyz (m) into a grid of cells at most max_aspect times the
+    box's shortest side long: (box min, box max, cell min, cell max) per cell, each (3,). The cells
+    tile their box, so half-open cells [min, max) give each point of the box to exactly one cell."""
+    out = []
+    for lo, hi in np.asarray(boxes, dtype=np.float64):
+        size = hi - lo
+        n = np.maximum(1, np.ceil(size / (max_aspect * max(float(size.min()), 1e-6)) - 1e-9)).astype(int)
+        step = size / n
+        for ijk in np.ndindex(*n):
+            index = np.asarray(ijk)
+            cell_lo = lo + index * step
+            cell_hi = np.where(index == n - 1, hi, cell_lo + step)
+            out.append((lo, hi, cell_lo, cell_hi))
+    return out
+
+
 @dataclass(frozen=True)
 class CollisionResult:
     """Per-pose results: in_collision (K,) bool, score (K,) float32 in [0, 1], higher = more colliding."""
@@ -59,7 +76,13 @@ class PointCloudScene:
         self.score_points = score_points
 
     def count_inside(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> np.ndarray:
-        """Number of points inside the gripper (its boxes and body mesh) at each pose, (K,) int64."""
+        """Number of points inside the gripper (its boxes and body mesh) at each pose, (K,) int64.
+
+        Candidates come from ball queries around the cells of each box (cells about as long as the
+        box's shortest side, gacgn.collision.box_cells), not around the whole gripper: the palm's
+        slab and the thin fingers fill little of their common bounding sphere. Each point is counted
+        once: a cell keeps only the points in its own half-open cell, the body mesh only those inside
+        no box."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
@@ -69,24 +92,34 @@ class PointCloudScene:
         # Poses sharing an opening share boxes; requests use one or a few openings.
         for value in np.unique(openings):
             sel = np.flatnonzero(openings == value)
+            Ts = T[sel]
             boxes = gripper.boxes(float(value))
-            centre_base, radius = gripper.bounding_radius(float(value))
-            centres = np.einsum("kij,j->ki", T[sel, :3, :3], centre_base) + T[sel, :3, 3]
-            neighbours = self.tree.query_ball_point(centres, radius, workers=-1, return_sorted=False)
-            lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(sel))
-            if lengths.sum() == 0:
-                continue
-            pose_idx = np.repeat(np.arange(len(sel)), lengths)
-            point_idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if len(n)])
-            R = T[sel][pose_idx, :3, :3]
-            local = np.einsum("pji,pj->pi", R, self.points[point_idx] - T[sel][pose_idx, :3, 3])
-            inside = np.zeros(len(local), dtype=bool)
-            for lo, hi in boxes:
-                inside |= np.all((local > lo) & (local < hi), axis=1)
+            for lo, hi, cell_lo, cell_hi in box_cells(boxes):
+                pose_idx, local = self._near(Ts, 0.5 * (cell_lo + cell_hi), float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
+                keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
+                counts[sel] += np.bincount(pose_idx[keep], minlength=len(sel))
             if gripper.body_mesh is not None:
-                inside |= gripper.body_mesh.contains(local)
-            counts[sel] = np.bincount(pose_idx[inside], minlength=len(sel))
+                mesh_lo, mesh_hi = gripper.body_mesh.bounds
+                pose_idx, local = self._near(Ts, 0.5 * (mesh_lo + mesh_hi), float(np.linalg.norm(0.5 * (mesh_hi - mesh_lo))))
+                keep = np.ones(len(local), dtype=bool)
+                for lo, hi in boxes:
+                    keep &= ~np.all((local > lo) & (local < hi), axis=1)
+                keep[keep] = gripper.body_mesh.contains(local[keep])
+                counts[sel] += np.bincount(pose_idx[keep], minlength=len(sel))
         return counts
+
+    def _near(self, T: np.ndarray, centre_base: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Observed points within radius (m) of centre_base (3,), base frame, at poses T (K, 4, 4):
+        (P,) the pose index of each hit and (P, 3) the point in that pose's base frame."""
+        centres = T[:, :3, :3] @ centre_base + T[:, :3, 3]
+        neighbours = self.tree.query_ball_point(centres, radius, workers=-1, return_sorted=False)
+        lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(T))
+        if lengths.sum() == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        pose_idx = np.repeat(np.arange(len(T)), lengths)
+        point_idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if len(n)])
+        local = np.einsum("pji,pj->pi", T[pose_idx, :3, :3], self.points[point_idx] - T[pose_idx, :3, 3])
+        return pose_idx, local
 
     def points_in_collision(
         self, points_world: np.ndarray, clearance: float = 0.004, min_fraction: float = 0.02

@@ -123,6 +123,8 @@ def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
             "|---|---|---|",
             *rows,
             "",
+            f"Network configuration: `{json.dumps(model_config.as_dict())}`",
+            "",
             f"Loss and validation curves: `{args.out}/loss.png` (copied to docs/figures/occupancy_loss.png for the README).",
             "",
         ]))

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from gacgn import synthetic
 from gacgn.collision import PointCloudCollisionChecker
@@ -26,6 +27,41 @@ def points_inside_gripper(points: np.ndarray, T_world_base: np.ndarray, gripper,
     for lo, hi in gripper.boxes(opening):
         inside |= np.all((local > lo) & (local < hi), axis=1)
     return int(inside.sum())
+
+
+@pytest.mark.parametrize("gripper", ["panda", "panda_large", "robotiq_2f_140", "panda_with_camera"])
+def test_point_cloud_checker_counts_exactly_the_points_inside(gripper):
+    """The per-cell ball queries count each point inside the boxes or the body mesh once, as transforming
+    every point into every pose's frame does."""
+    import dataclasses
+
+    import trimesh
+
+    from gacgn.gripper_mesh import BodyMesh
+
+    rng = np.random.default_rng(1)
+    if gripper == "panda_with_camera":  # a wrist camera overlapping the palm: shared points count once
+        cam = trimesh.creation.box((0.05, 0.08, 0.04), trimesh.transformations.translation_matrix((0.09, 0.0, 0.03)))
+        g = dataclasses.replace(PRESETS["panda"], body_mesh=BodyMesh.create(cam.vertices, cam.faces))
+    else:
+        g = PRESETS[gripper]
+    points = rng.uniform(-0.15, 0.15, (30_000, 3))
+    poses = np.repeat(np.eye(4)[None], 40, axis=0)
+    poses[:, :3, :3] = Rotation.random(40, random_state=2).as_matrix()
+    poses[:, :3, 3] = rng.uniform(-0.05, 0.05, (40, 3)) - poses[:, :3, 2] * 0.06
+    openings = rng.choice([g.min_width, 0.5 * g.max_width, g.max_width], 40)
+    counts = PointCloudCollisionChecker().encode(points, np.zeros(3)).count_inside(poses, g, openings)
+    expected = []
+    for T, opening in zip(poses, openings, strict=True):
+        n = points_inside_gripper(points, T, g, opening)
+        if g.body_mesh is not None:
+            local = points @ invert(T)[:3, :3].T + invert(T)[:3, 3]
+            in_box = np.zeros(len(points), bool)
+            for lo, hi in g.boxes(opening):
+                in_box |= np.all((local > lo) & (local < hi), axis=1)
+            n += int((g.body_mesh.contains(local) & ~in_box).sum())
+        expected.append(n)
+    assert counts.tolist() == expected and min(expected) > 0
 
 
 @pytest.mark.parametrize("gripper", ["panda", "panda_large", "robotiq_2f_140"])
