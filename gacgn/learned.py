@@ -20,7 +20,7 @@ from torch.nn import functional as F
 from gacgn.grippers import GripperSpec
 from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud
 from gacgn.planner import GraspCandidates, Scene
-from gacgn.pointnet2 import farthest_point_indices
+from gacgn.pointnet2 import SharedMLP, farthest_point_indices
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
 """Where the bundled weights and their model cards live."""
@@ -39,12 +39,18 @@ def sha256_of(path: pathlib.Path) -> str:
     return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
 
 
-def load_network(path: pathlib.Path, device: str = "cpu") -> GACGN:
-    """A GACGN network from a weights file written by gacgn-train (torch.load with weights_only=True)."""
+def load_network(path: pathlib.Path, device: str = "cpu", fuse: bool = False) -> GACGN:
+    """A GACGN network in eval mode from a weights file written by gacgn-train (torch.load with
+    weights_only=True). fuse: fold the BatchNorms into their Linears for inference (SharedMLP.fuse_batchnorm)."""
     blob = torch.load(path, map_location=device, weights_only=True)
     model = GACGN(NetworkConfig.from_dict(blob["config"]))
     model.load_state_dict(blob["state_dict"])
-    return model.eval().to(device)
+    model = model.eval().to(device)
+    if fuse:
+        for module in model.modules():
+            if isinstance(module, SharedMLP):
+                module.fuse_batchnorm()
+    return model
 
 
 def viewing_frame(points_world: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
@@ -74,7 +80,7 @@ class LearnedGraspGenerator:
 
     def __post_init__(self) -> None:
         self.weights = pathlib.Path(self.weights)
-        self._model = load_network(self.weights, self.device)
+        self._model = load_network(self.weights, self.device, fuse=True)
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{sha256_of(self.weights)[:12]}", sha256_of(self.weights)),)
 
     @property

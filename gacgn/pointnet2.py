@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import nn
+from torch.nn.utils.fusion import fuse_linear_bn_eval
 
 from gacgn.pointcloud import farthest_point_indices as fps_subset
 
@@ -63,6 +64,23 @@ class SharedMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
         return self.layers(x.reshape(-1, shape[-1])).reshape(*shape[:-1], -1)
+
+    def fuse_batchnorm(self) -> None:
+        """For inference (eval mode) only: fold each BatchNorm into the Linear before it
+        (torch.nn.utils.fusion.fuse_linear_bn_eval), the same outputs up to rounding, one pass less per layer."""
+        if self.training:
+            raise RuntimeError("fuse_batchnorm folds the running statistics: call it in eval mode")
+        layers = list(self.layers)
+        fused: list[nn.Module] = []
+        i = 0
+        while i < len(layers):
+            if isinstance(layers[i], nn.Linear) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.BatchNorm1d):
+                fused.append(fuse_linear_bn_eval(layers[i], layers[i + 1]))
+                i += 2
+            else:
+                fused.append(layers[i])
+                i += 1
+        self.layers = nn.Sequential(*fused)
 
 
 class SetAbstraction(nn.Module):

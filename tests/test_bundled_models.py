@@ -9,6 +9,7 @@ from gacgn import synthetic
 from gacgn.backends import default_registry
 from gacgn.grippers import PRESETS
 from gacgn.learned import WEIGHTS_DIR, sha256_of
+from gacgn.planner import Scene
 from tests.conftest import camera_frame_request
 
 WEIGHTS = WEIGHTS_DIR / "gacgn_grasp.pt"
@@ -77,6 +78,30 @@ def test_learned_grasps_follow_the_gripper(client, wide_scene):
             assert np.all(grasps.widths <= PRESETS[gripper].max_width)
             widest = max(widest, grasps.widths.max(initial=0.0))
     assert widest > 0.08, "wide objects get grasps beyond the Panda's 8 cm from the larger grippers"
+
+
+def test_fused_batchnorm_gives_the_trained_networks_outputs():
+    """The backend serves the network with its BatchNorms folded into the Linears: the same outputs."""
+    import torch
+
+    from gacgn.learned import load_network
+
+    plain = load_network(WEIGHTS_DIR / "gacgn_grasp.pt")
+    fused = load_network(WEIGHTS_DIR / "gacgn_grasp.pt", fuse=True)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in fused.modules())
+    for a, b in ((plain.stage_one[0], fused.stage_one[0]), (plain.stage_two[0], fused.stage_two[0])):
+        inp = torch.randn(3, 7, a.layers[0].in_features)
+        with torch.no_grad():
+            torch.testing.assert_close(a(inp), b(inp), rtol=1e-4, atol=1e-5)
+    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
+    scene = Scene.create(sc.points_world, sc.mask(0), sc.T_world_camera[:3, 3])
+    generator = default_registry().backend("gacgn")
+    served = generator.generate(scene, PRESETS["panda"], np.random.default_rng(0))
+    generator._model = plain
+    reference = generator.generate(scene, PRESETS["panda"], np.random.default_rng(0))
+    np.testing.assert_array_equal(served.contact_indices, reference.contact_indices)
+    np.testing.assert_allclose(served.widths, reference.widths, atol=1e-5)
+    np.testing.assert_allclose(served.scores, reference.scores, atol=1e-5)
 
 
 def test_registry_without_weights_falls_back_to_geometric(tmp_path):
