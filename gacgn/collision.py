@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from gacgn.grippers import GripperSpec
 
 
-def box_cells(boxes: np.ndarray, max_aspect: float = 1.5) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Split boxes (B, 2, 3) = [min, max] x xyz (m) into a grid of cells at most max_aspect times the
     box's shortest side long: (box min, box max, cell min, cell max) per cell, each (3,). The cells
     tile their box, so half-open cells [min, max) give each point of the box to exactly one cell."""
@@ -78,9 +78,10 @@ class PointCloudScene:
     def count_inside(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> np.ndarray:
         """Number of points inside the gripper (its boxes and body mesh) at each pose, (K,) int64.
 
-        Candidates come from ball queries around the cells of each box (cells about as long as the
-        box's shortest side, gacgn.collision.box_cells), not around the whole gripper: the palm's
-        slab and the thin fingers fill little of their common bounding sphere. Each point is counted
+        Candidates come from single-threaded ball queries around the cells of each box (cells at most
+        2.5 times the box's shortest side, gacgn.collision.box_cells), not around the whole gripper:
+        the palm's slab and the thin fingers fill little of their common bounding sphere (4-10x fewer
+        candidate points; threads cost more than they save on queries this small). Each point is counted
         once: a cell keeps only the points in its own half-open cell, the body mesh only those inside
         no box."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
@@ -112,7 +113,7 @@ class PointCloudScene:
         """Observed points within radius (m) of centre_base (3,), base frame, at poses T (K, 4, 4):
         (P,) the pose index of each hit and (P, 3) the point in that pose's base frame."""
         centres = T[:, :3, :3] @ centre_base + T[:, :3, 3]
-        neighbours = self.tree.query_ball_point(centres, radius, workers=-1, return_sorted=False)
+        neighbours = self.tree.query_ball_point(centres, radius, return_sorted=False)  # one thread: small queries
         lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(T))
         if lengths.sum() == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
