@@ -18,12 +18,12 @@ from scipy.spatial import cKDTree
 from gacgn.grippers import GripperSpec
 
 
-def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Split boxes (B, 2, 3) = [min, max] x xyz (m) into a grid of cells at most max_aspect times the
-    box's shortest side long: (box min, box max, cell min, cell max) per cell, each (3,). The cells
-    tile their box, so half-open cells [min, max) give each point of the box to exactly one cell."""
+    box's shortest side long: (box index, box min, box max, cell min, cell max) per cell, each (3,). The
+    cells tile their box, so half-open cells [min, max) give each point of the box to exactly one cell."""
     out = []
-    for lo, hi in np.asarray(boxes, dtype=np.float64):
+    for b, (lo, hi) in enumerate(np.asarray(boxes, dtype=np.float64)):
         size = hi - lo
         n = np.maximum(1, np.ceil(size / (max_aspect * max(float(size.min()), 1e-6)) - 1e-9)).astype(int)
         step = size / n
@@ -31,8 +31,14 @@ def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[np.ndarr
             index = np.asarray(ijk)
             cell_lo = lo + index * step
             cell_hi = np.where(index == n - 1, hi, cell_lo + step)
-            out.append((lo, hi, cell_lo, cell_hi))
+            out.append((b, lo, hi, cell_lo, cell_hi))
     return out
+
+
+BOX_SIDES = np.array([0.0, -1.0, 1.0])
+"""How each box of GripperSpec.boxes (palm, left finger, right finger) moves along the base x axis
+per metre of half-opening: at opening o a finger box is its box at max_width shifted by
+side * (o - max_width) / 2."""
 
 
 @dataclass(frozen=True)
@@ -81,38 +87,42 @@ class PointCloudScene:
         Candidates come from single-threaded ball queries around the cells of each box (cells at most
         2.5 times the box's shortest side, gacgn.collision.box_cells), not around the whole gripper:
         the palm's slab and the thin fingers fill little of their common bounding sphere (4-10x fewer
-        candidate points; threads cost more than they save on queries this small). Each point is counted
-        once: a cell keeps only the points in its own half-open cell, the body mesh only those inside
-        no box."""
+        candidate points; threads cost more than they save on queries this small). Every pose is
+        handled in the same queries whatever its opening: a finger cell is the cell at max_width
+        shifted along x (BOX_SIDES). Each point is counted once: a cell keeps only the points in its
+        own half-open cell, the body mesh only those inside no box."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
         counts = np.zeros(K, dtype=np.int64)
         if self.tree is None or K == 0:
             return counts
-        # Poses sharing an opening share boxes; requests use one or a few openings.
-        for value in np.unique(openings):
-            sel = np.flatnonzero(openings == value)
-            Ts = T[sel]
-            boxes = gripper.boxes(float(value))
-            for lo, hi, cell_lo, cell_hi in box_cells(boxes):
-                pose_idx, local = self._near(Ts, 0.5 * (cell_lo + cell_hi), float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
-                keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
-                counts[sel] += np.bincount(pose_idx[keep], minlength=len(sel))
-            if gripper.body_mesh is not None:
-                mesh_lo, mesh_hi = gripper.body_mesh.bounds
-                pose_idx, local = self._near(Ts, 0.5 * (mesh_lo + mesh_hi), float(np.linalg.norm(0.5 * (mesh_hi - mesh_lo))))
-                keep = np.ones(len(local), dtype=bool)
-                for lo, hi in boxes:
-                    keep &= ~np.all((local > lo) & (local < hi), axis=1)
-                keep[keep] = gripper.body_mesh.contains(local[keep])
-                counts[sel] += np.bincount(pose_idx[keep], minlength=len(sel))
+        boxes = gripper.boxes(gripper.max_width)
+        half_shift = 0.5 * (openings - gripper.max_width)  # (K,) m
+        for b, lo, hi, cell_lo, cell_hi in box_cells(boxes):
+            offset = np.zeros((K, 3))
+            offset[:, 0] = BOX_SIDES[b] * half_shift
+            pose_idx, local = self._near(T, 0.5 * (cell_lo + cell_hi) + offset, float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
+            local -= offset[pose_idx]
+            keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
+            counts += np.bincount(pose_idx[keep], minlength=K)
+        if gripper.body_mesh is not None:
+            mesh_lo, mesh_hi = gripper.body_mesh.bounds
+            centre = np.broadcast_to(0.5 * (mesh_lo + mesh_hi), (K, 3))
+            pose_idx, local = self._near(T, centre, float(np.linalg.norm(0.5 * (mesh_hi - mesh_lo))))
+            keep = np.ones(len(local), dtype=bool)
+            for b, (lo, hi) in enumerate(boxes):
+                shifted = local.copy()
+                shifted[:, 0] -= BOX_SIDES[b] * half_shift[pose_idx]
+                keep &= ~np.all((shifted > lo) & (shifted < hi), axis=1)
+            keep[keep] = gripper.body_mesh.contains(local[keep])
+            counts += np.bincount(pose_idx[keep], minlength=K)
         return counts
 
     def _near(self, T: np.ndarray, centre_base: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-        """Observed points within radius (m) of centre_base (3,), base frame, at poses T (K, 4, 4):
-        (P,) the pose index of each hit and (P, 3) the point in that pose's base frame."""
-        centres = T[:, :3, :3] @ centre_base + T[:, :3, 3]
+        """Observed points within radius (m) of each pose's centre_base (K, 3), base frame, at poses
+        T (K, 4, 4): (P,) the pose index of each hit and (P, 3) the point in that pose's base frame."""
+        centres = np.einsum("kij,kj->ki", T[:, :3, :3], centre_base) + T[:, :3, 3]
         neighbours = self.tree.query_ball_point(centres, radius, return_sorted=False)  # one thread: small queries
         lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(T))
         if lengths.sum() == 0:

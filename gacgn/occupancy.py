@@ -2,7 +2,8 @@
 
 Gripper query points (base frame, metres) fill the finger and palm boxes of a GripperSpec on a
 regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side) and its
-optional body mesh (grid points inside plus surface samples), cached per (gripper, opening). A pose
+optional body mesh (grid points inside plus surface samples), cached per gripper at its max_width (the
+fingers are moved to each pose's opening in the batched transform). A pose
 collides when the largest predicted occupancy over its query points reaches the threshold chosen on
 validation data (stored with the weights), or when observed points lie inside the gripper (what the
 camera saw). The observed-point test runs first; the network then decodes a coarse quarter of each
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from gacgn.collision import CollisionResult, PointCloudScene
+from gacgn.collision import BOX_SIDES, CollisionResult, PointCloudScene
 from gacgn.grippers import GripperSpec
 from gacgn.learned import ModelInfo, sha256_of, viewing_frame
 from gacgn.occupancy_network import ConvOccupancyNetwork, OccupancyConfig
@@ -28,16 +29,29 @@ from gacgn.pointcloud import DepthBuffer
 
 
 @functools.lru_cache(maxsize=64)
-def gripper_query_points(gripper: GripperSpec, opening: float, spacing: float = 0.01) -> np.ndarray:
-    """(Q, 3) points on and inside the gripper's boxes at `opening` (m), base frame, about `spacing` apart,
-    then those filling its body mesh if it has one (gacgn.gripper_mesh.BodyMesh.query_points)."""
-    out = []
-    for lo, hi in gripper.boxes(float(opening)):
+def gripper_query_template(gripper: GripperSpec, spacing: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The gripper's query points at its max_width, (Q, 3) base frame (m), and the side (Q,) of each:
+    -1 left finger, +1 right finger, 0 palm and body mesh (gacgn.collision.BOX_SIDES). The points fill
+    the boxes on a grid about `spacing` apart (at least two points per side), then the body mesh if
+    it has one (gacgn.gripper_mesh.BodyMesh.query_points). The finger boxes keep their size at every
+    opening, so the points at opening o are these with x moved by side * (o - max_width) / 2."""
+    out, sides = [], []
+    for side, (lo, hi) in zip(BOX_SIDES, gripper.boxes(gripper.max_width), strict=True):
         axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / spacing)) + 1)) for a, b in zip(lo, hi, strict=True)]
         out.append(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3))
+        sides.append(np.full(len(out[-1]), side))
     if gripper.body_mesh is not None:
         out.append(gripper.body_mesh.query_points(spacing))
-    return np.concatenate(out)
+        sides.append(np.zeros(len(out[-1])))
+    return np.concatenate(out), np.concatenate(sides)
+
+
+def gripper_query_points(gripper: GripperSpec, opening: float, spacing: float = 0.01) -> np.ndarray:
+    """(Q, 3) query points of the gripper at `opening` (m), base frame (see gripper_query_template)."""
+    q, side = gripper_query_template(gripper, spacing)
+    q = q.copy()
+    q[:, 0] += side * 0.5 * (float(opening) - gripper.max_width)
+    return q
 
 
 def load_occupancy_network(path: pathlib.Path, device: str = "cpu") -> tuple[ConvOccupancyNetwork, float]:
@@ -121,25 +135,28 @@ class OccupancyScene:
         A, b = self.to_normalised()
         rotations = np.einsum("kji,jl->kil", T[todo, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
         offsets = (T[todo, :3, 3] @ A + b).astype(np.float32)
-        remaining = openings[todo]
-        for value in np.unique(remaining):
-            sel = np.flatnonzero(remaining == value)
-            q = gripper_query_points(gripper, float(value), self.checker.spacing).astype(np.float32)
-            score[todo[sel]] = self._max_occupancy(q, rotations[sel], offsets[sel])
+        q, side = gripper_query_template(gripper, self.checker.spacing)
+        half_shift = (0.5 * (openings[todo] - gripper.max_width)).astype(np.float32)
+        score[todo] = self._max_occupancy(q.astype(np.float32), side.astype(np.float32), half_shift, rotations, offsets)
         return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
 
-    def _max_occupancy(self, q: np.ndarray, rotations: np.ndarray, offsets: np.ndarray, stride: int = 4) -> np.ndarray:
-        """(K,) largest occupancy over query points q (Q, 3, base frame) at K poses (rotations (K, 3, 3) and
-        offsets (K, 3): base frame -> normalised), coarse to fine: every stride-th point first, the rest only
-        for poses still below the threshold."""
+    def _max_occupancy(
+        self, q: np.ndarray, side: np.ndarray, half_shift: np.ndarray, rotations: np.ndarray, offsets: np.ndarray, stride: int = 4
+    ) -> np.ndarray:
+        """(K,) largest occupancy over the query points q (Q, 3, base frame, at max_width; side (Q,) from
+        gripper_query_template) at K poses: fingers moved by half_shift (K,) m along x, then rotations
+        (K, 3, 3) and offsets (K, 3) map base frame -> normalised. Coarse to fine: every stride-th point
+        first, the rest only for poses still below the threshold."""
         coarse = np.zeros(len(q), dtype=bool)
         coarse[::stride] = True
         out = np.zeros(len(rotations), dtype=np.float32)
         pending = np.arange(len(rotations))
-        for part in (q[coarse], q[~coarse]):
+        for part, part_side in ((q[coarse], side[coarse]), (q[~coarse], side[~coarse])):
             if not len(pending) or not len(part):
                 break
-            normalised = np.einsum("qj,kjl->kql", part, rotations[pending]) + offsets[pending, None, :]
+            rot = rotations[pending]
+            normalised = np.einsum("qj,kjl->kql", part, rot) + offsets[pending, None, :]
+            normalised += (half_shift[pending, None] * part_side[None, :])[..., None] * rot[:, None, 0, :]  # finger x moves
             occ = self.decode(normalised.reshape(-1, 3)).reshape(len(pending), len(part)).max(axis=1)
             out[pending] = np.maximum(out[pending], occ)
             pending = pending[out[pending] < self.checker.threshold]

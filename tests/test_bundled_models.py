@@ -163,7 +163,7 @@ def test_occupancy_check_decides_as_decoding_every_query_point():
     model = checker.encode(sc.points_world, sc.T_world_camera[:3, 3])
     poses = grasp_like_poses(sc.points_world[sc.labels > 0], gripper, 60, np.random.default_rng(1))
     poses[:10, 2, 3] += 0.3  # some poses well above the table: free
-    openings = np.where(np.arange(60) % 2 == 0, gripper.max_width, 0.05)
+    openings = np.random.default_rng(2).uniform(gripper.min_width, gripper.max_width, 60)  # every pose its own opening
     result = model.check(poses, gripper, openings)
 
     expected = np.zeros(len(poses), dtype=bool)

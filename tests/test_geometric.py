@@ -49,7 +49,7 @@ def test_point_cloud_checker_counts_exactly_the_points_inside(gripper):
     poses = np.repeat(np.eye(4)[None], 40, axis=0)
     poses[:, :3, :3] = Rotation.random(40, random_state=2).as_matrix()
     poses[:, :3, 3] = rng.uniform(-0.05, 0.05, (40, 3)) - poses[:, :3, 2] * 0.06
-    openings = rng.choice([g.min_width, 0.5 * g.max_width, g.max_width], 40)
+    openings = np.concatenate([[g.min_width, g.max_width], rng.uniform(g.min_width, g.max_width, 38)])
     counts = PointCloudCollisionChecker().encode(points, np.zeros(3)).count_inside(poses, g, openings)
     expected = []
     for T, opening in zip(poses, openings, strict=True):
