@@ -105,12 +105,17 @@ class OccupancyScene:
         A, b = self.to_normalised()
         return self.decode((np.asarray(points_world, np.float64) @ A + b).astype(np.float32))
 
-    def points_in_collision(self, points_world: np.ndarray) -> tuple[bool, float]:
-        """Whether (M, 3) points of another body (the moved target) collide: predicted occupancy at them
-        reaches the threshold, or (observed_points) they cross observed points; and the larger score."""
+    def points_in_collision(self, points_world: np.ndarray, min_fraction: float = 0.02) -> tuple[bool, float]:
+        """Whether (M, 3) surface points of another body (the moved target) collide: at least min_fraction
+        of them reach the occupancy threshold (as PointCloudScene.points_in_collision: a crossing of two
+        surfaces is a band of points, while a few points within the planes' 1.4 cm blur of an unseen
+        support are not), or (observed_points) they cross observed points. Score: the occupancy the
+        min_fraction-th most occupied point reaches (collides when >= threshold), or 1 for observed."""
         if len(points_world) == 0:
             return False, 0.0
-        score = float(self.occupancy(points_world).max())
+        occupancy = self.occupancy(points_world)
+        k = max(1, int(np.ceil(min_fraction * len(occupancy))))
+        score = float(np.partition(occupancy, len(occupancy) - k)[len(occupancy) - k])
         hit = score >= self.checker.threshold
         if self.observed is not None:
             seen_hit, _ = self.observed.points_in_collision(points_world)
