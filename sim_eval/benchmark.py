@@ -51,6 +51,8 @@ METHODS = {
 """Rows of the tables."""
 GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
 """Columns of the tables."""
+BACKENDS = {"gacgn": "gacgn", "gacgn_beyond_panda": "gacgn", "panda_only_con": "gacgn_panda", "geometric": "geometric"}
+"""The server backend behind each planner method (labels_con uses the labels, not a backend)."""
 
 
 @dataclass(frozen=True)
@@ -141,14 +143,17 @@ def _run_cell(index: int, gripper_name: str, method_names: list[str]) -> list[di
     labels = M.object_labels(models[target], _state["cache"] / "labels")
     label_contacts = labels.directed()[0] @ T_obj[:3, :3].T + T_obj[:3, 3]
     records = []
+    planned: dict[str, M.Proposal] = {}  # one request per backend: gacgn and gacgn_beyond_panda share theirs
     for method in method_names:
         record = {**base, "method": method, "target": models[target].spec.object_id, "status": "ok"}
         mrng = np.random.default_rng([config.seed, index, len(method)])
         if method == "labels_con":
             proposal = M.labels_proposal(client, obs, labels, T_obj, gripper, config.proposals, mrng)
         else:
-            backend = {"gacgn": "gacgn", "gacgn_beyond_panda": "gacgn", "panda_only_con": "gacgn_panda", "geometric": "geometric"}[method]
-            proposal = M.planner_proposal(client, obs, gripper, backend, config.proposals, seed=index)
+            backend = BACKENDS[method]
+            if backend not in planned:
+                planned[backend] = M.planner_proposal(client, obs, gripper, backend, config.proposals, seed=index)
+            proposal = planned[backend]
             if method == "gacgn_beyond_panda":
                 proposal = M.beyond_panda(proposal)
         record["proposed"] = len(proposal)
