@@ -81,7 +81,8 @@ class LearnedGraspGenerator:
     def __post_init__(self) -> None:
         self.weights = pathlib.Path(self.weights)
         self._model = load_network(self.weights, self.device, fuse=True)
-        self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{sha256_of(self.weights)[:12]}", sha256_of(self.weights)),)
+        digest = sha256_of(self.weights)
+        self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     @property
     def config(self) -> NetworkConfig:
