@@ -5,8 +5,12 @@ generated dataset's held-out views (its object meshes at their recorded poses), 
 target; the backend's candidates on it (before any gripper filter) get a true width by casting a
 ray from the contact along the predicted baseline b into the object's mesh (the distance to where
 the ray leaves the object: what the fingers must span along that b). Reports, per backend, the
-median signed error (prediction - truth), the MAE, and the share of candidates that the Panda's
-width filter keeps against the share it would keep with true widths.
+median signed error (prediction - truth) and the MAE of the gripper-agnostic width (asked for a
+gripper that opens to the network's largest width), and for the Panda (asked for the Panda: a
+backend with width bins answers with the width within its range where that is likely): the share
+of candidates its width filter keeps against the share it would keep with true widths, the
+filter's precision (kept candidates whose true width fits) and recall (candidates that truly fit
+and are kept), and the width MAE of the kept candidates.
 
 Usage: python bench/eval_widths.py [--scenes 4] [--data data/default --split test] [--backends gacgn,gacgn_panda]
        [--out runs/eval_widths/widths.json]
@@ -15,6 +19,7 @@ Usage: python bench/eval_widths.py [--scenes 4] [--data data/default --split tes
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -82,32 +87,44 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name in names:
         generator = registry.backend(name)
-        errors, truths, preds = [], [], []
+        # The same seed samples the same candidates for either gripper; only widths and scores differ.
+        any_width = dataclasses.replace(panda, max_width=generator.config.max_width + 1.0)
+        truths, wide, narrow = [], [], []
         targets = synthetic_targets(args.scenes) if args.data is None else dataset_targets(args.data, args.split, args.samples)
         for seed, scene, mesh in targets:
-            cands = generator.generate(scene, panda, np.random.default_rng(seed))
-            cands = cands.subset(scene.target_mask[cands.contact_indices])
+            cands = generator.generate(scene, any_width, np.random.default_rng(seed))
+            on = scene.target_mask[cands.contact_indices]
+            cands = cands.subset(on)
+            for_panda = generator.generate(scene, panda, np.random.default_rng(seed)).subset(on)
             truth = true_widths(cands, mesh)
             ok = np.isfinite(truth)
-            errors.append(cands.widths[ok] - truth[ok])
             truths.append(truth[ok])
-            preds.append(cands.widths[ok])
-        e, t, p = np.concatenate(errors), np.concatenate(truths), np.concatenate(preds)
+            wide.append(cands.widths[ok])
+            narrow.append(for_panda.widths[ok])
+        t, w, p = np.concatenate(truths), np.concatenate(wide), np.concatenate(narrow)
+        kept, fits = p <= limit, t <= limit
         results[name] = {
-            "candidates": int(len(e)),
-            "median_signed_error_m": float(np.median(e)),
-            "mae_m": float(np.abs(e).mean()),
+            "candidates": int(len(t)),
+            "median_signed_error_m": float(np.median(w - t)),
+            "mae_m": float(np.abs(w - t).mean()),
             "true_width_median_m": float(np.median(t)),
-            "panda_kept_predicted": float((p <= limit).mean()),
-            "panda_kept_if_true": float((t <= limit).mean()),
+            "panda_kept_predicted": float(kept.mean()),
+            "panda_kept_if_true": float(fits.mean()),
+            "panda_precision": float((kept & fits).sum() / max(kept.sum(), 1)),
+            "panda_recall": float((kept & fits).sum() / max(fits.sum(), 1)),
+            "panda_kept_mae_m": float(np.abs(p - t)[kept].mean()) if kept.any() else float("nan"),
         }
     source = f"{args.scenes} synthetic scenes" if args.data is None else f"{args.samples} {args.split} views of {args.data}"
     print(f"{source}, every object a target; widths along the predicted baseline vs ray-cast truth")
-    print(f"{'backend':14s}{'n':>7s}{'bias cm':>9s}{'MAE cm':>8s}{'true med cm':>12s}{'Panda keeps':>12s}{'if true':>9s}")
+    print(
+        f"{'backend':14s}{'n':>7s}{'bias cm':>9s}{'MAE cm':>8s}{'true med cm':>12s}{'Panda keeps':>12s}{'if true':>9s}"
+        f"{'precision':>10s}{'recall':>8s}{'kept MAE cm':>12s}"
+    )
     for name, r in results.items():
         print(
             f"{name:14s}{r['candidates']:7d}{100 * r['median_signed_error_m']:9.1f}{100 * r['mae_m']:8.1f}"
             f"{100 * r['true_width_median_m']:12.1f}{100 * r['panda_kept_predicted']:11.0f}%{100 * r['panda_kept_if_true']:8.0f}%"
+            f"{100 * r['panda_precision']:9.0f}%{100 * r['panda_recall']:7.0f}%{100 * r['panda_kept_mae_m']:12.1f}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"source": source, "backends": results}, indent=2))

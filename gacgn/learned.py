@@ -5,6 +5,13 @@ network was trained with random rolls about the optical axis, so any roll serves
 here looks from the camera at the cloud's centroid. Of the num_contacts prediction points,
 `target_contacts` are farthest-point samples of the target (the network's first level is local,
 so where its centres lie does not change what it sees) and the rest cover the scene.
+
+Widths. A network with width bins gives each grasp a distribution over the width it needs; the
+backend asks it the gripper's question: the probability p_fit that the width lies in the gripper's
+range [min_width, max_width - width_margin]. Where p_fit >= fit_threshold the candidate's width is
+the median of the distribution within that range, and its score is multiplied by p_fit (grasps
+that surely fit rank first); elsewhere the width is the unrestricted median, which the planner's
+width filter then drops unless it fits anyway. A network with one regressed width gives that.
 """
 
 from __future__ import annotations
@@ -18,8 +25,16 @@ import torch
 from torch.nn import functional as F
 
 from gacgn.grippers import GripperSpec
-from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud
-from gacgn.planner import GraspCandidates, Scene
+from gacgn.network import (
+    GACGN,
+    NetworkConfig,
+    camera_approaches,
+    collate_groupings,
+    group_cloud,
+    width_fraction,
+    width_quantile,
+)
+from gacgn.planner import GraspCandidates, PlanOptions, Scene
 from gacgn.pointnet2 import SharedMLP, farthest_point_indices
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
@@ -74,6 +89,11 @@ class LearnedGraspGenerator:
     approach_threshold: float = 0.3
     """Approach bins with at least this probability become candidates (the best bin always does)."""
     max_approaches: int = 3
+    fit_threshold: float = 0.5
+    """With width bins: candidates at least this likely to fit the gripper's width range take their
+    width within it (see the module docstring)."""
+    width_margin: float = PlanOptions().width_margin
+    """Metres kept free below the gripper's max_width (the planner's width filter margin)."""
     device: str = "cpu"
     models: tuple[ModelInfo, ...] = field(default=())
     _model: GACGN | None = field(default=None, repr=False)
@@ -127,7 +147,7 @@ class LearnedGraspGenerator:
             heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select)
         conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
         b = baseline_t[0].cpu().numpy().astype(np.float64)
-        w = heads["width"][0].cpu().numpy().astype(np.float64)
+        w, fit = self.widths_for(heads, gripper)
         p_app = torch.sigmoid(heads["approach_logit"][0]).cpu().numpy()
         depth = heads["depth"][0].cpu().numpy().astype(np.float64)
         K = cfg.num_approach_bins
@@ -147,9 +167,23 @@ class LearnedGraspGenerator:
             approaches=a_view @ R.T,
             widths=w[rows],
             depths=depth[rows, bins],
-            scores=conf[rows] * prob,
+            scores=conf[rows] * prob * fit[rows],
             width_verified=np.ones(len(rows), dtype=bool),
         )
+
+    def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray]:
+        """Per selected contact: the width (m) to use for this gripper and the score factor p_fit (M',)."""
+        w = heads["width"][0].cpu().numpy().astype(np.float64)
+        if "width_logit" not in heads:
+            return w, np.ones_like(w)
+        edges = self.config.width_edges
+        prob = torch.softmax(heads["width_logit"][0], dim=-1).cpu().numpy().astype(np.float64)
+        low, high = gripper.min_width, gripper.max_width - self.width_margin
+        fit = width_fraction(prob, edges, low, high)
+        fits = fit >= self.fit_threshold
+        if fits.any():
+            w[fits] = width_quantile(prob[fits], edges, 0.5, low, high)
+        return w, fit
 
 
 def bundled_weights(name: str, folder: pathlib.Path | None = None) -> pathlib.Path | None:

@@ -8,8 +8,9 @@ farthest-point samples c_i of it (B, M):
     cylinder_length, densest at small t), within cylinder_radius, are grouped in the grasp's own frame (t along b, the two radial offsets),
     passed with their features through a shared MLP and max-pooled; so are the raw input points
     within surface_radius of the same axis positions (their grasp-frame geometry only), which show
-    how far the visible surface extends along b; with the point's feature this predicts the width w, the approach as multi-label classification over K bins around b, and the
-    finger depth d for each bin.
+    how far the visible surface extends along b; with the point's feature this predicts the width w
+    (a distribution over the width bins `width_edges`, or one value in configs without them), the
+    approach as multi-label classification over K bins around b, and the finger depth d for each bin.
 Approach bins: gacgn.labels.approach_directions(b, K, helper=APPROACH_HELPER), i.e. starting at
 normalize(b x y_camera).
 
@@ -69,6 +70,11 @@ class NetworkConfig:
     first bundled model). 0: off, as in configs saved before this field existed."""
     surface_neighbours: int = 4
     surface_channels: int = 32
+    width_edges: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.115, 0.13, 0.15, 0.175, 0.2, 0.25)
+    """Edges (m) of the width bins: the width is classified (as Contact-GraspNet does), so a grasp can
+    say it needs 5 or 12 cm rather than the 8 cm between them, and a gripper can ask how likely a
+    grasp fits its range (width_fraction). Empty: one regressed width, as in configs saved before
+    this field existed. The last edge is max_width."""
     max_width: float = 0.25
     max_depth: float = 0.2
 
@@ -79,6 +85,7 @@ class NetworkConfig:
     def from_dict(d: dict) -> NetworkConfig:
         fields = {k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v for k, v in d.items()}
         fields.setdefault("surface_radius", 0.0)  # saved before surface pooling existed
+        fields.setdefault("width_edges", ())  # saved before width bins existed
         return NetworkConfig(**fields)
 
 
@@ -149,7 +156,12 @@ class GACGN(nn.Module):
         sc = config.surface_channels if config.surface_radius > 0 else 0
         self.surface = SharedMLP([4, 32, sc]) if sc else None
         K = config.num_approach_bins
-        self.stage_two = nn.Sequential(SharedMLP([f + cc + sc, 128, 128]), nn.Linear(128, 1 + 2 * K))
+        self.stage_two = nn.Sequential(SharedMLP([f + cc + sc, 128, 128]), nn.Linear(128, self.num_width_outputs + 2 * K))
+
+    @property
+    def num_width_outputs(self) -> int:
+        """1 (a regressed width) or the number of width bins."""
+        return max(1, len(self.config.width_edges) - 1)
 
     def encode(self, xyz: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
         """Contact positions (B, M, 3) and their features (B, M, F)."""
@@ -240,7 +252,8 @@ class GACGN(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Stage two: input points xyz (B, N, 3), all contacts (B, M, 3) with their features (B, M, F);
         select (B, M') the contacts to predict for (default all) and axis (B, M', 3) their grasp axes
-        -> width (B, M') m, approach_logit (B, M', K), depth (B, M', K) m. Cylinders gather among all contacts."""
+        -> width (B, M') m (with width bins: the median of their distribution), width_logit (B, M', W)
+        (with W width bins only), approach_logit (B, M', K), depth (B, M', K) m. Cylinders gather among all contacts."""
         cfg = self.config
         if select is not None:
             own = gather(contacts, select[..., None])[:, :, 0]
@@ -257,12 +270,55 @@ class GACGN(nn.Module):
         if self.surface is not None:
             parts.append(self.surface_features(xyz, own, axis))
         two = self.stage_two(torch.cat(parts, dim=2))
-        K = cfg.num_approach_bins
-        return {
-            "width": torch.sigmoid(two[..., 0]) * cfg.max_width,
-            "approach_logit": two[..., 1 : 1 + K],
-            "depth": torch.sigmoid(two[..., 1 + K :]) * cfg.max_depth,
-        }
+        K, W = cfg.num_approach_bins, self.num_width_outputs
+        out = {"approach_logit": two[..., W : W + K], "depth": torch.sigmoid(two[..., W + K :]) * cfg.max_depth}
+        if cfg.width_edges:
+            out["width_logit"] = two[..., :W]
+            prob = torch.softmax(two[..., :W].detach(), dim=-1).cpu().numpy()
+            out["width"] = torch.from_numpy(width_quantile(prob, cfg.width_edges, 0.5).astype(np.float32)).to(two.device)
+        else:
+            out["width"] = torch.sigmoid(two[..., 0]) * cfg.max_width
+        return out
+
+
+def width_quantile(prob: np.ndarray, edges: tuple[float, ...], q: float, low: float = 0.0, high: float = np.inf) -> np.ndarray:
+    """(...) the q-quantile (m) of width distributions prob (..., W) over bins with edges (W + 1,), uniform
+    within each bin, restricted to [low, high] m (the distribution given that the width lies there;
+    NaN where it has no mass there)."""
+    e = np.asarray(edges, dtype=np.float64)
+    lo, hi = np.clip(e[:-1], low, high), np.clip(e[1:], low, high)
+    mass = prob * ((hi - lo) / np.diff(e))
+    total = mass.sum(axis=-1, keepdims=True)
+    cdf = np.cumsum(mass, axis=-1) / np.where(total > 0, total, 1.0)
+    k = np.minimum((cdf < q).sum(axis=-1, keepdims=True), prob.shape[-1] - 1)
+    share = np.take_along_axis(mass, k, -1) / np.where(total > 0, total, 1.0)
+    below = np.take_along_axis(cdf, k, -1) - share
+    inside = np.clip((q - below) / np.maximum(share, 1e-12), 0.0, 1.0)
+    out = (lo[k] + inside * (hi[k] - lo[k]))[..., 0]
+    return np.where(total[..., 0] > 0, out, np.nan)
+
+
+def width_fraction(prob: np.ndarray, edges: tuple[float, ...], low: float, high: float) -> np.ndarray:
+    """(...) the probability (uniform within each bin) that the width lies in [low, high] m, from width
+    distributions prob (..., W) over bins with edges (W + 1,)."""
+    e = np.asarray(edges, dtype=np.float64)
+    overlap = np.clip(np.minimum(e[1:], high) - np.maximum(e[:-1], low), 0.0, None) / np.diff(e)
+    return prob @ overlap
+
+
+def width_targets(widths: torch.Tensor, edges: tuple[float, ...]) -> torch.Tensor:
+    """(P, W) soft labels of widths (P,) m over the width bins: the two bins whose centres bracket the
+    width share its mass linearly (its expectation under the bins' centres is the width itself)."""
+    e = torch.as_tensor(edges, dtype=widths.dtype, device=widths.device)
+    centres = 0.5 * (e[1:] + e[:-1])
+    w = widths.clamp(float(centres[0]), float(centres[-1]))
+    hi = torch.searchsorted(centres, w.contiguous()).clamp(1, len(centres) - 1)
+    lo = hi - 1
+    frac = ((w - centres[lo]) / (centres[hi] - centres[lo])).clamp(0.0, 1.0)
+    out = torch.zeros(len(w), len(centres), dtype=widths.dtype, device=widths.device)
+    out.scatter_(1, lo[:, None], (1.0 - frac)[:, None])
+    out.scatter_add_(1, hi[:, None], frac[:, None])
+    return out
 
 
 def camera_approaches(baselines: np.ndarray, num_bins: int) -> np.ndarray:

@@ -163,6 +163,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="train the architecture saved in these weights (e.g. gacgn/weights/gacgn_grasp.pt) instead of the default",
     )
+    g.add_argument(
+        "--init-from",
+        type=pathlib.Path,
+        default=None,
+        help="start a new run from these weights or checkpoint (tensors whose name and shape match; the rest start fresh)",
+    )
     g.add_argument("--quiet", action="store_true")
     o = sub.add_parser("occupancy", help="the occupancy network (learned collision checker)")
     o.add_argument("--data", required=True, type=pathlib.Path)
@@ -195,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         label_filter=args.label_filter,
         seed=args.seed,
         validate_every=args.validate_every,
+        init_from=str(args.init_from) if args.init_from else "",
     )
     network = NetworkConfig() if args.network_like is None else _network_of(args.network_like)
     summary = train(args.data, args.out, network, config, progress=not args.quiet)

@@ -6,8 +6,13 @@ grouping, and the labels of the num_contacts prediction points: positive, baseli
 finger depth per approach bin (re-binned from the dataset's world-frame bins to the network's).
 
 Losses: confidence BCE averaged over the top-k hardest points (Contact-GraspNet); on positives,
-1 - cos for the baseline, smooth L1 (in cm) for the width, multi-label BCE over the approach bins,
-smooth L1 (in cm) for the depth of each valid bin.
+1 - cos for the baseline, cross-entropy against two-hot width bins (smooth L1 in cm for networks
+with one regressed width), multi-label BCE over the approach bins, smooth L1 (in cm) for the depth
+of each valid bin.
+
+A run can start from another run's weights (`init_from`): every tensor whose name and shape match
+is copied, the rest (e.g. a head whose outputs changed) starts fresh; the optimizer and schedule
+start fresh too.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from torch.nn import functional as F
 from gacgn.dataset import load_sample, sample_paths
 from gacgn.grippers import PRESETS
 from gacgn.labels import approach_directions, rebin_approaches
-from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud
+from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud, width_targets
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,8 @@ class TrainConfig:
     checkpoint_every: int = 200
     validate_every: int = 600
     val_samples: int = 40
+    init_from: str = ""
+    """Weights or checkpoint file to start a new run from (matching tensors only); ignored on resume."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -139,8 +146,8 @@ def collate(items: list[dict]) -> Batch:
     )
 
 
-def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int) -> dict[str, torch.Tensor]:
-    """The training losses (scalars)."""
+def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int, edges: tuple[float, ...] = ()) -> dict[str, torch.Tensor]:
+    """The training losses (scalars); edges: the network's width bins (NetworkConfig.width_edges)."""
     pos = batch.positive
     bce = F.binary_cross_entropy_with_logits(out["confidence_logit"], pos.float(), reduction="none")
     conf = bce.topk(min(topk, bce.shape[1]), dim=1).values.mean() + bce.mean()
@@ -148,7 +155,11 @@ def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int) -> dict[str, t
     if pos.any():
         cos = (out["baseline"][pos] * batch.baseline[pos]).sum(dim=1)
         baseline = (1.0 - cos).mean()
-        width = F.smooth_l1_loss(out["width"][pos] / 0.01, batch.width[pos] / 0.01)
+        if "width_logit" in out:
+            target = width_targets(batch.width[pos], edges)
+            width = -(target * F.log_softmax(out["width_logit"][pos], dim=1)).sum(dim=1).mean()
+        else:
+            width = F.smooth_l1_loss(out["width"][pos] / 0.01, batch.width[pos] / 0.01)
         approach = F.binary_cross_entropy_with_logits(out["approach_logit"][pos], batch.valid_bins[pos].float())
         valid = batch.valid_bins[pos]
         depth = F.smooth_l1_loss(out["depth"][pos][valid] / 0.01, batch.depth[pos][valid] / 0.01) if valid.any() else zero
@@ -243,6 +254,8 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     ckpt_path = out / "checkpoint.pt"
     step, elapsed = resume(ckpt_path, model, optimizer, device)
+    if step == 0 and config.init_from:
+        initialise_from(pathlib.Path(config.init_from), model)
     rng = np.random.default_rng([config.seed, step])
     budget = config.minutes * 60.0
     metrics_path = out / "metrics.jsonl"
@@ -255,7 +268,7 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
         # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
         teacher = (batch.baseline.to(device), batch.positive.to(device))
         result = model(batch.xyz.to(device), batch.grouping.to(device), teacher=teacher)
-        parts = losses(result, _to(batch, device), config.topk_negatives)
+        parts = losses(result, _to(batch, device), config.topk_negatives, net.width_edges)
         optimizer.zero_grad()
         parts["total"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
@@ -286,6 +299,21 @@ def _to(batch: Batch, device: torch.device) -> Batch:
         batch.xyz.to(device), batch.grouping, batch.positive.to(device), batch.baseline.to(device), batch.width.to(device),
         batch.depth.to(device), batch.valid_bins.to(device), batch.segmentation.to(device),
     )
+
+
+def initialise_from(path: pathlib.Path, model: torch.nn.Module) -> list[str]:
+    """Copy into model every tensor of a weights file (gacgn-train's weights.pt or a bundled .pt) or a
+    checkpoint whose name and shape match; returns the names left as initialised."""
+    if not path.is_file():
+        raise FileNotFoundError(f"init_from: no weights file at {path}")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    source = blob.get("state_dict", blob.get("model"))
+    if source is None:
+        raise ValueError(f"init_from: {path} holds neither 'state_dict' nor 'model'")
+    own = model.state_dict()
+    matched = {k: v for k, v in source.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(matched, strict=False)
+    return sorted(set(own) - set(matched))
 
 
 def resume(path: pathlib.Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, device: torch.device) -> tuple[int, float]:

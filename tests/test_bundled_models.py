@@ -191,3 +191,4 @@ def test_width_evaluation_measures_the_bundled_backends(tmp_path):
     for r in results.values():
         assert r["candidates"] > 100 and 0.02 < r["true_width_median_m"] < 0.15
         assert abs(r["median_signed_error_m"]) < 0.1 and 0.0 <= r["panda_kept_predicted"] <= 1.0
+        assert 0.0 <= r["panda_precision"] <= 1.0 and 0.0 <= r["panda_recall"] <= 1.0

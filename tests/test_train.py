@@ -13,9 +13,17 @@ from gacgn.collision import PointCloudCollisionChecker
 from gacgn.dataset import generate
 from gacgn.grippers import PRESETS
 from gacgn.learned import LearnedGraspGenerator
-from gacgn.network import GACGN, NetworkConfig, collate_groupings, group_cloud
+from gacgn.network import (
+    GACGN,
+    NetworkConfig,
+    collate_groupings,
+    group_cloud,
+    width_fraction,
+    width_quantile,
+    width_targets,
+)
 from gacgn.planner import PlanOptions, Scene, plan_grasps
-from gacgn.train_grasp import TrainConfig, restrict_to_gripper, train
+from gacgn.train_grasp import TrainConfig, initialise_from, restrict_to_gripper, train
 from tests.test_dataset import TINY
 
 SMALL = NetworkConfig(num_points=4000, num_contacts=512, centres=(512, 128, 32))
@@ -95,6 +103,69 @@ def test_network_output_shapes_and_ranges():
     assert out["contacts"].shape == (1, 512, 3) and out["approach_logit"].shape == (1, 512, SMALL.num_approach_bins)
     np.testing.assert_allclose(out["baseline"].norm(dim=2).numpy(), 1.0, atol=1e-5)
     assert (out["width"] >= 0).all() and (out["width"] <= SMALL.max_width).all()
+    assert out["width_logit"].shape == (1, 512, len(SMALL.width_edges) - 1)
+
+
+def test_width_bins_targets_quantiles_and_fractions():
+    edges = SMALL.width_edges
+    centres = 0.5 * (np.asarray(edges[1:]) + np.asarray(edges[:-1]))
+    widths = torch.tensor([0.012, 0.05, 0.0555, 0.16])
+    target = width_targets(widths, edges)
+    torch.testing.assert_close(target.sum(dim=1), torch.ones(4, dtype=target.dtype))
+    np.testing.assert_allclose(target.numpy() @ centres, widths.numpy(), atol=1e-6)  # expectation = the width
+    assert ((target > 0).sum(dim=1) <= 2).all()
+    # Half the mass in 3-4 cm, half in 13-15 cm: the median sits between, the Panda's range keeps the narrow half.
+    prob = np.zeros((2, len(edges) - 1))
+    prob[0, 3] = prob[0, 12] = 0.5
+    prob[1, 12] = 1.0
+    np.testing.assert_allclose(width_quantile(prob, edges, 0.5), [0.04, 0.14])
+    np.testing.assert_allclose(width_fraction(prob, edges, 0.0, 0.075), [0.5, 0.0])
+    np.testing.assert_allclose(width_fraction(prob, edges, 0.035, 0.14), [0.5, 0.5])  # half of each bin
+    within = width_quantile(prob, edges, 0.5, 0.0, 0.075)
+    assert within[0] == pytest.approx(0.035) and np.isnan(within[1])
+
+
+def test_networks_without_width_bins_regress_one_width():
+    old = NetworkConfig.from_dict({k: v for k, v in SMALL.as_dict().items() if k != "width_edges"})
+    assert old.width_edges == ()
+    net = GACGN(old).eval()
+    xyz = np.random.default_rng(0).uniform(-0.2, 0.2, (4000, 3)).astype(np.float32) + np.float32([0, 0, 0.8])
+    with torch.no_grad():
+        out = net(torch.from_numpy(xyz)[None], collate_groupings([group_cloud(xyz, old)]))
+    assert "width_logit" not in out and out["width"].shape == (1, 512)
+
+
+def test_a_run_starts_from_weights_with_another_width_head(trained, tmp_path):
+    _, out, _, _ = trained
+    regressed = dataclasses.replace(SMALL, width_edges=())
+    model = GACGN(regressed)
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    left = initialise_from(out / "weights.pt", model)
+    assert left == ["stage_two.1.bias", "stage_two.1.weight"]  # the head whose outputs differ
+    source = torch.load(out / "weights.pt", weights_only=True)["state_dict"]
+    torch.testing.assert_close(model.state_dict()["sa.0.mlp.layers.0.weight"], source["sa.0.mlp.layers.0.weight"])
+    torch.testing.assert_close(model.state_dict()["stage_two.1.weight"], fresh["stage_two.1.weight"])
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        initialise_from(tmp_path / "missing.pt", model)
+
+
+def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
+    _, out, _, _ = trained
+    generator = LearnedGraspGenerator(out / "weights.pt")
+    edges = generator.config.width_edges
+    logits = np.full((1, 2, len(edges) - 1), -30.0)
+    logits[0, 0, 3], logits[0, 0, 12] = np.log(0.6), np.log(0.4)  # 3-4 cm (60 %) or 13-15 cm
+    logits[0, 1, 12] = 0.0  # 13-15 cm
+    prob = torch.softmax(torch.from_numpy(logits), dim=-1).numpy()
+    heads = {"width_logit": torch.from_numpy(logits), "width": torch.from_numpy(width_quantile(prob, edges, 0.5))}
+    w, fit = generator.widths_for(heads, PRESETS["panda"])
+    np.testing.assert_allclose(fit, [0.6, 0.0], atol=1e-6)
+    assert w[0] == pytest.approx(0.035) and w[1] == pytest.approx(0.14)  # the narrow mode; the unrestricted median
+    generator.fit_threshold = 0.7
+    w, fit = generator.widths_for(heads, PRESETS["panda"])
+    assert w[0] == pytest.approx(0.03 + 0.01 * 0.5 / 0.6)  # not likely enough: the unrestricted median
+    w, fit = generator.widths_for(heads, PRESETS["panda_large"])
+    assert fit[1] == pytest.approx(1.0) and w[1] == pytest.approx(0.14)
 
 
 def test_surface_pooling_sees_the_points_along_the_axis_and_old_configs_load():
@@ -126,7 +197,7 @@ def test_grasp_heads_on_a_subset_match_the_full_forward():
         contacts, feat = net.encode(x, grouping)
         select = torch.tensor([[3, 17, 200, 511]])
         sub = net.grasp_heads(x, contacts, feat, full["baseline"][:, select[0]], select)
-    for key in ("width", "approach_logit", "depth"):
+    for key in ("width", "width_logit", "approach_logit", "depth"):
         torch.testing.assert_close(sub[key], full[key][:, select[0]], atol=1e-5, rtol=1e-5)
 
 
