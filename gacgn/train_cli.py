@@ -1,7 +1,8 @@
 """`gacgn-train`: train the models on a generated dataset and bundle the weights with a model card.
 
   gacgn-train grasp --data DIR --out runs/grasp [--minutes 90] [--batch-size 2] [--label-filter panda]
-                    [--seed 0] [--bundle gacgn_grasp]
+                    [--seed 0] [--network-like W.pt] [--no-width-bins] [--init-from RUN/checkpoint.pt]
+                    [--bundle gacgn_grasp]
   gacgn-train occupancy --data DIR --out runs/occupancy [--minutes 60] [--bundle gacgn_occupancy]
 
 Training resumes from OUT/checkpoint.pt. With --bundle NAME the final weights are copied to
@@ -56,6 +57,7 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
             f"config seed {manifest.get('config', {}).get('seed', '?')}; regenerate with `gacgn-data generate --out {data}`)",
             f"- training: {summary.get('steps')} steps in {summary.get('minutes')} min on this machine's CPU",
             f"- command: `{command}`",
+            *_started_from(summary.get("train_config", {}).get("init_from", "")),
             "",
             "Held-out metrics (val: held-out scenes of val objects, test: of test objects), computed by",
             "`gacgn.train_grasp.validate` at the end of training: contact AP of the confidence against label",
@@ -75,6 +77,22 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
     card = WEIGHTS_DIR / f"{name}.md"
     card.write_text(text)
     return card
+
+
+def _started_from(init_from: str) -> list[str]:
+    """Card lines naming the run a fine-tuned model started from (its validation.json, when there is one)."""
+    if not init_from:
+        return []
+    path = pathlib.Path(init_from)
+    summary_path = path.parent / "validation.json"
+    line = f"- started from: `{init_from}` (every tensor whose name and shape match)"
+    if summary_path.exists():
+        first = json.loads(summary_path.read_text())
+        line += (
+            f", a run of {first.get('steps')} steps in {first.get('minutes')} min with training configuration "
+            f"`{json.dumps(first.get('train_config', {}))}`"
+        )
+    return [line]
 
 
 def _bundle(args: argparse.Namespace, argv: list[str] | None) -> tuple[pathlib.Path, str]:
@@ -164,6 +182,11 @@ def main(argv: list[str] | None = None) -> int:
         help="train the architecture saved in these weights (e.g. gacgn/weights/gacgn_grasp.pt) instead of the default",
     )
     g.add_argument(
+        "--no-width-bins",
+        action="store_true",
+        help="regress one width per grasp instead of classifying it over NetworkConfig.width_edges",
+    )
+    g.add_argument(
         "--init-from",
         type=pathlib.Path,
         default=None,
@@ -204,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         init_from=str(args.init_from) if args.init_from else "",
     )
     network = NetworkConfig() if args.network_like is None else _network_of(args.network_like)
+    if args.no_width_bins:
+        network = dataclasses.replace(network, width_edges=())
     summary = train(args.data, args.out, network, config, progress=not args.quiet)
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:

@@ -149,6 +149,23 @@ def test_a_run_starts_from_weights_with_another_width_head(trained, tmp_path):
         initialise_from(tmp_path / "missing.pt", model)
 
 
+def test_train_cli_regressed_width_run_started_from_another(trained, tmp_path):
+    """gacgn-train grasp --no-width-bins --init-from: the two-stage recipe of the bundled model's card."""
+    from gacgn.train_cli import _started_from, main
+
+    root, out, _, _ = trained
+    args = ["grasp", "--data", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1", "--quiet"]
+    assert main([*args, "--no-width-bins", "--init-from", str(out / "weights.pt")]) == 0
+    blob = torch.load(tmp_path / "run" / "weights.pt", weights_only=True)
+    assert NetworkConfig.from_dict(blob["config"]).width_edges == ()
+    summary = json.loads((tmp_path / "run" / "validation.json").read_text())
+    assert summary["train_config"]["init_from"] == str(out / "weights.pt")
+    (line,) = _started_from(str(out / "weights.pt"))
+    steps = json.loads((out / "validation.json").read_text())["steps"]
+    assert str(out / "weights.pt") in line and f"a run of {steps} steps" in line
+    assert _started_from("") == []
+
+
 def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
     _, out, _, _ = trained
     generator = LearnedGraspGenerator(out / "weights.pt")
