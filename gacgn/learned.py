@@ -26,13 +26,13 @@ from torch.nn import functional as F
 
 from gacgn.grippers import GripperSpec
 from gacgn.network import (
+    FIT_THRESHOLD,
     GACGN,
     NetworkConfig,
     camera_approaches,
     collate_groupings,
     group_cloud,
-    width_fraction,
-    width_quantile,
+    widths_for_range,
 )
 from gacgn.planner import GraspCandidates, PlanOptions, Scene
 from gacgn.pointnet2 import SharedMLP, farthest_point_indices
@@ -89,7 +89,7 @@ class LearnedGraspGenerator:
     approach_threshold: float = 0.3
     """Approach bins with at least this probability become candidates (the best bin always does)."""
     max_approaches: int = 3
-    fit_threshold: float = 0.5
+    fit_threshold: float = FIT_THRESHOLD
     """With width bins: candidates at least this likely to fit the gripper's width range take their
     width within it (see the module docstring)."""
     width_margin: float = PlanOptions().width_margin
@@ -172,19 +172,14 @@ class LearnedGraspGenerator:
         )
 
     def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray]:
-        """Per selected contact: the width (m) to use for this gripper and the score factor p_fit (M',)."""
-        w = heads["width"][0].cpu().numpy().astype(np.float64)
+        """Per selected contact: the width (m) to use for this gripper and the score factor p_fit (M',)
+        (network.widths_for_range; a network with one regressed width gives factor 1)."""
+        w = heads["width"][0].cpu().numpy()
         if "width_logit" not in heads:
-            return w, np.ones_like(w)
-        edges = self.config.width_edges
-        prob = torch.softmax(heads["width_logit"][0], dim=-1).cpu().numpy().astype(np.float64)
+            return w.astype(np.float64), np.ones(len(w))
+        logit = heads["width_logit"][0].cpu().numpy()
         low, high = gripper.min_width, gripper.max_width - self.width_margin
-        fit = width_fraction(prob, edges, low, high)
-        fits = fit >= self.fit_threshold
-        if fits.any():
-            w[fits] = width_quantile(prob[fits], edges, 0.5, low, high)
-        return w, fit
-
+        return widths_for_range(w, logit, self.config.width_edges, low, high, self.fit_threshold)
 
 def bundled_weights(name: str, folder: pathlib.Path | None = None) -> pathlib.Path | None:
     """Path of weights `name`.pt in folder (default: the package's), or None when absent."""

@@ -306,6 +306,33 @@ def width_fraction(prob: np.ndarray, edges: tuple[float, ...], low: float, high:
     return prob @ overlap
 
 
+FIT_THRESHOLD = 0.5
+"""Default probability at which a grasp counts as fitting a gripper's width range (widths_for_range)."""
+
+
+def widths_for_range(
+    width: np.ndarray, width_logit: np.ndarray | None, edges: tuple[float, ...], low: float, high: float, threshold: float = FIT_THRESHOLD
+) -> tuple[np.ndarray, np.ndarray]:
+    """A gripper's question to the width head: per grasp, the width (m) to use for a gripper whose
+    range is [low, high] m and the probability p_fit (M,) that the needed width lies there.
+
+    width (M,) m: the network's width (its median); width_logit (M, W): its width bins' logits, or None
+    for a network with one regressed width (then p_fit is 1 inside the range, 0 outside). Where
+    p_fit >= threshold the width is the distribution's median within the range; elsewhere it stays
+    the unrestricted median."""
+    w = np.asarray(width, dtype=np.float64).copy()
+    if width_logit is None:
+        return w, ((w >= low) & (w <= high)).astype(np.float64)
+    z = np.asarray(width_logit, dtype=np.float64)
+    prob = np.exp(z - z.max(axis=-1, keepdims=True))
+    prob /= prob.sum(axis=-1, keepdims=True)
+    fit = width_fraction(prob, edges, low, high)
+    fits = fit >= threshold
+    if fits.any():
+        w[fits] = width_quantile(prob[fits], edges, 0.5, low, high)
+    return w, fit
+
+
 def width_targets(widths: torch.Tensor, edges: tuple[float, ...]) -> torch.Tensor:
     """(P, W) soft labels of widths (P,) m over the width bins: the two bins whose centres bracket the
     width share its mass linearly (its expectation under the bins' centres is the width itself)."""

@@ -43,6 +43,7 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
     keys = (
         "samples", "contact_ap", "top50_precision", "object_top50_precision", "baseline_cos_median", "width_mae_m", "depth_mae_m",
         "approach_top1_accuracy", "width_mae_given_baseline_m", "depth_mae_given_baseline_m", "approach_top1_given_baseline",
+        "panda_fit_precision", "panda_fit_recall",
     )
     text = "\n".join(
         [
@@ -64,7 +65,9 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
             "positives at the prediction points; top-50 precision: share of the 50 most confident points that are",
             "label positives (within 1 cm of a label contact), over the scene and per object (`object_`);",
             "width / depth MAE on positives; approach top-1: the best bin is a valid approach; each end to end",
-            "(cylinders around the predicted baseline) and given the label's baseline.",
+            "(cylinders around the predicted baseline) and given the label's baseline; Panda fit: of the positives",
+            "the backend would offer the Panda (width likely within 0-7.5 cm), the share whose label width fits",
+            "(precision), and of those whose label fits, the share offered (recall).",
             "",
             "| metric | val | test |",
             "|---|---|---|",

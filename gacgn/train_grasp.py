@@ -31,7 +31,17 @@ from torch.nn import functional as F
 from gacgn.dataset import load_sample, sample_paths
 from gacgn.grippers import PRESETS
 from gacgn.labels import approach_directions, rebin_approaches
-from gacgn.network import GACGN, NetworkConfig, camera_approaches, collate_groupings, group_cloud, width_targets
+from gacgn.network import (
+    FIT_THRESHOLD,
+    GACGN,
+    NetworkConfig,
+    camera_approaches,
+    collate_groupings,
+    group_cloud,
+    width_targets,
+    widths_for_range,
+)
+from gacgn.planner import PlanOptions
 
 
 @dataclass(frozen=True)
@@ -186,8 +196,12 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
     (share of the top-k contacts of an object that are label positives, i.e. within 1 cm of a label
     contact), the baseline's cosine to the label's, width and depth MAE and approach top-1 accuracy
     end to end (cylinders around the predicted baseline) and given the label's baseline (a point
-    often has several valid baselines, each with its own width)."""
+    often has several valid baselines, each with its own width), and the Panda's width question end
+    to end (network.widths_for_range over [0, max_width - the planner's margin]): precision and
+    recall of "fits" against the label widths."""
     model.eval()
+    panda_high = PRESETS["panda"].max_width - PlanOptions().width_margin
+    fit_counts = np.zeros(3)  # predicted and true, predicted, true
     rng = np.random.default_rng(12345)
     aps, precisions, object_precisions = [], [], []
     errors: dict[str, list] = {k: [] for k in ("width", "depth", "top1", "width_given_b", "depth_given_b", "top1_given_b", "baseline_cos")}
@@ -218,6 +232,10 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
             best = result["approach_logit"][0].cpu().numpy()[pos].argmax(axis=1)
             errors["top1" + suffix].append(valid[np.arange(len(best)), best])
         errors["baseline_cos"].append((out["baseline"][0].cpu().numpy()[pos] * item["baseline"][pos]).sum(axis=1))
+        logit = out["width_logit"][0].cpu().numpy()[pos] if "width_logit" in out else None
+        _, fit = widths_for_range(out["width"][0].cpu().numpy()[pos], logit, net.width_edges, 0.0, panda_high)
+        predicted, true = fit >= FIT_THRESHOLD, item["width"][pos] <= panda_high
+        fit_counts += [(predicted & true).sum(), predicted.sum(), true.sum()]
     model.train()
     mean = lambda k: float(np.concatenate(errors[k]).mean()) if errors[k] else float("nan")  # noqa: E731
     return {
@@ -232,6 +250,8 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
         "width_mae_given_baseline_m": mean("width_given_b"),
         "depth_mae_given_baseline_m": mean("depth_given_b"),
         "approach_top1_given_baseline": mean("top1_given_b"),
+        "panda_fit_precision": float(fit_counts[0] / fit_counts[1]) if fit_counts[1] else float("nan"),
+        "panda_fit_recall": float(fit_counts[0] / fit_counts[2]) if fit_counts[2] else float("nan"),
     }
 
 

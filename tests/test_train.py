@@ -21,6 +21,7 @@ from gacgn.network import (
     width_fraction,
     width_quantile,
     width_targets,
+    widths_for_range,
 )
 from gacgn.planner import PlanOptions, Scene, plan_grasps
 from gacgn.train_grasp import TrainConfig, initialise_from, restrict_to_gripper, train
@@ -49,6 +50,7 @@ def test_training_writes_its_artifacts(trained):
     assert "val" in rows[1]
     metrics = summary["test"] or summary["val"]
     assert {"contact_ap", "top50_precision", "width_mae_m", "depth_mae_m", "approach_top1_accuracy"} <= set(metrics)
+    assert {"panda_fit_precision", "panda_fit_recall"} <= set(metrics)
 
 
 def test_training_resumes(trained):
@@ -123,6 +125,10 @@ def test_width_bins_targets_quantiles_and_fractions():
     np.testing.assert_allclose(width_fraction(prob, edges, 0.035, 0.14), [0.5, 0.5])  # half of each bin
     within = width_quantile(prob, edges, 0.5, 0.0, 0.075)
     assert within[0] == pytest.approx(0.035) and np.isnan(within[1])
+    # A regressed width fits where it lies in the range.
+    w, fit = widths_for_range(np.array([0.05, 0.09]), None, (), 0.0, 0.075)
+    np.testing.assert_allclose(w, [0.05, 0.09])
+    np.testing.assert_allclose(fit, [1.0, 0.0])
 
 
 def test_networks_without_width_bins_regress_one_width():
