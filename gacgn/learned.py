@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.special import softmax
 from torch.nn import functional as F
 
 from gacgn.grippers import GripperSpec
@@ -32,6 +33,7 @@ from gacgn.network import (
     camera_approaches,
     collate_groupings,
     group_cloud,
+    width_quantile,
     widths_for_range,
 )
 from gacgn.planner import GraspCandidates, PlanOptions, Scene
@@ -92,6 +94,10 @@ class LearnedGraspGenerator:
     fit_threshold: float = FIT_THRESHOLD
     """With width bins: candidates at least this likely to fit the gripper's width range take their
     width within it (see the module docstring)."""
+    opening_quantile: float = 0.9
+    """With width bins: the fingers approach opened to this quantile of the width distribution within
+    the gripper's range (plus the margin), not just its median: a width that comes out short would
+    put the far finger into the object."""
     width_margin: float = PlanOptions().width_margin
     """Metres kept free below the gripper's max_width (the planner's width filter margin)."""
     device: str = "cpu"
@@ -148,6 +154,7 @@ class LearnedGraspGenerator:
         conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
         b = baseline_t[0].cpu().numpy().astype(np.float64)
         w, fit = self.widths_for(heads, gripper)
+        opening = self.openings_for(heads, gripper, fit)
         p_app = torch.sigmoid(heads["approach_logit"][0]).cpu().numpy()
         depth = heads["depth"][0].cpu().numpy().astype(np.float64)
         K = cfg.num_approach_bins
@@ -169,6 +176,7 @@ class LearnedGraspGenerator:
             depths=depth[rows, bins],
             scores=conf[rows] * prob * fit[rows],
             width_verified=np.ones(len(rows), dtype=bool),
+            openings=opening[rows],
         )
 
     def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -180,6 +188,17 @@ class LearnedGraspGenerator:
         logit = heads["width_logit"][0].cpu().numpy()
         low, high = gripper.min_width, gripper.max_width - self.width_margin
         return widths_for_range(w, logit, self.config.width_edges, low, high, self.fit_threshold)
+    def openings_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec, fit: np.ndarray) -> np.ndarray:
+        """(M',) m: the opening to approach with, the opening_quantile of the width distribution within
+        the gripper's range plus 2 x width_margin (at most max_width); NaN (the planner's rule) for a
+        network with one regressed width or where the width is not likely to fit (fit (M',) < fit_threshold)."""
+        if "width_logit" not in heads:
+            return np.full(len(fit), np.nan)
+        prob = softmax(heads["width_logit"][0].cpu().numpy().astype(np.float64), axis=-1)
+        high = gripper.max_width - self.width_margin
+        upper = width_quantile(prob, self.config.width_edges, self.opening_quantile, gripper.min_width, high)
+        return np.where(fit >= self.fit_threshold, np.minimum(upper + 2.0 * self.width_margin, gripper.max_width), np.nan)
+
 
 def bundled_weights(name: str, folder: pathlib.Path | None = None) -> pathlib.Path | None:
     """Path of weights `name`.pt in folder (default: the package's), or None when absent."""

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+from scipy.special import softmax
 from torch import nn
 from torch.nn import functional as F
 
@@ -323,9 +324,7 @@ def widths_for_range(
     w = np.asarray(width, dtype=np.float64).copy()
     if width_logit is None:
         return w, ((w >= low) & (w <= high)).astype(np.float64)
-    z = np.asarray(width_logit, dtype=np.float64)
-    prob = np.exp(z - z.max(axis=-1, keepdims=True))
-    prob /= prob.sum(axis=-1, keepdims=True)
+    prob = softmax(np.asarray(width_logit, dtype=np.float64), axis=-1)
     fit = width_fraction(prob, edges, low, high)
     fits = fit >= threshold
     if fits.any():

@@ -77,6 +77,9 @@ class GraspCandidates:
     widths, depths: (K,) metres. scores: (K,) in [0, 1].
     width_verified: (K,) bool; False where w is only a lower bound (the far side was not seen):
     such grasps are approached with the fingers fully open.
+    openings: optional (K,) metres, the opening the backend suggests for the approach (e.g. to cover
+    its uncertainty about w); NaN or None: w + 2 x width_margin (or max_width, unverified). The
+    planner keeps it within [w, max_width].
     """
 
     contact_indices: np.ndarray
@@ -87,13 +90,15 @@ class GraspCandidates:
     depths: np.ndarray
     scores: np.ndarray
     width_verified: np.ndarray
+    openings: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.contact_indices)
 
     def subset(self, index: np.ndarray) -> GraspCandidates:
         """The candidates at `index` (an index array or boolean mask)."""
-        return GraspCandidates(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+        pick = lambda a: None if a is None else a[index]  # noqa: E731
+        return GraspCandidates(*(pick(getattr(self, f)) for f in self.__dataclass_fields__))
 
     @staticmethod
     def empty() -> GraspCandidates:
@@ -293,6 +298,9 @@ def plan_grasps(
     openings = np.where(
         cands.width_verified, np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin), gripper.max_width
     )
+    if cands.openings is not None:
+        suggested = np.clip(cands.openings, cands.widths, gripper.max_width)
+        openings = np.where(np.isfinite(suggested), suggested, openings)
     timings["filter"] = 1e3 * (time.perf_counter() - t0)
 
     t0 = time.perf_counter()

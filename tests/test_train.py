@@ -93,6 +93,8 @@ def test_learned_backend_plans_on_the_target(trained):
     np.testing.assert_allclose(np.einsum("kj,kj->k", cands.baselines, cands.approaches), 0.0, atol=1e-6)
     result = plan_grasps(scene, np.eye(4), PRESETS["panda_large"], generator, PointCloudCollisionChecker(), PlanOptions())
     assert result.rejected["candidates"] == len(cands)
+    g = result.grasps
+    assert np.all(g.openings >= g.widths - 1e-9) and np.all(g.openings <= PRESETS["panda_large"].max_width + 1e-9)
     assert generator.models[0].sha256
 
 
@@ -189,6 +191,14 @@ def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
     assert w[0] == pytest.approx(0.03 + 0.01 * 0.5 / 0.6)  # not likely enough: the unrestricted median
     w, fit = generator.widths_for(heads, PRESETS["panda_large"])
     assert fit[1] == pytest.approx(1.0) and w[1] == pytest.approx(0.14)
+    # The fingers approach opened to the 90 % quantile within the range, plus the margin on each side.
+    generator.fit_threshold = 0.5
+    w, fit = generator.widths_for(heads, PRESETS["panda"])
+    opening = generator.openings_for(heads, PRESETS["panda"], fit)
+    assert opening[0] == pytest.approx(0.039 + 2 * generator.width_margin) and np.isnan(opening[1])  # too wide: the planner's rule
+    w, fit = generator.widths_for(heads, PRESETS["panda_large"])
+    opening = generator.openings_for(heads, PRESETS["panda_large"], fit)
+    assert opening[1] == pytest.approx(min(0.13 + 0.9 * 0.02 + 2 * generator.width_margin, 0.16))
 
 
 def test_surface_pooling_sees_the_points_along_the_axis_and_old_configs_load():
