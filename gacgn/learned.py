@@ -188,6 +188,7 @@ class LearnedGraspGenerator:
         logit = heads["width_logit"][0].cpu().numpy()
         low, high = gripper.min_width, gripper.max_width - self.width_margin
         return widths_for_range(w, logit, self.config.width_edges, low, high, self.fit_threshold)
+
     def openings_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec, fit: np.ndarray) -> np.ndarray:
         """(M',) m: the opening to approach with, the opening_quantile of the width distribution within
         the gripper's range plus 2 x width_margin (at most max_width); NaN (the planner's rule) for a
