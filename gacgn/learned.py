@@ -153,8 +153,7 @@ class LearnedGraspGenerator:
             heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select)
         conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
         b = baseline_t[0].cpu().numpy().astype(np.float64)
-        w, fit = self.widths_for(heads, gripper)
-        opening = self.openings_for(heads, gripper, fit)
+        w, fit, opening = self.widths_for(heads, gripper)
         p_app = torch.sigmoid(heads["approach_logit"][0]).cpu().numpy()
         depth = heads["depth"][0].cpu().numpy().astype(np.float64)
         K = cfg.num_approach_bins
@@ -179,27 +178,22 @@ class LearnedGraspGenerator:
             openings=opening[rows],
         )
 
-    def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray]:
-        """Per selected contact: the width (m) to use for this gripper and the score factor p_fit (M',)
-        (network.widths_for_range; a network with one regressed width gives factor 1)."""
+    def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per selected contact (M',): the width (m) to use for this gripper, the score factor p_fit
+        (network.widths_for_range), and the opening (m) to approach with: the opening_quantile of the
+        width distribution within the gripper's range plus 2 x width_margin (at most max_width). A
+        network with one regressed width gives factor 1 and NaN openings (the planner's rule), as do
+        widths not likely to fit (p_fit < fit_threshold) for the opening."""
         w = heads["width"][0].cpu().numpy()
         if "width_logit" not in heads:
-            return w.astype(np.float64), np.ones(len(w))
-        logit = heads["width_logit"][0].cpu().numpy()
-        low, high = gripper.min_width, gripper.max_width - self.width_margin
-        return widths_for_range(w, logit, self.config.width_edges, low, high, self.fit_threshold)
-
-    def openings_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec, fit: np.ndarray) -> np.ndarray:
-        """(M',) m: the opening to approach with, the opening_quantile of the width distribution within
-        the gripper's range plus 2 x width_margin (at most max_width); NaN (the planner's rule) for a
-        network with one regressed width or where the width is not likely to fit (fit (M',) < fit_threshold)."""
-        if "width_logit" not in heads:
-            return np.full(len(fit), np.nan)
+            return w.astype(np.float64), np.ones(len(w)), np.full(len(w), np.nan)
         prob = softmax(heads["width_logit"][0].cpu().numpy().astype(np.float64), axis=-1)
-        high = gripper.max_width - self.width_margin
-        upper = width_quantile(prob, self.config.width_edges, self.opening_quantile, gripper.min_width, high)
-        return np.where(fit >= self.fit_threshold, np.minimum(upper + 2.0 * self.width_margin, gripper.max_width), np.nan)
-
+        edges = self.config.width_edges
+        low, high = gripper.min_width, gripper.max_width - self.width_margin
+        width, fit = widths_for_range(w, prob, edges, low, high, self.fit_threshold)
+        upper = width_quantile(prob, edges, self.opening_quantile, low, high)
+        opening = np.where(fit >= self.fit_threshold, np.minimum(upper + 2.0 * self.width_margin, gripper.max_width), np.nan)
+        return width, fit, opening
 
 def bundled_weights(name: str, folder: pathlib.Path | None = None) -> pathlib.Path | None:
     """Path of weights `name`.pt in folder (default: the package's), or None when absent."""

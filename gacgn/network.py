@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
-from scipy.special import softmax
 from torch import nn
 from torch.nn import functional as F
 
@@ -312,19 +311,18 @@ FIT_THRESHOLD = 0.5
 
 
 def widths_for_range(
-    width: np.ndarray, width_logit: np.ndarray | None, edges: tuple[float, ...], low: float, high: float, threshold: float = FIT_THRESHOLD
+    width: np.ndarray, prob: np.ndarray | None, edges: tuple[float, ...], low: float, high: float, threshold: float = FIT_THRESHOLD
 ) -> tuple[np.ndarray, np.ndarray]:
     """A gripper's question to the width head: per grasp, the width (m) to use for a gripper whose
     range is [low, high] m and the probability p_fit (M,) that the needed width lies there.
 
-    width (M,) m: the network's width (its median); width_logit (M, W): its width bins' logits, or None
-    for a network with one regressed width (then p_fit is 1 inside the range, 0 outside). Where
-    p_fit >= threshold the width is the distribution's median within the range; elsewhere it stays
-    the unrestricted median."""
+    width (M,) m: the network's width (its median); prob (M, W): its width distribution (softmax of
+    width_logit), or None for a network with one regressed width (then p_fit is 1 inside the range,
+    0 outside). Where p_fit >= threshold the width is the distribution's median within the range;
+    elsewhere it stays the unrestricted median."""
     w = np.asarray(width, dtype=np.float64).copy()
-    if width_logit is None:
+    if prob is None:
         return w, ((w >= low) & (w <= high)).astype(np.float64)
-    prob = softmax(np.asarray(width_logit, dtype=np.float64), axis=-1)
     fit = width_fraction(prob, edges, low, high)
     fits = fit >= threshold
     if fits.any():

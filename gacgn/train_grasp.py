@@ -232,8 +232,8 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
             best = result["approach_logit"][0].cpu().numpy()[pos].argmax(axis=1)
             errors["top1" + suffix].append(valid[np.arange(len(best)), best])
         errors["baseline_cos"].append((out["baseline"][0].cpu().numpy()[pos] * item["baseline"][pos]).sum(axis=1))
-        logit = out["width_logit"][0].cpu().numpy()[pos] if "width_logit" in out else None
-        _, fit = widths_for_range(out["width"][0].cpu().numpy()[pos], logit, net.width_edges, 0.0, panda_high)
+        prob = torch.softmax(out["width_logit"][0], dim=-1).cpu().numpy()[pos] if "width_logit" in out else None
+        _, fit = widths_for_range(out["width"][0].cpu().numpy()[pos], prob, net.width_edges, 0.0, panda_high)
         predicted, true = fit >= FIT_THRESHOLD, item["width"][pos] <= panda_high
         fit_counts += [(predicted & true).sum(), predicted.sum(), true.sum()]
     model.train()

@@ -183,21 +183,19 @@ def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
     logits[0, 1, 12] = 0.0  # 13-15 cm
     prob = torch.softmax(torch.from_numpy(logits), dim=-1).numpy()
     heads = {"width_logit": torch.from_numpy(logits), "width": torch.from_numpy(width_quantile(prob, edges, 0.5))}
-    w, fit = generator.widths_for(heads, PRESETS["panda"])
+    w, fit, _ = generator.widths_for(heads, PRESETS["panda"])
     np.testing.assert_allclose(fit, [0.6, 0.0], atol=1e-6)
     assert w[0] == pytest.approx(0.035) and w[1] == pytest.approx(0.14)  # the narrow mode; the unrestricted median
     generator.fit_threshold = 0.7
-    w, fit = generator.widths_for(heads, PRESETS["panda"])
+    w, fit, _ = generator.widths_for(heads, PRESETS["panda"])
     assert w[0] == pytest.approx(0.03 + 0.01 * 0.5 / 0.6)  # not likely enough: the unrestricted median
-    w, fit = generator.widths_for(heads, PRESETS["panda_large"])
+    w, fit, _ = generator.widths_for(heads, PRESETS["panda_large"])
     assert fit[1] == pytest.approx(1.0) and w[1] == pytest.approx(0.14)
     # The fingers approach opened to the 90 % quantile within the range, plus the margin on each side.
     generator.fit_threshold = 0.5
-    w, fit = generator.widths_for(heads, PRESETS["panda"])
-    opening = generator.openings_for(heads, PRESETS["panda"], fit)
+    w, fit, opening = generator.widths_for(heads, PRESETS["panda"])
     assert opening[0] == pytest.approx(0.039 + 2 * generator.width_margin) and np.isnan(opening[1])  # too wide: the planner's rule
-    w, fit = generator.widths_for(heads, PRESETS["panda_large"])
-    opening = generator.openings_for(heads, PRESETS["panda_large"], fit)
+    w, fit, opening = generator.widths_for(heads, PRESETS["panda_large"])
     assert opening[1] == pytest.approx(min(0.13 + 0.9 * 0.02 + 2 * generator.width_margin, 0.16))
 
 
