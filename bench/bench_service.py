@@ -7,8 +7,8 @@ so that machine noise hits both alike, times the same request (same scene,
 gripper and seed) through the Python client and as a direct call of
 gacgn.planner.plan_grasps in this process. The request is a pick-and-place task: the
 target (a 12 x 5 x 5 cm box) is to be moved on the table by --move (start and goal checks both
-run). Prints the figures side by side, with the grasps returned and the server's stage timings,
-and writes them as JSON.
+run). Prints the figures side by side, with the grasps returned, the server's stage timings and the
+candidates each stage rejected, and writes them as JSON.
 """
 
 from __future__ import annotations
@@ -188,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                 "throughput_rps": {"1_client": sequential_rps, f"{args.concurrency}_clients": concurrent_rps},
                 "server_peak_rss_mb": peak[0],
                 "server_stage_ms_last": reply.timings_ms,
+                "rejected_last": reply.rejected,
             }
     finally:
         proc.terminate()
@@ -223,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     for backend, r in results.items():
         stages = "  ".join(f"{k} {v:.0f}" for k, v in r["server_stage_ms_last"].items())
         print(f"{backend:12s}{r['grasps_returned']:7d}  {stages}")
+    print(f"{'backend':12s}  candidates rejected by stage (last call)")
+    for backend, r in results.items():
+        print(f"{backend:12s}  " + "  ".join(f"{k} {v}" for k, v in r["rejected_last"].items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2))

@@ -81,8 +81,12 @@ class PointCloudScene:
         self.min_points = min_points
         self.score_points = score_points
 
-    def count_inside(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> np.ndarray:
-        """Number of points inside the gripper (its boxes and body mesh) at each pose, (K,) int64.
+    def count_inside(
+        self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float, stop_at: int = 0
+    ) -> np.ndarray:
+        """Number of points inside the gripper (its boxes and body mesh) at each pose, (K,) int64; with
+        stop_at > 0, poses stop being counted once they reach stop_at (their count is then a lower bound
+        >= stop_at): enough to decide a collision, and most candidates in clutter collide early.
 
         Candidates come from single-threaded ball queries around the cells of each box (cells at most
         2.5 times the box's shortest side, gacgn.collision.box_cells), not around the whole gripper:
@@ -90,7 +94,10 @@ class PointCloudScene:
         candidate points; threads cost more than they save on queries this small). Every pose is
         handled in the same queries whatever its opening: a finger cell is the cell at max_width
         shifted along x (BOX_SIDES). Each point is counted once: a cell keeps only the points in its
-        own half-open cell, the body mesh only those inside no box."""
+        own half-open cell, the body mesh only those inside no box. Cells are visited fingertips
+        first (where grasps meet the table and neighbours), so that stop_at drops poses early; with
+        stop_at=1 a cell needs only to know whether it holds a point (PointCloudScene._any_in_cell,
+        mostly one nearest-neighbour distance per pose, half the time of listing the points)."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
@@ -99,25 +106,73 @@ class PointCloudScene:
             return counts
         boxes = gripper.boxes(gripper.max_width)
         half_shift = 0.5 * (openings - gripper.max_width)  # (K,) m
-        for b, lo, hi, cell_lo, cell_hi in box_cells(boxes):
-            offset = np.zeros((K, 3))
-            offset[:, 0] = BOX_SIDES[b] * half_shift
-            pose_idx, local = self._near(T, 0.5 * (cell_lo + cell_hi) + offset, float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
+        active = np.arange(K)
+        for b, lo, hi, cell_lo, cell_hi in sorted(box_cells(boxes), key=lambda cell: -cell[4][2]):
+            if stop_at > 0:
+                active = active[counts[active] < stop_at]
+                if not len(active):
+                    return counts
+            offset = np.zeros((len(active), 3))
+            offset[:, 0] = BOX_SIDES[b] * half_shift[active]
+            if stop_at == 1:
+                counts[active] += self._any_in_cell(T[active], offset, lo, hi, cell_lo, cell_hi)
+                continue
+            centres = 0.5 * (cell_lo + cell_hi) + offset
+            pose_idx, local = self._near(T[active], centres, float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
             local -= offset[pose_idx]
             keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
-            counts += np.bincount(pose_idx[keep], minlength=K)
-        if gripper.body_mesh is not None:
+            counts[active] += np.bincount(pose_idx[keep], minlength=len(active))
+        if stop_at > 0:
+            active = active[counts[active] < stop_at]
+        if gripper.body_mesh is not None and len(active):
             mesh_lo, mesh_hi = gripper.body_mesh.bounds
-            centre = np.broadcast_to(0.5 * (mesh_lo + mesh_hi), (K, 3))
-            pose_idx, local = self._near(T, centre, float(np.linalg.norm(0.5 * (mesh_hi - mesh_lo))))
+            centre = np.broadcast_to(0.5 * (mesh_lo + mesh_hi), (len(active), 3))
+            pose_idx, local = self._near(T[active], centre, float(np.linalg.norm(0.5 * (mesh_hi - mesh_lo))))
             keep = np.ones(len(local), dtype=bool)
             for b, (lo, hi) in enumerate(boxes):
                 shifted = local.copy()
-                shifted[:, 0] -= BOX_SIDES[b] * half_shift[pose_idx]
+                shifted[:, 0] -= BOX_SIDES[b] * half_shift[active][pose_idx]
                 keep &= ~np.all((shifted > lo) & (shifted < hi), axis=1)
             keep[keep] = gripper.body_mesh.contains(local[keep])
-            counts += np.bincount(pose_idx[keep], minlength=K)
+            counts[active] += np.bincount(pose_idx[keep], minlength=len(active))
         return counts
+
+    def _any_in_cell(
+        self, T: np.ndarray, offset: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray,
+        splits: int = 1,
+    ) -> np.ndarray:
+        """(K,) bool: whether any observed point lies in box (lo, hi) and half-open cell [cell_lo, cell_hi)
+        (all (3,), base frame) at poses T (K, 4, 4), each moved by offset (K, 3) in its base frame.
+
+        Exact, and cheaper than listing the points near each pose: one nearest-neighbour distance per
+        pose decides most of them (a point closer to the cell's centre than half its shortest side lies
+        inside it; none within half its diagonal leaves it empty). The undecided poses split the cell
+        in two along its longest side, `splits` times, and then list the points near the cell."""
+        out = np.zeros(len(T), dtype=bool)
+        if not len(T):
+            return out
+        half = 0.5 * (cell_hi - cell_lo)
+        centres = np.einsum("kij,kj->ki", T[:, :3, :3], 0.5 * (cell_lo + cell_hi) + offset) + T[:, :3, 3]
+        dist, _ = self.tree.query(centres, k=1, distance_upper_bound=float(np.linalg.norm(half)))
+        out[dist < half.min()] = True
+        todo = np.flatnonzero((dist >= half.min()) & np.isfinite(dist))
+        if not len(todo):
+            return out
+        if splits > 0:
+            axis = int(np.argmax(half))
+            middle = cell_lo[axis] + half[axis]
+            lower_hi, upper_lo = cell_hi.copy(), cell_lo.copy()
+            lower_hi[axis] = upper_lo[axis] = middle
+            hit = self._any_in_cell(T[todo], offset[todo], lo, hi, cell_lo, lower_hi, splits - 1)
+            rest = todo[~hit]
+            out[todo[hit]] = True
+            out[rest] = self._any_in_cell(T[rest], offset[rest], lo, hi, upper_lo, cell_hi, splits - 1)
+            return out
+        pose_idx, local = self._near(T[todo], 0.5 * (cell_lo + cell_hi) + offset[todo], float(np.linalg.norm(half)))
+        local -= offset[todo][pose_idx]
+        keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
+        out[todo[np.unique(pose_idx[keep])]] = True
+        return out
 
     def _near(self, T: np.ndarray, centre_base: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Observed points within radius (m) of each pose's centre_base (K, 3), base frame, at poses
@@ -145,7 +200,7 @@ class PointCloudScene:
         return fraction >= min_fraction, float(min(1.0, fraction / (2 * min_fraction)))
 
     def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
-        counts = self.count_inside(T_world_base, gripper, opening)
+        counts = self.count_inside(T_world_base, gripper, opening, stop_at=max(self.min_points, self.score_points))
         score = np.minimum(1.0, counts / float(self.score_points)).astype(np.float32)
         return CollisionResult(in_collision=counts >= self.min_points, score=score)
 

@@ -75,7 +75,7 @@ class OccupancyScene:
         self.centre = view.mean(axis=0)
         self.half = 0.5 * checker.model.config.extent
         self.free_space = DepthBuffer(points_world, self.camera, self.R) if checker.cull_free_space else None
-        self.observed = PointCloudScene(points_world, min_points=1, score_points=10) if checker.observed_points else None
+        self.observed = PointCloudScene(points_world, min_points=1, score_points=1) if checker.observed_points else None
         model = checker.model
         if checker.input_points and len(view) > checker.input_points:
             view = view[np.random.default_rng(0).choice(len(view), checker.input_points, replace=False)]

@@ -64,6 +64,25 @@ def test_point_cloud_checker_counts_exactly_the_points_inside(gripper):
     assert counts.tolist() == expected and min(expected) > 0
 
 
+@pytest.mark.parametrize("gripper", ["panda", "robotiq_2f_140"])
+def test_early_stopping_count_decides_collisions_as_the_full_count(gripper):
+    """count_inside(stop_at=k) agrees with the full count up to k (stop_at=1: the nearest-neighbour
+    test of each cell), on a cloud sparse enough for free and colliding poses alike."""
+    rng = np.random.default_rng(3)
+    g = PRESETS[gripper]
+    points = rng.uniform(-0.15, 0.15, (40, 3))
+    poses = np.repeat(np.eye(4)[None], 400, axis=0)
+    poses[:, :3, :3] = Rotation.random(400, random_state=4).as_matrix()
+    poses[:, :3, 3] = rng.uniform(-0.1, 0.1, (400, 3))
+    openings = rng.uniform(g.min_width, g.max_width, 400)
+    scene = PointCloudCollisionChecker().encode(points, np.zeros(3))
+    full = scene.count_inside(poses, g, openings)
+    assert (full == 0).sum() > 20 and (full >= 3).sum() > 20, np.bincount(full)
+    for stop in (1, 3):
+        early = scene.count_inside(poses, g, openings, stop_at=stop)
+        assert np.array_equal(np.minimum(early, stop), np.minimum(full, stop))
+
+
 @pytest.mark.parametrize("gripper", ["panda", "panda_large", "robotiq_2f_140"])
 def test_grasps_are_on_target_in_range_and_free(table_scene, gripper):
     scene, result = plan(table_scene, 0, gripper)
