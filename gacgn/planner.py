@@ -141,7 +141,9 @@ class PlanOptions:
     nms_angle: float = float(np.deg2rad(30.0))
     """Radians, see nms_distance."""
     collision_batch: int = 64
-    """Candidates collision-checked per batch."""
+    """Candidates collision-checked in the first batch; each further batch is twice the one before
+    (the walk stops once max_grasps are found; where most candidates collide, few large batches cost
+    less than many small ones, and the grasps returned are the same)."""
     resting_clearance: float = 0.01
     """Target points within this (m) of other points at the start count as resting contacts and are
     left out of the check of the moved target at the goal."""
@@ -318,10 +320,10 @@ def plan_grasps(
     kept_a: list[np.ndarray] = []
     start_score = np.zeros(len(cands), np.float32)
     goal_score = np.zeros(len(cands), np.float32)
-    position = 0
+    position, batch_size = 0, max(1, options.collision_batch)
     while position < len(cands) and len(kept) < options.max_grasps:
-        batch = np.arange(position, min(position + options.collision_batch, len(cands)))
-        position = batch[-1] + 1
+        batch = np.arange(position, min(position + batch_size, len(cands)))
+        position, batch_size = batch[-1] + 1, 2 * batch_size
         fresh = [i for i in batch if _nms_keep(T_tcp[i, :3, 3], cands.approaches[i], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(fresh)
         idx = np.asarray(fresh, dtype=np.int64)

@@ -150,6 +150,16 @@ def test_same_seed_same_grasps(table_scene):
     np.testing.assert_array_equal(a.grasps.T_world_tcp, b.grasps.T_world_tcp)
 
 
+@pytest.mark.parametrize("max_grasps", [5, 1000])
+def test_collision_batch_sizes_return_the_same_grasps(table_scene, max_grasps):
+    """The walk's batches (doubling from collision_batch) change its cost, not its answer."""
+    _, ref = plan(table_scene, 0, "panda", max_grasps=max_grasps, collision_batch=1)
+    for batch in (7, 64, 100_000):
+        _, other = plan(table_scene, 0, "panda", max_grasps=max_grasps, collision_batch=batch)
+        np.testing.assert_array_equal(ref.grasps.T_world_base, other.grasps.T_world_base)
+    assert len(ref.grasps) == 5 if max_grasps == 5 else len(ref.grasps) > 5  # stopped early / walked every candidate
+
+
 def test_goal_check_rejects_grasps_that_hit_an_obstacle_at_the_goal():
     """Moving the box onto a thin wall: at the goal every gripper holding it cuts through the wall."""
     meshes = [synthetic.box((0.05, 0.05, 0.05), (0.0, 0.0)), synthetic.box((0.3, 0.01, 0.3), (0.0, 0.25))]
