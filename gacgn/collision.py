@@ -94,8 +94,9 @@ class PointCloudScene:
         candidate points; threads cost more than they save on queries this small). Every pose is
         handled in the same queries whatever its opening: a finger cell is the cell at max_width
         shifted along x (BOX_SIDES). Each point is counted once: a cell keeps only the points in its
-        own half-open cell, the body mesh only those inside no box. Cells are visited fingertips
-        first (where grasps meet the table and neighbours), so that stop_at drops poses early; with
+        own half-open cell, the body mesh only those inside no box. Cells are visited from the palm
+        out to the fingertips (the palm, the largest box, is what candidates in clutter hit most:
+        every colliding learned candidate of the bench scene), so that stop_at drops poses early; with
         stop_at=1 a cell needs only to know whether it holds a point (PointCloudScene._any_in_cell,
         mostly one nearest-neighbour distance per pose, half the time of listing the points)."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
@@ -107,7 +108,7 @@ class PointCloudScene:
         boxes = gripper.boxes(gripper.max_width)
         half_shift = 0.5 * (openings - gripper.max_width)  # (K,) m
         active = np.arange(K)
-        for b, lo, hi, cell_lo, cell_hi in sorted(box_cells(boxes), key=lambda cell: -cell[4][2]):
+        for b, lo, hi, cell_lo, cell_hi in sorted(box_cells(boxes), key=lambda cell: cell[4][2]):
             if stop_at > 0:
                 active = active[counts[active] < stop_at]
                 if not len(active):
