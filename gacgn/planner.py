@@ -200,13 +200,14 @@ def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray
     return T_world_tcp @ T_tcp_base
 
 
-def _nms_keep(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options: PlanOptions) -> bool:
+def _not_near_kept(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options: PlanOptions) -> np.ndarray:
+    """(M,) bool: which of M grasps (TCP positions t (M, 3), approaches a (M, 3)) duplicate none of the kept ones."""
     if not kept_t:
-        return True
+        return np.ones(len(t), dtype=bool)
     kt, ka = np.asarray(kept_t), np.asarray(kept_a)
-    near = np.linalg.norm(kt - t, axis=1) < options.nms_distance
-    similar = ka @ a > np.cos(options.nms_angle)
-    return not np.any(near & similar)
+    near = np.linalg.norm(t[:, None, :] - kt[None], axis=2) < options.nms_distance
+    similar = a @ ka.T > np.cos(options.nms_angle)
+    return ~np.any(near & similar, axis=1)
 
 
 def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, options: PlanOptions) -> bool:
@@ -324,15 +325,14 @@ def plan_grasps(
     while position < len(cands) and len(kept) < options.max_grasps:
         batch = np.arange(position, min(position + batch_size, len(cands)))
         position, batch_size = batch[-1] + 1, 2 * batch_size
-        fresh = [i for i in batch if _nms_keep(T_tcp[i, :3, 3], cands.approaches[i], kept_t, kept_a, options)]
-        rejected["duplicate"] += len(batch) - len(fresh)
-        idx = np.asarray(fresh, dtype=np.int64)
+        idx = batch[_not_near_kept(T_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
+        rejected["duplicate"] += len(batch) - len(idx)
         free = _first_free_insertion(idx, T_tcp, T_base, T_goal_base, T_target, openings, cands.depths, gripper,
                                      start_model, goal_model, start_score, goal_score, rejected)
         for i in idx[free]:
             if len(kept) >= options.max_grasps:
                 rejected["truncated"] += 1
-            elif _nms_keep(T_tcp[i, :3, 3], cands.approaches[i], kept_t, kept_a, options):
+            elif _not_near_kept(T_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
                 kept.append(int(i))
                 kept_t.append(T_tcp[i, :3, 3])
                 kept_a.append(cands.approaches[i])
