@@ -150,6 +150,22 @@ def test_same_seed_same_grasps(table_scene):
     np.testing.assert_array_equal(a.grasps.T_world_tcp, b.grasps.T_world_tcp)
 
 
+def test_returned_grasps_are_not_duplicates(table_scene):
+    """No two grasps closer than nms_distance whose approaches differ by less than nms_angle; a wider
+    distance suppresses more."""
+    counts = []
+    for distance in (0.01, 0.04):
+        _, result = plan(table_scene, 0, "panda", max_grasps=1000, nms_distance=distance)
+        t = result.grasps.T_world_tcp[:, :3, 3]
+        a = result.grasps.T_world_tcp[:, :3, 2]
+        near = np.linalg.norm(t[:, None] - t[None], axis=2) < distance
+        similar = a @ a.T > np.cos(PlanOptions().nms_angle)
+        np.fill_diagonal(near, False)
+        assert not np.any(near & similar) and result.rejected["duplicate"] > 0
+        counts.append(len(result.grasps))
+    assert counts[1] < counts[0]
+
+
 @pytest.mark.parametrize("max_grasps", [5, 1000])
 def test_collision_batch_sizes_return_the_same_grasps(table_scene, max_grasps):
     """The walk's batches (doubling from collision_batch) change its cost, not its answer."""
