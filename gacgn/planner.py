@@ -10,7 +10,9 @@ walks the ranking in batches, suppressing near-duplicates and collision-checking
 the start pose (gripper at T_world_base) and the goal pose (gripper at
 T_target @ T_world_base against the scene without the target) until
 max_grasps are found. When the target itself, moved by T_target, would hit the
-rest of the scene, every candidate fails the goal check.
+rest of the scene, every candidate fails the goal check. With T_target the
+identity (a grasp, no move) the start check decides the goal as well: the goal
+scene is the start's without the target, so the second encoding is skipped.
 
 Frames: all points and poses in the world frame; grasp frame R = [b, a x b, a],
 origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.grippers.
@@ -155,7 +157,8 @@ class PlannedGrasps:
 
     T_world_tcp, T_world_base, T_goal_tcp, T_goal_base: (K, 4, 4) (goal = T_target @ start).
     contacts: (K, 3) m. widths, depths, openings: (K,) m. scores: (K,). width_verified: (K,) bool.
-    start_score, goal_score: (K,) collision scores (0 where not checked).
+    start_score, goal_score: (K,) collision scores (0 where not checked; with T_target the identity, the
+    start check decides the goal and goal_score is start_score).
     """
 
     T_world_tcp: np.ndarray
@@ -308,8 +311,13 @@ def plan_grasps(
 
     t0 = time.perf_counter()
     start_model = checker.encode(scene.points_world, scene.camera_position_world) if check_start else None
+    # A target left where it is: the goal pose is the start pose, and the goal scene (the start's without the
+    # target) holds nothing the start check did not see, so a start check decides the goal too.
+    goal_is_start = check_start and np.allclose(T_target, np.eye(4), rtol=0.0, atol=1e-9)
     goal_model = (
-        checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world) if check_goal else None
+        checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
+        if check_goal and not goal_is_start
+        else None
     )
     if goal_model is not None and len(cands) and _target_collides_at_goal(scene, T_target, goal_model, options):
         # The object itself would hit the scene at its goal: no grasp can make this move.
@@ -354,6 +362,6 @@ def plan_grasps(
         scores=cands.scores[k],
         width_verified=cands.width_verified[k],
         start_score=start_score[k],
-        goal_score=goal_score[k],
+        goal_score=start_score[k] if check_goal and goal_is_start else goal_score[k],
     )
     return PlanResult(grasps, check_start, check_goal, rejected, timings)

@@ -150,6 +150,28 @@ def test_same_seed_same_grasps(table_scene):
     np.testing.assert_array_equal(a.grasps.T_world_tcp, b.grasps.T_world_tcp)
 
 
+def test_a_target_left_in_place_is_checked_once(table_scene):
+    """T_target = identity: the goal is the start without the target, so the start check decides it (the
+    goal scene is never encoded) and the grasps are those of a start-only check."""
+    encoded = []
+
+    class CountingChecker(PointCloudCollisionChecker):
+        def encode(self, points_world, camera_position_world):
+            encoded.append(len(points_world))
+            return super().encode(points_world, camera_position_world)
+
+    scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
+    both = plan_grasps(scene, np.eye(4), PRESETS["panda"], GeometricGraspGenerator(), CountingChecker(), PlanOptions())
+    assert encoded == [len(scene.points_world)] and both.start_checked and both.goal_checked
+    _, start_only = plan(table_scene, 0, "panda", check_goal=False)
+    np.testing.assert_array_equal(both.grasps.T_world_base, start_only.grasps.T_world_base)
+    np.testing.assert_array_equal(both.grasps.goal_score, both.grasps.start_score)
+    moved = np.eye(4)
+    moved[0, 3] = 0.05
+    plan_grasps(scene, moved, PRESETS["panda"], GeometricGraspGenerator(), CountingChecker(), PlanOptions())
+    assert len(encoded) == 3, "a move encodes the goal scene"
+
+
 def test_returned_grasps_are_not_duplicates(table_scene):
     """No two grasps closer than nms_distance whose approaches differ by less than nms_angle; a wider
     distance suppresses more."""
