@@ -1,6 +1,5 @@
 """The bundled grasp model: file limits, its model card, and the server using it by default."""
 
-import dataclasses
 import re
 
 import numpy as np
@@ -27,10 +26,6 @@ def test_bundled_weights_are_small_and_carded():
 PANDA_WEIGHTS = WEIGHTS_DIR / "gacgn_grasp_panda.pt"
 
 
-STAGE_TWO_ADDITIONS = ("surface_radius", "width_edges")
-"""NetworkConfig fields the gripper-aware model gained after the Panda-only model was trained (its card says so)."""
-
-
 def test_panda_only_model_is_bundled_carded_and_trained_like_the_main_one():
     """The paper's CGN stand-in: gacgn_grasp's backbone and heads, trained on Panda-feasible labels only."""
     import torch
@@ -41,10 +36,10 @@ def test_panda_only_model_is_bundled_carded_and_trained_like_the_main_one():
     from gacgn.network import NetworkConfig
 
     main, panda = (NetworkConfig.from_dict(torch.load(w, weights_only=True)["config"]) for w in (WEIGHTS, PANDA_WEIGHTS))
-    differ = [f.name for f in dataclasses.fields(NetworkConfig) if getattr(main, f.name) != getattr(panda, f.name)]
-    assert set(differ) <= set(STAGE_TWO_ADDITIONS)
-    for name in differ:
-        assert name in card, f"the Panda-only card names the stage-two difference {name}"
+    assert main == panda, "the same architecture"
+    steps = [re.search(r"^- training: (\d+) steps", w.with_suffix(".md").read_text(), re.M) for w in (WEIGHTS, PANDA_WEIGHTS)]
+    assert steps[0] and steps[1] and steps[0].group(1) == steps[1].group(1), "as many steps as the main model's last run"
+    assert "- started from: " in card, "and from a first run of its own, as the main model"
     assert "gacgn_panda" in default_registry().backends
 
 
