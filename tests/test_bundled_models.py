@@ -27,7 +27,7 @@ PANDA_WEIGHTS = WEIGHTS_DIR / "gacgn_grasp_panda.pt"
 
 
 def test_panda_only_model_is_bundled_carded_and_trained_like_the_main_one():
-    """The paper's CGN stand-in: gacgn_grasp's backbone and heads, trained on Panda-feasible labels only."""
+    """The paper's CGN stand-in: gacgn_grasp's architecture and two runs, trained on Panda-feasible labels only."""
     import torch
 
     assert PANDA_WEIGHTS.exists() and PANDA_WEIGHTS.stat().st_size < 20 * 2**20
