@@ -231,7 +231,7 @@ class GACGN(nn.Module):
         )
         present = (~missing)[..., None].to(coords.dtype)
         geometry = torch.cat([coords * present, 1.0 - present], dim=3)
-        return self.surface(geometry).max(dim=2).values
+        return self.surface(geometry).amax(dim=2)
 
     def forward(
         self, xyz: torch.Tensor, grouping: Grouping, teacher: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -265,7 +265,7 @@ class GACGN(nn.Module):
         along = (rel * axis[:, :, None, :]).sum(dim=3, keepdim=True)
         radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
         geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
-        pooled = self.cylinder(torch.cat([geometry, gather(feat, index)], dim=3)).max(dim=2).values  # (B, M', cc)
+        pooled = self.cylinder.forward_gathered(geometry, feat, index).amax(dim=2)  # (B, M', cc)
         parts = [own_feat, pooled]
         if self.surface is not None:
             parts.append(self.surface_features(xyz, own, axis))

@@ -13,6 +13,7 @@ max_grasps are found. When the target itself, moved by T_target, would hit the
 rest of the scene, every candidate fails the goal check. With T_target the
 identity (a grasp, no move) the start check decides the goal as well: the goal
 scene is the start's without the target, so the second encoding is skipped.
+The checker encodes the scenes on a worker thread while the backend proposes candidates.
 
 Frames: all points and poses in the world frame; grasp frame R = [b, a x b, a],
 origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.grippers.
@@ -21,6 +22,7 @@ origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.grippers.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -180,7 +182,9 @@ class PlannedGrasps:
 
 @dataclass
 class PlanResult:
-    """Grasps plus how the pipeline got there."""
+    """Grasps plus how the pipeline got there: rejected counts per REJECTION_STAGES key; timings_ms per
+    stage, in order and not overlapping (their sum is the call's time): candidates (the backend),
+    encode_wait (waiting for the scene encodings left after the candidates), filter, collision."""
 
     grasps: PlannedGrasps
     start_checked: bool
@@ -282,9 +286,28 @@ def plan_grasps(
     timings: dict[str, float] = {}
     rejected = dict.fromkeys(REJECTION_STAGES, 0)
 
-    t0 = time.perf_counter()
-    cands = generator.generate(scene, gripper, np.random.default_rng(options.seed))
-    timings["candidates"] = 1e3 * (time.perf_counter() - t0)
+    # A target left where it is: the goal pose is the start pose, and the goal scene (the start's without the
+    # target) holds nothing the start check did not see, so a start check decides the goal too.
+    goal_is_start = check_start and np.allclose(T_target, np.eye(4), rtol=0.0, atol=1e-9)
+    # The scenes are encoded on a worker thread while the backend proposes candidates: neither needs the
+    # other, and the backends' numpy / scipy stages leave a core that the encoder's torch ops take up.
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gacgn-encode")
+    try:
+        start_future = pool.submit(checker.encode, scene.points_world, scene.camera_position_world) if check_start else None
+        goal_future = (
+            pool.submit(checker.encode, scene.points_world[~scene.target_mask], scene.camera_position_world)
+            if check_goal and not goal_is_start
+            else None
+        )
+        t0 = time.perf_counter()
+        cands = generator.generate(scene, gripper, np.random.default_rng(options.seed))
+        timings["candidates"] = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        start_model = start_future.result() if start_future is not None else None
+        goal_model = goal_future.result() if goal_future is not None else None
+        timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
     rejected["candidates"] = len(cands)
 
     t0 = time.perf_counter()
@@ -310,15 +333,6 @@ def plan_grasps(
     timings["filter"] = 1e3 * (time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    start_model = checker.encode(scene.points_world, scene.camera_position_world) if check_start else None
-    # A target left where it is: the goal pose is the start pose, and the goal scene (the start's without the
-    # target) holds nothing the start check did not see, so a start check decides the goal too.
-    goal_is_start = check_start and np.allclose(T_target, np.eye(4), rtol=0.0, atol=1e-9)
-    goal_model = (
-        checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
-        if check_goal and not goal_is_start
-        else None
-    )
     if goal_model is not None and len(cands) and _target_collides_at_goal(scene, T_target, goal_model, options):
         # The object itself would hit the scene at its goal: no grasp can make this move.
         rejected["goal_collision"] += len(cands)

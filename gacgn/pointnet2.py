@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import nn
+from torch.nn import functional as F
 from torch.nn.utils.fusion import fuse_linear_bn_eval
 
 from gacgn.pointcloud import farthest_point_indices as fps_subset
@@ -65,6 +66,17 @@ class SharedMLP(nn.Module):
         shape = x.shape
         return self.layers(x.reshape(-1, shape[-1])).reshape(*shape[:-1], -1)
 
+    def forward_gathered(self, geometry: torch.Tensor, features: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """The MLP of cat([geometry, gather(features, index)], -1) for geometry (B, M, K, G), features
+        (B, N, C) and index (B, M, K) -> (B, M, K, C'), with the first Linear's feature part applied once
+        per point before the gather rather than once per grouped copy: the same values (a linear map
+        commutes with the gather) in N instead of M * K rows, where groups repeat each point many times."""
+        first = self.layers[0]
+        G = geometry.shape[-1]
+        x = gather(F.linear(features, first.weight[:, G:]), index) + F.linear(geometry, first.weight[:, :G], first.bias)
+        shape = x.shape
+        return self.layers[1:](x.reshape(-1, shape[-1])).reshape(*shape[:-1], -1)
+
     def fuse_batchnorm(self) -> None:
         """For inference (eval mode) only: fold each BatchNorm into the Linear before it
         (torch.nn.utils.fusion.fuse_linear_bn_eval), the same outputs up to rounding, one pass less per layer."""
@@ -98,9 +110,9 @@ class SetAbstraction(nn.Module):
         batch = torch.arange(xyz.shape[0], device=xyz.device)[:, None]
         centres = xyz[batch, centre_index]
         grouped = (gather(xyz, group_index) - centres[:, :, None, :]) / self.radius
-        if features is not None:
-            grouped = torch.cat([grouped, gather(features, group_index)], dim=3)
-        return centres, self.mlp(grouped).max(dim=2).values
+        if features is None:
+            return centres, self.mlp(grouped).amax(dim=2)
+        return centres, self.mlp.forward_gathered(grouped, features, group_index).amax(dim=2)
 
 
 class GlobalAbstraction(nn.Module):
@@ -113,7 +125,7 @@ class GlobalAbstraction(nn.Module):
     def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """(B, M, 3), (B, M, C) -> (B, 1, C')."""
         centred = xyz - xyz.mean(dim=1, keepdim=True)
-        return self.mlp(torch.cat([centred, features], dim=2)).max(dim=1, keepdim=True).values
+        return self.mlp(torch.cat([centred, features], dim=2)).amax(dim=1, keepdim=True)
 
 
 class FeaturePropagation(nn.Module):

@@ -24,6 +24,7 @@ from gacgn.network import (
     widths_for_range,
 )
 from gacgn.planner import PlanOptions, Scene, plan_grasps
+from gacgn.pointnet2 import SharedMLP, gather
 from gacgn.train_grasp import TrainConfig, initialise_from, restrict_to_gripper, train
 from tests.test_dataset import TINY
 
@@ -230,6 +231,27 @@ def test_grasp_heads_on_a_subset_match_the_full_forward():
         sub = net.grasp_heads(x, contacts, feat, full["baseline"][:, select[0]], select)
     for key in ("width", "width_logit", "approach_logit", "depth"):
         torch.testing.assert_close(sub[key], full[key][:, select[0]], atol=1e-5, rtol=1e-5)
+
+
+def test_gathered_mlp_matches_the_mlp_of_the_gathered_features():
+    """SharedMLP.forward_gathered (first layer's feature part before the gather) gives the MLP of the
+    concatenation, in training (BatchNorm statistics of the same rows, same gradients) and in fused eval mode."""
+    torch.manual_seed(0)
+    mlp = SharedMLP([3 + 8, 16, 4])
+    geometry = torch.randn(2, 5, 6, 3)
+    features = torch.randn(2, 7, 8, requires_grad=True)
+    index = torch.randint(0, 7, (2, 5, 6))
+    concat = torch.cat([geometry, gather(features, index)], dim=3)
+    for mode in ("train", "eval", "fused"):
+        mlp.train(mode == "train")
+        if mode == "fused":
+            mlp.fuse_batchnorm()
+        expected, got = mlp(concat), mlp.forward_gathered(geometry, features, index)
+        torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+        if mode == "train":
+            g_expected = torch.autograd.grad(expected.square().sum(), features)[0]
+            g_got = torch.autograd.grad(got.square().sum(), features)[0]
+            torch.testing.assert_close(g_got, g_expected, atol=1e-5, rtol=1e-5)
 
 
 def test_panda_label_filter():
