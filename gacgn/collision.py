@@ -13,9 +13,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from gacgn.grippers import GripperSpec
+from gacgn.pointcloud import kdtree
 
 
 def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -77,7 +77,7 @@ class PointCloudScene:
 
     def __init__(self, points_world: np.ndarray, min_points: int, score_points: int) -> None:
         self.points = np.asarray(points_world, dtype=np.float64)
-        self.tree = cKDTree(self.points) if len(self.points) else None
+        self.tree = kdtree(self.points) if len(self.points) else None
         self.min_points = min_points
         self.score_points = score_points
 

@@ -24,11 +24,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 
 from gacgn.labels import approach_directions
+from gacgn.pointcloud import kdtree
 from gacgn.pointnet2 import (
     FeaturePropagation,
     GlobalAbstraction,
@@ -203,7 +203,7 @@ class GACGN(nn.Module):
         idx_out, miss_out = [], []
         for x, c, b in zip(xyz.detach().cpu().numpy(), contacts.detach().cpu().numpy(), axis.detach().cpu().numpy(), strict=True):
             centres = (c[:, None, :] + t[None, :, None] * b[:, None, :]).reshape(-1, 3)
-            dist, idx = cKDTree(x).query(centres, k=k, distance_upper_bound=cfg.surface_radius, workers=-1)
+            dist, idx = kdtree(x).query(centres, k=k, distance_upper_bound=cfg.surface_radius, workers=-1)
             missing = ~np.isfinite(dist)
             idx_out.append(np.where(missing, 0, idx).reshape(len(c), -1))
             miss_out.append(missing.reshape(len(c), -1))

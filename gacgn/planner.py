@@ -27,12 +27,11 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from gacgn.collision import CollisionChecker
 from gacgn.errors import InvalidInput
 from gacgn.grippers import CONTACT_FRACTIONS, GripperSpec
-from gacgn.pointcloud import check_mask, check_points
+from gacgn.pointcloud import check_mask, check_points, kdtree
 from gacgn.transforms import check_rigid, frames_from_axes, translation
 
 REJECTION_STAGES = (
@@ -223,9 +222,12 @@ def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, opt
     Target points already touching the rest of the scene at the start (where it rests on the table or
     leans on a neighbour) are left out: after a planar move they touch the support again by design."""
     target = scene.points_world[scene.target_mask].astype(np.float64)
-    others = scene.points_world[~scene.target_mask].astype(np.float64)
+    others = scene.points_world[~scene.target_mask]
+    if len(target):  # only points near the target's bounding box can be within resting_clearance of it
+        lo, hi = target.min(axis=0) - options.resting_clearance, target.max(axis=0) + options.resting_clearance
+        others = others[np.all((others >= lo) & (others <= hi), axis=1)].astype(np.float64)
     if len(others):
-        dist, _ = cKDTree(others).query(target, k=1, distance_upper_bound=options.resting_clearance)
+        dist, _ = kdtree(others).query(target, k=1, distance_upper_bound=options.resting_clearance)
         target = target[~np.isfinite(dist)]
     moved = target @ T_target[:3, :3].T + T_target[:3, 3]
     hit, _ = goal_model.points_in_collision(moved)

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.fusion import fuse_linear_bn_eval
 
 from gacgn.pointcloud import farthest_point_indices as fps_subset
+from gacgn.pointcloud import kdtree
 
 
 def farthest_point_indices(xyz: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
@@ -33,7 +33,7 @@ def ball_query(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill
 
     Missing neighbours repeat `fill` (M,) when given, else the centre's nearest point (PointNet++).
     """
-    tree = cKDTree(xyz)
+    tree = kdtree(xyz)
     dist, idx = tree.query(centres, k=k, distance_upper_bound=radius, workers=-1)
     idx = np.asarray(idx).reshape(len(centres), k)
     missing = ~np.isfinite(np.asarray(dist).reshape(len(centres), k))
