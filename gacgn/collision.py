@@ -35,6 +35,11 @@ def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[int, np.
     return out
 
 
+def _in_box_and_cell(local: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray) -> np.ndarray:
+    """(P,) bool: which points (P, 3) lie inside the open box (lo, hi) and the half-open cell [cell_lo, cell_hi)."""
+    return np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
+
+
 BOX_SIDES = np.array([0.0, -1.0, 1.0])
 """How each box of GripperSpec.boxes (palm, left finger, right finger) moves along the base x axis
 per metre of half-opening: at opening o a finger box is its box at max_width shifted by
@@ -97,8 +102,8 @@ class PointCloudScene:
         own half-open cell, the body mesh only those inside no box. Cells are visited from the palm
         out to the fingertips (the palm, the largest box, is what candidates in clutter hit most:
         every colliding learned candidate of the bench scene), so that stop_at drops poses early; with
-        stop_at=1 a cell needs only to know whether it holds a point (PointCloudScene._any_in_cell,
-        mostly one nearest-neighbour distance per pose, half the time of listing the points)."""
+        stop_at=1 each whole box needs only to know whether it holds a point (PointCloudScene._any_in_cell:
+        mostly one query of a few nearest neighbours per pose and box, a fraction of listing the points)."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
@@ -108,7 +113,10 @@ class PointCloudScene:
         boxes = gripper.boxes(gripper.max_width)
         half_shift = 0.5 * (openings - gripper.max_width)  # (K,) m
         active = np.arange(K)
-        for b, lo, hi, cell_lo, cell_hi in sorted(box_cells(boxes), key=lambda cell: cell[4][2]):
+        # Counting lists the points near each cell: small cells keep those lists short. The existence test
+        # (stop_at=1) decides most poses with one query per box and splits the rest itself.
+        cells = box_cells(boxes, max_aspect=np.inf if stop_at == 1 else 2.5)
+        for b, lo, hi, cell_lo, cell_hi in sorted(cells, key=lambda cell: cell[4][2]):
             if stop_at > 0:
                 active = active[counts[active] < stop_at]
                 if not len(active):
@@ -121,8 +129,7 @@ class PointCloudScene:
             centres = 0.5 * (cell_lo + cell_hi) + offset
             pose_idx, local = self._near(T[active], centres, float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
             local -= offset[pose_idx]
-            keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
-            counts[active] += np.bincount(pose_idx[keep], minlength=len(active))
+            counts[active] += np.bincount(pose_idx[_in_box_and_cell(local, lo, hi, cell_lo, cell_hi)], minlength=len(active))
         if stop_at > 0:
             active = active[counts[active] < stop_at]
         if gripper.body_mesh is not None and len(active):
@@ -140,23 +147,30 @@ class PointCloudScene:
 
     def _any_in_cell(
         self, T: np.ndarray, offset: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray,
-        splits: int = 1,
+        splits: int = 1, k: int = 6,
     ) -> np.ndarray:
         """(K,) bool: whether any observed point lies in box (lo, hi) and half-open cell [cell_lo, cell_hi)
         (all (3,), base frame) at poses T (K, 4, 4), each moved by offset (K, 3) in its base frame.
 
-        Exact, and cheaper than listing the points near each pose: one nearest-neighbour distance per
-        pose decides most of them (a point closer to the cell's centre than half its shortest side lies
-        inside it; none within half its diagonal leaves it empty). The undecided poses split the cell
-        in two along its longest side, `splits` times, and then list the points near the cell."""
+        Exact, and cheaper than listing the points near each pose: one query for the k points nearest
+        the cell's centre within its circumscribed ball decides most poses (one of them inside the cell:
+        a hit; fewer than k in the ball: those are all there are, and none is inside). The undecided
+        poses split the cell in two along its longest side, `splits` times, and then list the points
+        in the cell's ball."""
         out = np.zeros(len(T), dtype=bool)
         if not len(T):
             return out
         half = 0.5 * (cell_hi - cell_lo)
-        centres = np.einsum("kij,kj->ki", T[:, :3, :3], 0.5 * (cell_lo + cell_hi) + offset) + T[:, :3, 3]
-        dist, _ = self.tree.query(centres, k=1, distance_upper_bound=float(np.linalg.norm(half)))
-        out[dist < half.min()] = True
-        todo = np.flatnonzero((dist >= half.min()) & np.isfinite(dist))
+        radius = float(np.linalg.norm(half))
+        centre_base = 0.5 * (cell_lo + cell_hi) + offset
+        centres = np.einsum("kij,kj->ki", T[:, :3, :3], centre_base) + T[:, :3, 3]
+        dist, index = self.tree.query(centres, k=k, distance_upper_bound=radius)
+        found = np.isfinite(np.reshape(dist, (len(T), k)))
+        pose_idx, slot = np.nonzero(found)
+        points = self.points[np.reshape(index, (len(T), k))[pose_idx, slot]]
+        local = np.einsum("pji,pj->pi", T[pose_idx, :3, :3], points - T[pose_idx, :3, 3]) - offset[pose_idx]
+        out[pose_idx[_in_box_and_cell(local, lo, hi, cell_lo, cell_hi)]] = True
+        todo = np.flatnonzero(~out & found[:, -1])
         if not len(todo):
             return out
         if splits > 0:
@@ -164,15 +178,14 @@ class PointCloudScene:
             middle = cell_lo[axis] + half[axis]
             lower_hi, upper_lo = cell_hi.copy(), cell_lo.copy()
             lower_hi[axis] = upper_lo[axis] = middle
-            hit = self._any_in_cell(T[todo], offset[todo], lo, hi, cell_lo, lower_hi, splits - 1)
+            hit = self._any_in_cell(T[todo], offset[todo], lo, hi, cell_lo, lower_hi, splits - 1, k)
             rest = todo[~hit]
             out[todo[hit]] = True
-            out[rest] = self._any_in_cell(T[rest], offset[rest], lo, hi, upper_lo, cell_hi, splits - 1)
+            out[rest] = self._any_in_cell(T[rest], offset[rest], lo, hi, upper_lo, cell_hi, splits - 1, k)
             return out
-        pose_idx, local = self._near(T[todo], 0.5 * (cell_lo + cell_hi) + offset[todo], float(np.linalg.norm(half)))
+        pose_idx, local = self._near(T[todo], centre_base[todo], radius)
         local -= offset[todo][pose_idx]
-        keep = np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
-        out[todo[np.unique(pose_idx[keep])]] = True
+        out[todo[np.unique(pose_idx[_in_box_and_cell(local, lo, hi, cell_lo, cell_hi)])]] = True
         return out
 
     def _near(self, T: np.ndarray, centre_base: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:

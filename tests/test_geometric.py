@@ -64,13 +64,18 @@ def test_point_cloud_checker_counts_exactly_the_points_inside(gripper):
     assert counts.tolist() == expected and min(expected) > 0
 
 
+@pytest.mark.parametrize("cloud", ["sparse", "plane"])
 @pytest.mark.parametrize("gripper", ["panda", "robotiq_2f_140"])
-def test_early_stopping_count_decides_collisions_as_the_full_count(gripper):
-    """count_inside(stop_at=k) agrees with the full count up to k (stop_at=1: the nearest-neighbour
-    test of each cell), on a cloud sparse enough for free and colliding poses alike."""
+def test_early_stopping_count_decides_collisions_as_the_full_count(gripper, cloud):
+    """count_inside(stop_at=k) agrees with the full count up to k (stop_at=1: the existence test of each
+    box), on clouds with free and colliding poses alike: sparse points in a cube (mostly decided by the
+    nearest neighbours) and a dense patch of a plane (many poses left to the split and the point lists)."""
     rng = np.random.default_rng(3)
     g = PRESETS[gripper]
-    points = rng.uniform(-0.15, 0.15, (40, 3))
+    if cloud == "sparse":
+        points = rng.uniform(-0.15, 0.15, (40, 3))
+    else:
+        points = np.c_[rng.uniform(-0.15, 0.15, (3000, 2)), np.zeros(3000)]
     poses = np.repeat(np.eye(4)[None], 400, axis=0)
     poses[:, :3, :3] = Rotation.random(400, random_state=4).as_matrix()
     poses[:, :3, 3] = rng.uniform(-0.1, 0.1, (400, 3))
