@@ -37,6 +37,7 @@ from gacgn.network import (
     widths_for_range,
 )
 from gacgn.planner import GraspCandidates, PlanOptions, Scene
+from gacgn.pointcloud import kdtree
 from gacgn.pointnet2 import SharedMLP, farthest_point_indices
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
@@ -139,7 +140,8 @@ class LearnedGraspGenerator:
                 farthest_point_indices(xyz, cfg.num_contacts - n_t, seed + 1),
             ]
         )
-        centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts)
+        tree = kdtree(xyz)  # the input points' tree serves the first ball query and the surface pooling
+        centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts, tree=tree)
         grouping = collate_groupings([(centres, groups)])
         model = self._model
         point = centres[0]
@@ -150,7 +152,7 @@ class LearnedGraspGenerator:
             one = model.stage_one(feat)
             select = torch.from_numpy(sel)[None].to(self.device)
             baseline_t = F.normalize(one[0, sel, 1:4], dim=1)[None]
-            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select)
+            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select, trees=[tree])
         conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
         b = baseline_t[0].cpu().numpy().astype(np.float64)
         w, fit, opening = self.widths_for(heads, gripper)

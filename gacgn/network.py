@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 
@@ -100,11 +101,14 @@ class Grouping:
         return Grouping([c.to(device) for c in self.centres], [g.to(device) for g in self.groups])
 
 
-def group_cloud(xyz: np.ndarray, config: NetworkConfig, seed: int = 0, contacts: np.ndarray | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def group_cloud(
+    xyz: np.ndarray, config: NetworkConfig, seed: int = 0, contacts: np.ndarray | None = None, tree: cKDTree | None = None
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Sampling and grouping indices of one cloud (N, 3).
 
     contacts: optional (num_contacts,) indices to use as the first level's centres (e.g. to put
-    more predictions on a target object); by default farthest-point samples.
+    more predictions on a target object); by default farthest-point samples. tree: a KD-tree over xyz
+    (gacgn.pointcloud.kdtree) for the first level's ball query, e.g. shared with surface_index.
     """
     centres, groups = [], []
     level_xyz, level_index = xyz, np.arange(len(xyz))
@@ -114,7 +118,7 @@ def group_cloud(xyz: np.ndarray, config: NetworkConfig, seed: int = 0, contacts:
         else:
             local = farthest_point_indices(level_xyz, count, seed + level)
         centre_xyz = level_xyz[local]
-        groups.append(ball_query(level_xyz, centre_xyz, radius, k))
+        groups.append(ball_query(level_xyz, centre_xyz, radius, k, tree=tree if level == 0 else None))
         centres.append(local)
         level_xyz, level_index = centre_xyz, level_index[local]
     return centres, groups
@@ -194,26 +198,34 @@ class GACGN(nn.Module):
             out.append(idx.reshape(len(o), -1))
         return torch.from_numpy(np.stack(out)).to(contacts.device)
 
-    def surface_index(self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def surface_index(
+        self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, trees: list[cKDTree] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, M, S * k) indices into the input points xyz (B, N, 3) of the k nearest within surface_radius
-        of each axis position c + t b, and (B, M, S * k) bool: the slot is empty."""
+        of each axis position c + t b, and (B, M, S * k) bool: the slot is empty. trees: B KD-trees over
+        the input points to reuse (gacgn.pointcloud.kdtree), else they are built."""
         cfg = self.config
         t = np.asarray(cfg.cylinder_positions)
         k = cfg.surface_neighbours
         idx_out, miss_out = [], []
-        for x, c, b in zip(xyz.detach().cpu().numpy(), contacts.detach().cpu().numpy(), axis.detach().cpu().numpy(), strict=True):
+        points = xyz.detach().cpu().numpy()
+        trees = trees if trees is not None else [kdtree(x) for x in points]
+        for tree, c, b in zip(trees, contacts.detach().cpu().numpy(), axis.detach().cpu().numpy(), strict=True):
             centres = (c[:, None, :] + t[None, :, None] * b[:, None, :]).reshape(-1, 3)
-            dist, idx = kdtree(x).query(centres, k=k, distance_upper_bound=cfg.surface_radius, workers=-1)
+            dist, idx = tree.query(centres, k=k, distance_upper_bound=cfg.surface_radius, workers=-1)
             missing = ~np.isfinite(dist)
             idx_out.append(np.where(missing, 0, idx).reshape(len(c), -1))
             miss_out.append(missing.reshape(len(c), -1))
         device = contacts.device
         return torch.from_numpy(np.stack(idx_out)).to(device), torch.from_numpy(np.stack(miss_out)).to(device)
 
-    def surface_features(self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
-        """(B, M, surface_channels): max-pooled grasp-frame geometry of the points near each grasp axis."""
+    def surface_features(
+        self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, trees: list[cKDTree] | None = None
+    ) -> torch.Tensor:
+        """(B, M, surface_channels): max-pooled grasp-frame geometry of the points near each grasp axis
+        (trees: as surface_index)."""
         cfg = self.config
-        index, missing = self.surface_index(xyz, contacts, axis)
+        index, missing = self.surface_index(xyz, contacts, axis, trees)
         rel = gather(xyz, index) - contacts[:, :, None, :]  # (B, M, S*k, 3)
         view = torch.zeros_like(axis)
         view[..., 2] = 1.0  # the viewing axis: u, v = a frame about b that keeps its roll with the view
@@ -248,12 +260,19 @@ class GACGN(nn.Module):
         return {"contacts": contacts, "confidence_logit": one[..., 0], "baseline": baseline, **self.grasp_heads(xyz, contacts, feat, axis)}
 
     def grasp_heads(
-        self, xyz: torch.Tensor, contacts: torch.Tensor, feat: torch.Tensor, axis: torch.Tensor, select: torch.Tensor | None = None
+        self,
+        xyz: torch.Tensor,
+        contacts: torch.Tensor,
+        feat: torch.Tensor,
+        axis: torch.Tensor,
+        select: torch.Tensor | None = None,
+        trees: list[cKDTree] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Stage two: input points xyz (B, N, 3), all contacts (B, M, 3) with their features (B, M, F);
         select (B, M') the contacts to predict for (default all) and axis (B, M', 3) their grasp axes
         -> width (B, M') m (with width bins: the median of their distribution), width_logit (B, M', W)
-        (with W width bins only), approach_logit (B, M', K), depth (B, M', K) m. Cylinders gather among all contacts."""
+        (with W width bins only), approach_logit (B, M', K), depth (B, M', K) m. Cylinders gather among all contacts.
+        trees: B KD-trees over xyz to reuse for the surface pooling (surface_index)."""
         cfg = self.config
         if select is not None:
             own = gather(contacts, select[..., None])[:, :, 0]
@@ -268,7 +287,7 @@ class GACGN(nn.Module):
         pooled = self.cylinder.forward_gathered(geometry, feat, index).amax(dim=2)  # (B, M', cc)
         parts = [own_feat, pooled]
         if self.surface is not None:
-            parts.append(self.surface_features(xyz, own, axis))
+            parts.append(self.surface_features(xyz, own, axis, trees))
         two = self.stage_two(torch.cat(parts, dim=2))
         K, W = cfg.num_approach_bins, self.num_width_outputs
         out = {"approach_logit": two[..., W : W + K], "depth": torch.sigmoid(two[..., W + K :]) * cfg.max_depth}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.fusion import fuse_linear_bn_eval
@@ -28,17 +29,23 @@ def farthest_point_indices(xyz: np.ndarray, count: int, seed: int = 0) -> np.nda
     return fps_subset(xyz, count, seed)
 
 
-def ball_query(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill: np.ndarray | None = None) -> np.ndarray:
+def ball_query(
+    xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill: np.ndarray | None = None, tree: cKDTree | None = None
+) -> np.ndarray:
     """(M, k) indices into xyz (N, 3) of up to k neighbours within radius of each centre (M, 3).
 
     Missing neighbours repeat `fill` (M,) when given, else the centre's nearest point (PointNet++).
+    tree: a KD-tree over xyz to reuse (gacgn.pointcloud.kdtree), else one is built.
     """
-    tree = kdtree(xyz)
+    tree = kdtree(xyz) if tree is None else tree
     dist, idx = tree.query(centres, k=k, distance_upper_bound=radius, workers=-1)
     idx = np.asarray(idx).reshape(len(centres), k)
     missing = ~np.isfinite(np.asarray(dist).reshape(len(centres), k))
     if fill is None:
-        fill = np.where(missing[:, 0], tree.query(centres, k=1)[1], idx[:, 0])
+        fill = idx[:, 0].copy()
+        empty = np.flatnonzero(missing[:, 0])  # no neighbour within radius at all: the nearest point
+        if len(empty):
+            fill[empty] = tree.query(centres[empty], k=1)[1]
     return np.where(missing, np.asarray(fill)[:, None], idx).astype(np.int64)
 
 
