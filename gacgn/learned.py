@@ -146,7 +146,7 @@ class LearnedGraspGenerator:
         model = self._model
         point = centres[0]
         sel = np.flatnonzero(on_target[point])  # stage two runs for the contacts on the target only
-        with torch.no_grad():
+        with torch.inference_mode():
             x = torch.from_numpy(xyz)[None].to(self.device)
             contacts_t, feat = model.encode(x, grouping.to(self.device))
             one = model.stage_one(feat)

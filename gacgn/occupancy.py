@@ -79,7 +79,7 @@ class OccupancyScene:
         model = checker.model
         if checker.input_points and len(view) > checker.input_points:
             view = view[np.random.default_rng(0).choice(len(view), checker.input_points, replace=False)]
-        with torch.no_grad():
+        with torch.inference_mode():
             pts = torch.from_numpy(view.astype(np.float32))[None]
             centre = torch.from_numpy(self.centre.astype(np.float32))[None]
             self.planes = model.encode(model.normalise(pts, centre))
@@ -96,7 +96,7 @@ class OccupancyScene:
         if self.free_space is not None:
             todo = np.flatnonzero(~self.free_space.is_free_in_frame(q * np.float32(self.half) + self.centre.astype(np.float32)))
         if len(todo):
-            with torch.no_grad():
+            with torch.inference_mode():
                 out[todo] = torch.sigmoid(self.checker.model.decode(self.planes, torch.from_numpy(q[todo])[None]))[0].numpy()
         return out
 
