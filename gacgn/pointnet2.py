@@ -2,8 +2,9 @@
 KD-tree, set abstraction and feature propagation in plain PyTorch (no CUDA-only ops).
 
 Sampling and grouping produce integer indices only, so they run outside autograd on numpy/scipy:
-fpsample's bucket FPS takes ~9 ms for 20,000 -> 2,048 points and scipy's cKDTree ~45 ms for the
-first ball query here, far faster than the usual pure-torch versions (distance matrix + sort).
+fpsample's bucket FPS takes ~9 ms for 20,000 -> 2,048 points and a scipy KD-tree ~14 ms for the
+first ball query here (build included), far faster than the usual pure-torch versions (distance
+matrix + sort).
 Shapes: xyz (B, N, 3) metres; features (B, N, C) (channels last).
 """
 
