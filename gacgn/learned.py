@@ -12,6 +12,12 @@ range [min_width, max_width - width_margin]. Where p_fit >= fit_threshold the ca
 the median of the distribution within that range, and its score is multiplied by p_fit (grasps
 that surely fit rank first); elsewhere the width is the unrestricted median, which the planner's
 width filter then drops unless it fits anyway. A network with one regressed width gives that.
+
+Baselines. A predicted baseline within snap_angle (30 deg) of the observed inward surface normal at
+its contact takes that normal, the approach made orthogonal again (snap_to_surface): the network's
+baselines scatter about their labels' (median 19 deg on the test set), and an antipodal grasp closes
+along the normal up to its friction cone. In the pick-and-place benchmark this lifted the Panda's
+success per collision-free grasp from 45 to 55 % (docs/reports/sim_eval).
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from gacgn.network import (
     widths_for_range,
 )
 from gacgn.planner import GraspCandidates, PlanOptions, Scene
-from gacgn.pointcloud import kdtree
+from gacgn.pointcloud import estimate_normals, kdtree
 from gacgn.pointnet2 import SharedMLP, farthest_point_indices
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
@@ -99,6 +105,14 @@ class LearnedGraspGenerator:
     """With width bins: the fingers approach opened to this quantile of the width distribution within
     the gripper's range (plus the margin), not just its median: a width that comes out short would
     put the far finger into the object."""
+    snap_angle: float = float(np.deg2rad(30.0))
+    """Radians: a predicted baseline within this angle of the observed inward surface normal at its
+    contact takes that normal (snap_to_surface); 0: the network's baselines as they are. The network's
+    baselines are off their labels' by a median 19 deg on the test set (model card: baseline_cos_median
+    0.946), while an antipodal grasp closes along the normal up to its friction cone: a tilted one
+    pushes or twists thin parts as the fingers close, and tilts the approach towards the table."""
+    normal_neighbours: int = 16
+    """Neighbours in the normals' PCA (snap_to_surface)."""
     width_margin: float = PlanOptions().width_margin
     """Metres kept free below the gripper's max_width (the planner's width filter margin)."""
     device: str = "cpu"
@@ -168,17 +182,37 @@ class LearnedGraspGenerator:
         b_view = b[rows] / np.linalg.norm(b[rows], axis=1, keepdims=True)
         a_view = camera_approaches(b_view, K)[np.arange(len(rows)), bins]
         original = keep[point[sel[rows]]]
+        baselines, approaches = self.snap_to_surface(scene, original, b_view @ R.T, a_view @ R.T)
         return GraspCandidates(
             contact_indices=original,
             contacts=scene.points_world[original].astype(np.float64),
-            baselines=b_view @ R.T,
-            approaches=a_view @ R.T,
+            baselines=baselines,
+            approaches=approaches,
             widths=w[rows],
             depths=depth[rows, bins],
             scores=conf[rows] * prob * fit[rows],
             width_verified=np.ones(len(rows), dtype=bool),
             openings=opening[rows],
         )
+
+    def snap_to_surface(
+        self, scene: Scene, contact_indices: np.ndarray, baselines: np.ndarray, approaches: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Baselines and approaches (K, 3), world frame, of grasps at contact_indices (K,) (target points of
+        the scene), each baseline within snap_angle of the observed inward surface normal at its contact
+        replaced by that normal (gacgn.pointcloud.estimate_normals over the target's points), and each
+        approach made orthogonal to its baseline again (its component along the new baseline removed)."""
+        if self.snap_angle <= 0 or not len(contact_indices):
+            return baselines, approaches
+        target = np.flatnonzero(scene.target_mask)
+        unique, inverse = np.unique(contact_indices, return_inverse=True)
+        normals = estimate_normals(scene.points_world[target], scene.camera_position_world, self.normal_neighbours,
+                                   at=np.searchsorted(target, unique))
+        inward = -normals[inverse.reshape(-1)]
+        snap = np.einsum("ij,ij->i", baselines, inward) >= np.cos(self.snap_angle)
+        baselines = np.where(snap[:, None], inward, baselines)
+        approaches = approaches - np.einsum("ij,ij->i", approaches, baselines)[:, None] * baselines
+        return baselines, approaches / np.linalg.norm(approaches, axis=1, keepdims=True)
 
     def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per selected contact (M',): the width (m) to use for this gripper, the score factor p_fit

@@ -44,24 +44,27 @@ def check_mask(mask: np.ndarray, num_points: int, field: str, require_any: bool 
     return mask
 
 
-def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, k: int = 16) -> np.ndarray:
+def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, k: int = 16, at: np.ndarray | None = None) -> np.ndarray:
     """Unit normals (N, 3) from PCA of each point's k nearest neighbours, flipped to face `viewpoint` (3,).
 
     Every observed point was seen from the viewpoint, so its outward normal points towards it.
+    at: optional (M,) indices of the points whose normals are wanted (neighbours still come from all
+    points): then (M, 3).
     """
     points = np.asarray(points, dtype=np.float64)
+    query = points if at is None else points[np.asarray(at, dtype=np.int64)]
     n = len(points)
     if n < 3:
-        normals = viewpoint[None, :] - points
+        normals = viewpoint[None, :] - query
         return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     k = min(k, n)
-    _, idx = kdtree(points).query(points, k=k)
-    neigh = points[idx]  # (N, k, 3)
+    _, idx = kdtree(points).query(query, k=k)
+    neigh = points[idx]  # (M, k, 3)
     centred = neigh - neigh.mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", centred, centred)
     _, vecs = np.linalg.eigh(cov)
     normals = vecs[:, :, 0]
-    flip = np.einsum("ni,ni->n", normals, viewpoint[None, :] - points) < 0
+    flip = np.einsum("ni,ni->n", normals, viewpoint[None, :] - query) < 0
     normals[flip] *= -1.0
     return normals
 

@@ -123,6 +123,28 @@ def test_fused_batchnorm_gives_the_trained_networks_outputs():
     np.testing.assert_array_equal(np.unique(served.contact_indices), np.unique(reference.contact_indices))
 
 
+def test_learned_baselines_snap_to_the_observed_surface_normal():
+    """A baseline within snap_angle of the inward normal at its contact takes the normal, its approach
+    made orthogonal again; one further off (or snap_angle 0) keeps the network's."""
+    import dataclasses
+
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-0.05, 0.05, (400, 2)), np.zeros(400)]  # a face seen from above: inward is -z
+    scene = Scene.create(plane.astype(np.float32), np.ones(400, bool), np.array([0.0, 0.0, 0.6]))
+    generator = default_registry().backend("gacgn")
+    tilt = np.deg2rad([20.0, 45.0])
+    baselines = np.c_[np.sin(tilt), np.zeros(2), -np.cos(tilt)]
+    approaches = np.c_[np.cos(tilt), np.zeros(2), np.sin(tilt)]  # orthogonal to each baseline
+    b, a = generator.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)
+    np.testing.assert_allclose(b[0], [0.0, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(a[0], [1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(b[1], baselines[1])
+    np.testing.assert_allclose(np.einsum("ij,ij->i", a, b), 0.0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0)
+    off = dataclasses.replace(generator, snap_angle=0.0)
+    np.testing.assert_array_equal(off.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)[0], baselines)
+
+
 def test_registry_without_weights_falls_back_to_geometric(tmp_path):
     registry = default_registry(weights_dir=tmp_path)
     assert registry.default_backend == "geometric" and "gacgn" not in registry.backends
