@@ -151,9 +151,10 @@ class OccupancyScene:
         """(K,) largest occupancy over the query points q (Q, 3, base frame, at max_width; side (Q,) from
         gripper_query_template) at K poses: fingers moved by half_shift (K,) m along x, then rotations
         (K, 3, 3) and offsets (K, 3) map base frame -> normalised. Coarse to fine: every stride-th point
-        first, the rest only for poses still below the threshold."""
+        first, the rest only for poses still below the threshold; fewer than checker.coarse_min_poses poses
+        decode every point in one pass (one call costs less than two there)."""
         coarse = np.zeros(len(q), dtype=bool)
-        coarse[::stride] = True
+        coarse[:: stride if len(rotations) >= self.checker.coarse_min_poses else 1] = True
         out = np.zeros(len(rotations), dtype=np.float32)
         pending = np.arange(len(rotations))
         for part, part_side in ((q[coarse], side[coarse]), (q[~coarse], side[~coarse])):
@@ -178,6 +179,9 @@ class OccupancyCollisionChecker:
     (extent / resolution), at least two points per box side (600 points for the Panda hand)."""
     threshold: float = -1.0
     """Decision threshold on occupancy; -1 takes the one stored with the weights."""
+    coarse_min_poses: int = 8
+    """Checks of at least this many poses decode a coarse quarter of the query points first
+    (OccupancyScene._max_occupancy); smaller ones decode all at once."""
     input_points: int = 10_000
     """Points the encoder sees (a random subset of larger clouds, as in training); 0 keeps all."""
     cull_free_space: bool = True
