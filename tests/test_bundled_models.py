@@ -145,6 +145,20 @@ def test_learned_baselines_snap_to_the_observed_surface_normal():
     np.testing.assert_array_equal(off.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)[0], baselines)
 
 
+def test_learned_scores_favour_approaches_from_the_cameras_side():
+    """view_factor: 1 for a gripper coming down the camera's line of sight, 1 - view_weight facing away or across."""
+    import dataclasses
+
+    generator = default_registry().backend("gacgn")
+    contacts = np.zeros((4, 3))
+    approaches = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, -np.sqrt(0.5), -np.sqrt(0.5)]])
+    camera = np.array([0.0, 0.0, 0.7])
+    w = generator.view_weight
+    np.testing.assert_allclose(generator.view_factor(contacts, approaches, camera), [1.0, 1.0 - w, 1.0 - w, 1.0 - w + w * np.sqrt(0.5)])
+    off = dataclasses.replace(generator, view_weight=0.0)
+    np.testing.assert_allclose(off.view_factor(contacts, approaches, camera), 1.0)
+
+
 def test_registry_without_weights_falls_back_to_geometric(tmp_path):
     registry = default_registry(weights_dir=tmp_path)
     assert registry.default_backend == "geometric" and "gacgn" not in registry.backends
