@@ -13,7 +13,8 @@ max_grasps are found. When the target itself, moved by T_target, would hit the
 rest of the scene, every candidate fails the goal check. With T_target the
 identity (a grasp, no move) the start check decides the goal as well: the goal
 scene is the start's without the target, so the second encoding is skipped.
-The checker encodes the scenes on a worker thread while the backend proposes candidates.
+The checker encodes the scenes, and the moved target is checked, on a worker thread while the
+backend proposes candidates.
 
 Frames: all points and poses in the world frame; grasp frame R = [b, a x b, a],
 origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.grippers.
@@ -28,7 +29,7 @@ from typing import Protocol
 
 import numpy as np
 
-from gacgn.collision import CollisionChecker
+from gacgn.collision import CollisionChecker, SceneCollisionModel
 from gacgn.errors import InvalidInput
 from gacgn.grippers import CONTACT_FRACTIONS, GripperSpec
 from gacgn.pointcloud import check_mask, check_points, kdtree
@@ -234,6 +235,13 @@ def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, opt
     return bool(hit)
 
 
+def _encode_goal(scene: Scene, T_target: np.ndarray, checker: CollisionChecker, options: PlanOptions) -> tuple[SceneCollisionModel, bool]:
+    """The goal scene (the start's without the target) encoded by checker, and whether the target itself,
+    moved by T_target, hits it (_target_collides_at_goal): neither needs the candidates."""
+    model = checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
+    return model, _target_collides_at_goal(scene, T_target, model, options)
+
+
 def _first_free_insertion(
     idx, T_tcp, T_base, T_goal_base, T_target, openings, depths, gripper, start_model, goal_model, start_score, goal_score, rejected
 ) -> np.ndarray:
@@ -296,17 +304,13 @@ def plan_grasps(
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gacgn-encode")
     try:
         start_future = pool.submit(checker.encode, scene.points_world, scene.camera_position_world) if check_start else None
-        goal_future = (
-            pool.submit(checker.encode, scene.points_world[~scene.target_mask], scene.camera_position_world)
-            if check_goal and not goal_is_start
-            else None
-        )
+        goal_future = pool.submit(_encode_goal, scene, T_target, checker, options) if check_goal and not goal_is_start else None
         t0 = time.perf_counter()
         cands = generator.generate(scene, gripper, np.random.default_rng(options.seed))
         timings["candidates"] = 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
         start_model = start_future.result() if start_future is not None else None
-        goal_model = goal_future.result() if goal_future is not None else None
+        goal_model, target_hits_goal = goal_future.result() if goal_future is not None else (None, False)
         timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
@@ -335,7 +339,7 @@ def plan_grasps(
     timings["filter"] = 1e3 * (time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    if goal_model is not None and len(cands) and _target_collides_at_goal(scene, T_target, goal_model, options):
+    if target_hits_goal and len(cands):
         # The object itself would hit the scene at its goal: no grasp can make this move.
         rejected["goal_collision"] += len(cands)
         cands = cands.subset(np.zeros(0, dtype=np.int64))
