@@ -294,6 +294,10 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float
     return phat, max(0.0, centre - half), min(1.0, centre + half)
 
 
+WIDTH_BINS = (0.0, 0.02, 0.04, 0.06, 0.08, math.inf)
+"""Edges (m) of the grasp-width bins of the report's success-by-width table."""
+
+
 def cell_metrics(records: list[dict]) -> dict:
     ok = [r for r in records if r.get("status") == "ok"]
     scene_failures = sum(r.get("status") == "scene_failed" for r in records)
@@ -316,6 +320,10 @@ def cell_metrics(records: list[dict]) -> dict:
         "coverage": float(np.mean([r["coverage"] for r in ok])) if ok else float("nan"),
         "latency_ms": float(np.median(latencies)) if latencies else float("nan"),
         "failures": failures,
+        "success_by_width": [
+            (*wilson(sum(g["success"] for g in b), len(b)), len(b))
+            for b in ([g for g in executed if lo <= g["width"] < hi] for lo, hi in zip(WIDTH_BINS[:-1], WIDTH_BINS[1:], strict=True))
+        ],
     }
 
 
@@ -391,6 +399,11 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     for m, by_g in summary.items():
         for g, cell in by_g.items():
             lines.append(f"| {METHODS.get(m, m)} | {g} | " + " | ".join(str(cell["failures"][f]) for f in FAILURES) + " |")
+    bins = [f"{100 * lo:.0f}-{100 * hi:.0f} cm" if math.isfinite(hi) else f">= {100 * lo:.0f} cm" for lo, hi in zip(WIDTH_BINS[:-1], WIDTH_BINS[1:], strict=True)]
+    lines += ["", "## Execution success of collision-free grasps by grasp width", "", "| method | gripper | " + " | ".join(bins) + " |", "|---|---|" + "---|" * len(bins)]
+    for m, by_g in summary.items():
+        for g, cell in by_g.items():
+            lines.append(f"| {METHODS.get(m, m)} | {g} | " + " | ".join(_fmt(b[:3], b[3]) for b in cell["success_by_width"]) + " |")
     lines += ["", "![success rates](success.png)", ""]
     report = out / "report.md"
     report.write_text("\n".join(lines))

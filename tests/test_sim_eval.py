@@ -151,6 +151,8 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
     assert (tmp_path / "success.png").stat().st_size > 5000
     cell = json.loads((tmp_path / "metrics.json").read_text())["geometric"]["panda_large"]
     assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, 1, 0)
+    assert sum(b[3] for b in cell["success_by_width"]) == cell["executed"], "every executed grasp lands in one width bin"
+    assert "by grasp width" in text and ">= 8 cm" in text
     assert "panda_large: scene indices 0-2, 2 valid, 1 failed scenes replaced" in text
     rate, lo, hi = wilson(3, 10)
     assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
