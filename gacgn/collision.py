@@ -115,7 +115,7 @@ class PointCloudScene:
         active = np.arange(K)
         # Counting lists the points near each cell: small cells keep those lists short. The existence test
         # (stop_at=1) decides most poses with one query per box and splits the rest itself.
-        cells = box_cells(boxes, max_aspect=np.inf if stop_at == 1 else 2.5)
+        cells = box_cells(boxes, max_aspect=np.inf) if stop_at == 1 else box_cells(boxes)
         for b, lo, hi, cell_lo, cell_hi in sorted(cells, key=lambda cell: cell[4][2]):
             if stop_at > 0:
                 active = active[counts[active] < stop_at]
