@@ -146,7 +146,9 @@ class LearnedGraspGenerator:
         n = len(scene.points_world)
         # Keep every target point (up to half the budget) and fill with others.
         keep_target = target if len(target) <= cfg.num_points // 2 else rng.choice(target, cfg.num_points // 2, replace=False)
-        others = np.setdiff1d(np.arange(n), keep_target)
+        kept = np.zeros(n, dtype=bool)
+        kept[keep_target] = True
+        others = np.flatnonzero(~kept)  # the points not kept as target points, ascending (as np.setdiff1d)
         room = cfg.num_points - len(keep_target)
         keep_other = others if len(others) <= room else rng.choice(others, room, replace=False)
         keep = np.concatenate([keep_target, keep_other])
