@@ -3,7 +3,7 @@
 On synthetic table scenes (gacgn.synthetic.table_scene, known meshes) or, with --data, on a
 generated dataset's held-out views (its object meshes at their recorded poses), each object in turn is the
 target; the backend's candidates on it (before any gripper filter) get a true width by casting a
-ray from the contact along the predicted baseline b into the object's mesh (the distance to where
+ray from the contact along the candidate's baseline b (as the backend returns it) into the object's mesh (the distance to where
 the ray leaves the object: what the fingers must span along that b). Reports, per backend, the
 median signed error (prediction - truth) and the MAE of the gripper-agnostic width (asked for a
 gripper that opens to the network's largest width), and for the Panda (asked for the Panda: a
