@@ -30,7 +30,7 @@ import numpy as np
 
 from gacgn.grippers import GripperSpec
 from gacgn.planner import GraspCandidates, Scene
-from gacgn.pointcloud import FreeSpaceIndex, estimate_normals, farthest_point_indices
+from gacgn.pointcloud import FreeSpaceIndex, estimate_normals, farthest_point_indices, from_camera_side
 from gacgn.transforms import orthonormal_basis
 
 
@@ -111,14 +111,12 @@ class GeometricGraspGenerator:
             friction_ok = (on_line & (n_dot_b >= cos_cone)).any(axis=1)
             valid[sl] = (~observed[sl] | friction_ok) & (widths[sl] > 2.0 * self.x_tolerance)
 
-        to_camera = scene.camera_position_world[None, :] - c_k
-        to_camera /= np.maximum(np.linalg.norm(to_camera, axis=1, keepdims=True), 1e-9)
-        from_camera_side = np.clip(-np.einsum("kj,kj->k", a_k, to_camera), 0.0, 1.0)
+        camera_side = from_camera_side(c_k, a_k, scene.camera_position_world)
         # A width measured on the visible side only is a lower bound: keep it when the camera saw
         # free space just past the far end of the closing region.
         free_space = FreeSpaceIndex(scene.points_world, scene.camera_position_world)
         verified = observed | free_space.is_free(c_k + (widths + self.free_space_offset)[:, None] * b_k)
-        scores = 0.5 * (np.where(verified, 1.0, 0.5) + from_camera_side)
+        scores = 0.5 * (np.where(verified, 1.0, 0.5) + camera_side)
         keep = np.flatnonzero(valid)
         return GraspCandidates(
             contact_indices=target_idx[ref_k[keep]],

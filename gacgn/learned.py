@@ -48,7 +48,7 @@ from gacgn.network import (
     widths_for_range,
 )
 from gacgn.planner import GraspCandidates, PlanOptions, Scene
-from gacgn.pointcloud import estimate_normals, kdtree
+from gacgn.pointcloud import estimate_normals, from_camera_side, kdtree
 from gacgn.pointnet2 import SharedMLP, farthest_point_indices
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
@@ -229,11 +229,8 @@ class LearnedGraspGenerator:
     def view_factor(self, contacts: np.ndarray, approaches: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
         """(K,) score factors in [1 - view_weight, 1] of grasps at contacts (K, 3) approaching along
         approaches (K, 3) (world frame, m): 1 - view_weight + view_weight * clip(-a . v, 0, 1), v the unit
-        vector from the contact to the camera (3,) (the geometric backend's rule)."""
-        to_camera = np.asarray(camera_position, dtype=np.float64)[None, :] - contacts
-        to_camera /= np.maximum(np.linalg.norm(to_camera, axis=1, keepdims=True), 1e-9)
-        side = np.clip(-np.einsum("kj,kj->k", approaches, to_camera), 0.0, 1.0)
-        return 1.0 - self.view_weight + self.view_weight * side
+        vector from the contact to the camera (3,) (gacgn.pointcloud.from_camera_side, as the geometric backend)."""
+        return 1.0 - self.view_weight + self.view_weight * from_camera_side(contacts, approaches, camera_position)
 
     def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per selected contact (M',): the width (m) to use for this gripper, the score factor p_fit

@@ -44,6 +44,16 @@ def check_mask(mask: np.ndarray, num_points: int, field: str, require_any: bool 
     return mask
 
 
+def from_camera_side(points: np.ndarray, approaches: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
+    """(K,) in [0, 1]: how much grasps at points (K, 3) approaching along unit approaches (K, 3) come from the
+    camera's side, clip(-a . v, 0, 1) with v the unit vector from the point to camera_position (3,) (one
+    frame, metres): 1 down the line of sight, 0 across or from behind (the gripper then travels through
+    space the camera did not see)."""
+    to_camera = np.asarray(camera_position, dtype=np.float64)[None, :] - points
+    to_camera /= np.maximum(np.linalg.norm(to_camera, axis=1, keepdims=True), 1e-9)
+    return np.clip(-np.einsum("kj,kj->k", approaches, to_camera), 0.0, 1.0)
+
+
 def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, k: int = 16, at: np.ndarray | None = None) -> np.ndarray:
     """Unit normals (N, 3) from PCA of each point's k nearest neighbours, flipped to face `viewpoint` (3,).
 
