@@ -1,8 +1,8 @@
 """`gacgn-sim-eval`: run the pick-and-place benchmark against a server and write its report.
 
   gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
-                     [--workers N] [--seed S] [--quick]
-  gacgn-sim-eval report [--out runs/sim_eval]
+                     [--workers N] [--seed S] [--quick] [--objects DIR [--objects DIR2]] [--object-scale S]
+  gacgn-sim-eval report [--out runs/sim_eval] [--allow-mixed]
   gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
 
 Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
@@ -21,7 +21,9 @@ import sys
 import time
 
 import grpc
-from gacgn_sim_eval.benchmark import GRIPPERS, METHODS, BenchmarkConfig, read_records, run, write_report
+from gacgn_sim_eval.methods import METHODS
+from gacgn_sim_eval.report import MixedVersions, write_report
+from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 
@@ -57,11 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--methods", default=",".join(METHODS))
     r.add_argument("--workers", type=int, default=0)
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--quick", action="store_true", help="2 trials per cell (about 3 minutes), for CI")
+    r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
+    r.add_argument("--objects", type=pathlib.Path, action="append", default=[],
+                   help="a folder of .obj / .stl / .ply meshes to draw the scenes' objects from (repeatable)")
+    r.add_argument("--object-scale", type=float, default=1.0, help="metres per mesh unit of --objects (0.001 for millimetres)")
+    r.add_argument("--allow-mixed", action="store_true", help="report records of several versions in one table (the header says so)")
     r.add_argument("--quiet", action="store_true")
     rep = sub.add_parser("report", help="write report.md and the charts from trials.jsonl")
     rep.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
     rep.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
+    rep.add_argument("--allow-mixed", action="store_true", help="report records of several versions in one table (the header says so)")
     t = sub.add_parser("trial", help="run one trial in this process, to watch it (--gui) or record it (--gif)")
     t.add_argument("--server", default="", help="HOST:PORT of a running server (default: start one)")
     t.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"), help="its cache/ is shared with run")
@@ -76,7 +83,11 @@ def main(argv: list[str] | None = None) -> int:
     command = "gacgn-sim-eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     if args.command == "report":
         config = dataclasses.replace(BenchmarkConfig(), trials=args.trials)
-        print(f"wrote {write_report(args.out, read_records(args.out / 'trials.jsonl'), config, command)}")
+        try:
+            report = write_report(args.out, read_records(args.out / "trials.jsonl"), config, command, allow_mixed=args.allow_mixed)
+        except MixedVersions as e:
+            parser.error(str(e))
+        print(f"wrote {report}")
         return 0
     if args.command == "trial":
         return _trial(args, parser)
@@ -91,7 +102,14 @@ def main(argv: list[str] | None = None) -> int:
         workers=args.workers,
         seed=args.seed,
         proposals=20 if args.quick else BenchmarkConfig().proposals,
+        objects=tuple(str(d) for d in args.objects),
+        object_scale=args.object_scale,
     )
+    for d in args.objects:
+        if not d.is_dir():
+            parser.error(f"--objects {d}: not a folder")
+    if args.object_scale <= 0:
+        parser.error(f"--object-scale must be > 0, got {args.object_scale}")
     proc = None
     server = args.server
     if not server:
@@ -99,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         t0 = time.perf_counter()
         records = run(server, args.out, config, progress=not args.quiet)
-        report = write_report(args.out, records, config, command)
+        try:
+            report = write_report(args.out, records, config, command, allow_mixed=args.allow_mixed)
+        except MixedVersions as e:
+            parser.error(str(e))
         print(f"{len(records)} records in {args.out / 'trials.jsonl'}; {time.perf_counter() - t0:.0f} s; wrote {report}")
     finally:
         if proc is not None:
@@ -112,7 +133,7 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     import json
     import os
 
-    from gacgn_sim_eval.benchmark import watch_trial
+    from gacgn_sim_eval.runner import watch_trial
 
     if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")

@@ -1,5 +1,6 @@
 """Joint-space motion planning for the simulated arm with OMPL (RRTConnect), against ground-truth obstacles,
-and execution of joint paths and straight Cartesian moves under PyBullet position control.
+and execution of joint paths under PyBullet position control (straight Cartesian moves come from
+gacgn_sim_eval.kinematics.ArmKinematics.straight_line).
 
 A held object is carried along in the planner's collision checks: it keeps its pose relative to
 the gripper base while the arm moves.
@@ -88,19 +89,3 @@ def follow(robot: Robot, path: list[np.ndarray], steps_per_waypoint: int = 12, s
         robot.command_arm(q)
         step(c, steps_per_waypoint)
     step(c, settle_steps)
-
-
-def cartesian_path(robot: Robot, T_from: np.ndarray, T_to: np.ndarray, step: float = 0.01) -> list[np.ndarray] | None:
-    """IK solutions along the straight line from T_from to T_to (same orientation as T_to), or None."""
-    distance = np.linalg.norm(T_to[:3, 3] - T_from[:3, 3])
-    count = max(2, int(np.ceil(distance / step)) + 1)
-    q = robot.arm_q()
-    path = []
-    for t in np.linspace(0.0, 1.0, count):
-        T = T_to.copy()
-        T[:3, 3] = (1 - t) * T_from[:3, 3] + t * T_to[:3, 3]
-        q = robot.inverse_kinematics(T, seed=q, attempts=1)
-        if q is None:
-            return None
-        path.append(q)
-    return path

@@ -18,6 +18,7 @@ import tempfile
 
 import numpy as np
 import pybullet as p
+from gacgn_sim_eval.kinematics import ArmKinematics
 from scipy.spatial.transform import Rotation
 
 from gacgn.grippers import GripperSpec
@@ -143,6 +144,7 @@ class Robot:
             parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0], physicsClientId=client,
         )
         p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50, physicsClientId=client)
+        self.kinematics = arm_kinematics(gripper)
         self.set_arm(HOME)
         self.set_opening(gripper.max_width)
 
@@ -178,31 +180,49 @@ class Robot:
         state = p.getLinkState(self.body, self.base_link, computeForwardKinematics=True, physicsClientId=self.client)
         return pq_to_pose(state[4], state[5])
 
-    def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, tolerance: float = 0.005, attempts: int = 8) -> np.ndarray | None:
-        """Joint angles (7,) putting the gripper base at T_world_base (within tolerance m / 3 deg), or None."""
+    def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, rng: np.random.Generator | None = None,
+                           restarts: int | None = None) -> np.ndarray | None:
+        """Joint angles (7,) within the limits putting the gripper base at T_world_base (4, 4), or None
+        (gacgn_sim_eval.kinematics: from `seed`, home when None, then random restarts drawn from `rng`)."""
+        return self.kinematics.ik(T_world_base, seed=seed, rng=rng, restarts=restarts)
+
+    def pybullet_ik(self, T_world_base: np.ndarray, rng: np.random.Generator, restarts: int = 8) -> np.ndarray | None:
+        """PyBullet's own IK, for comparison (bench/bench_ik.py): limit, range and rest lists over every
+        movable joint (the 7 arm joints and the 2 fingers, which are pinned at their current opening)."""
         pos, quat = pose_to_pq(T_world_base)
         saved = self.arm_q()
-        rng = np.random.default_rng(0)
+        movable = [j for j in range(p.getNumJoints(self.body, physicsClientId=self.client))
+                   if p.getJointInfo(self.body, j, physicsClientId=self.client)[2] != p.JOINT_FIXED]
+        fingers = [p.getJointState(self.body, j, physicsClientId=self.client)[0] for j in self.fingers]
+        lower = [*self.lower, *fingers]
+        upper = [*self.upper, *(f + 1e-6 for f in fingers)]
+        rest = [*HOME, *fingers]
+        assert len(movable) == len(lower), "the limit lists must cover every movable joint"
         best = None
-        for attempt in range(attempts):
-            start = (seed if seed is not None else HOME) if attempt == 0 else rng.uniform(self.lower, self.upper)
-            for j, v in zip(self.arm, start, strict=True):
-                p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
-            for _ in range(3):
-                q = p.calculateInverseKinematics(
-                    self.body, self.base_link, pos, quat, lowerLimits=self.lower.tolist(), upperLimits=self.upper.tolist(),
-                    jointRanges=(self.upper - self.lower).tolist(), restPoses=HOME.tolist(), maxNumIterations=200,
-                    residualThreshold=1e-5, physicsClientId=self.client,
-                )[:ARM_JOINTS]
-                for j, v in zip(self.arm, q, strict=True):
+        try:
+            for k, start in enumerate(self.kinematics.starts(None, rng)):
+                if k > restarts:
+                    break
+                for j, v in zip(self.arm, start, strict=True):
                     p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
-            reached = self.base_pose()
-            err = np.linalg.norm(reached[:3, 3] - T_world_base[:3, 3])
-            angle = np.arccos(np.clip((np.trace(reached[:3, :3].T @ T_world_base[:3, :3]) - 1) / 2, -1, 1))
-            q = np.asarray(q)
-            if err < tolerance and angle < np.deg2rad(3) and np.all(q >= self.lower - 1e-6) and np.all(q <= self.upper + 1e-6):
-                best = q
-                break
-        for j, v in zip(self.arm, saved, strict=True):
-            p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
+                q = p.calculateInverseKinematics(
+                    self.body, self.base_link, pos, quat, lowerLimits=lower, upperLimits=upper,
+                    jointRanges=[u - lo for lo, u in zip(lower, upper, strict=True)], restPoses=rest,
+                    maxNumIterations=200, residualThreshold=1e-5, physicsClientId=self.client,
+                )[:ARM_JOINTS]
+                q = np.asarray(q)
+                reached = self.kinematics.fk(q)
+                err = np.linalg.norm(reached[:3, 3] - T_world_base[:3, 3])
+                angle = np.arccos(np.clip((np.trace(reached[:3, :3].T @ T_world_base[:3, :3]) - 1) / 2, -1, 1))
+                if err < 0.002 and angle < np.deg2rad(1.0) and self.kinematics.within_limits(q):
+                    best = q
+                    break
+        finally:
+            for j, v in zip(self.arm, saved, strict=True):
+                p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
         return best
+
+
+def arm_kinematics(gripper: GripperSpec) -> ArmKinematics:
+    """Kinematics of the arm carrying this gripper (tip: the gripper base frame), from the simulated URDF."""
+    return ArmKinematics(robot_urdf(gripper), "gripper_base", ["finger_left_joint", "finger_right_joint"], ROBOT_BASE, HOME)

@@ -2,10 +2,16 @@
 grasps requested through the gRPC client, ground-truth feasibility, and execution with the arm.
 
 World frame: z up, table top z = 0 (gacgn.scenes), the arm at gacgn_sim_eval.robot.ROBOT_BASE.
-The protocol of a grasp: IK to a pre-grasp 8 cm back along the approach, joint-space path with
-OMPL around the ground-truth obstacles, straight approach, close under force control, lift 12 cm,
-joint-space carry (the object in the collision checks) to 12 cm above T_target * T_grasp, lower,
-open fully, retreat. Success: the object rests within 2 cm and 15 degrees of its target pose.
+The protocol of a grasp: ground-truth collision checks at start and goal; for a feasible grasp, the
+kinematic chain (gacgn_sim_eval.reach: pre-grasp 8 cm back along the approach, approach, lift 12 cm,
+goal pre-place 12 cm above T_target * T_grasp, place), for the grasp and its 180 deg twin; a grasp with
+no reachable chain is recorded `unreachable` with its stage and never executed. A reachable one is
+executed along its chain: a joint-space path with OMPL around the ground-truth obstacles to the
+pre-grasp, the approach, close under force control, the lift, a planned carry (the object in the
+collision checks), the place, open fully, retreat.
+Success (the paper's criterion): grasped, lifted, carried without a drop, placed and released, the
+object resting within 5 cm and 30 degrees of its goal pose; the strict criterion (2 cm, 15 degrees) is
+recorded beside it.
 """
 
 from __future__ import annotations
@@ -15,15 +21,17 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pybullet as p
 from gacgn_sim_eval.ground_truth import GroundTruthChecker
-from gacgn_sim_eval.motion import CollisionWorld, cartesian_path, follow, plan_joint_path
+from gacgn_sim_eval.motion import CollisionWorld, follow, plan_joint_path
+from gacgn_sim_eval.reach import Chain, ReachConfig, plan_chain
 from gacgn_sim_eval.recording import step
 from gacgn_sim_eval.robot import HOME, Robot, pose_to_pq, pq_to_pose
 
 from gacgn.objects import ObjectModel
 from gacgn.scenes import CameraConfig, SceneConfig, Simulator, render, sample_camera
 
-FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "slipped", "dropped", "misplaced")
-"""Failure causes, in protocol order."""
+FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "no_path", "slipped", "dropped", "misplaced")
+"""Failure causes, in protocol order (unreachable: no kinematic chain, never executed; no_path: OMPL found no
+collision-free joint path to the pre-grasp or for the carry, during execution)."""
 
 
 @dataclass(frozen=True)
@@ -32,8 +40,12 @@ class TrialConfig:
 
     pre_grasp: float = 0.08
     lift: float = 0.12
-    position_tolerance: float = 0.02
-    angle_tolerance_deg: float = 15.0
+    position_tolerance: float = 0.05
+    angle_tolerance_deg: float = 30.0
+    """The paper's success criterion: the object rests within these of its goal pose."""
+    strict_position_tolerance: float = 0.02
+    strict_angle_tolerance_deg: float = 15.0
+    """The strict criterion, reported beside the paper's."""
     move_range: float = 0.2
     """T_target moves the object by up to this in x and y."""
     grasps_per_trial: int = 6
@@ -43,23 +55,43 @@ class TrialConfig:
 
 @dataclass
 class Observation:
-    """What the planner gets: world-frame cloud (N, 3), target mask (N,), T_world_camera, T_target."""
+    """What a method gets for one trial, world frame: the cloud (N, 3) m, the target mask (N,), T_world_camera
+    and T_target (4, 4), the camera's intrinsics, how many grasps to propose and the trial's seed.
+    target_model and T_world_object are ground truth that only oracle methods read; `shared` is a per-trial
+    memo through which methods on one planner share its request."""
 
     points_world: np.ndarray
     mask: np.ndarray
     T_world_camera: np.ndarray
     T_target: np.ndarray
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    max_grasps: int = 50
+    seed: int = 0
+    target_model: ObjectModel | None = None
+    T_world_object: np.ndarray | None = None
+    shared: dict = field(default_factory=dict)
 
 
 @dataclass
 class GraspOutcome:
+    """What became of one proposed grasp; T_world_base (16 floats, row-major 4x4) and opening (m) as proposed."""
+
     start_feasible: bool
     goal_feasible: bool
+    T_world_base: list[float] = field(default_factory=list)
+    opening: float = float("nan")
+    reachable: bool = False
+    flipped: bool = False
+    """The 180 deg twin was the variant executed."""
+    joint_targets: dict[str, list[float]] = field(default_factory=dict)
+    """The chain's joint angles (rad) by stage: pre_grasp, grasp, lifted, goal_pre, place."""
     executed: bool = False
     success: bool = False
+    """The paper's criterion (TrialConfig.position_tolerance / angle_tolerance_deg)."""
+    success_strict: bool = False
     failure: str = ""
     stage: str = ""
-    """Where an unreachable grasp failed: pre_grasp_ik, pre_grasp_plan, approach, lift, goal_ik, carry_plan, place."""
+    """Where it stopped: for unreachable a gacgn_sim_eval.reach.STAGES entry; for no_path pre_grasp_plan or carry_plan."""
     position_error: float = float("nan")
     angle_error_deg: float = float("nan")
 
@@ -106,7 +138,7 @@ class TrialWorld:
         T_target = self.sample_target_transform(target_index, rng)
         if T_target is None:
             return None
-        return Observation(points_world.astype(np.float32), mask, T_wc, T_target)
+        return Observation(points_world.astype(np.float32), mask, T_wc, T_target, self.config.camera)
 
     def sample_target_transform(self, target_index: int, rng: np.random.Generator, attempts: int = 50) -> np.ndarray | None:
         """A planar move plus a yaw to a spot where the object touches nothing but the table."""
@@ -130,20 +162,33 @@ class TrialWorld:
                 return T
         return None
 
-    def execute(self, target_index: int, T_world_base: np.ndarray, opening: float, T_target: np.ndarray) -> GraspOutcome:
-        """Check one grasp with ground truth and execute it if feasible; restores the scene afterwards."""
+    def execute(self, target_index: int, T_world_base: np.ndarray, opening: float, T_target: np.ndarray,
+                rng: np.random.Generator | None = None) -> GraspOutcome:
+        """Check one grasp with ground truth and its chain for reachability, and execute it if both pass;
+        restores the scene afterwards. `rng` draws the IK restarts (a fixed one when None)."""
         body = self.objects[target_index]
         feas = self.checker.check(T_world_base, opening, self.obstacles, body, T_target)
-        outcome = GraspOutcome(feas.start, feas.goal)
+        outcome = GraspOutcome(feas.start, feas.goal, np.asarray(T_world_base, dtype=float).reshape(-1).tolist(), float(opening))
         if not feas.start:
             outcome.failure = "start_collision"
             return outcome
         if not feas.goal:
             outcome.failure = "goal_collision"
             return outcome
+        self.robot.set_arm(HOME)
+        self.robot.set_opening(opening)
+        world = CollisionWorld(self.robot, self.obstacles)
+        reach = ReachConfig(pre_grasp=self.config.pre_grasp, lift=self.config.lift)
+        chain, stage = plan_chain(self.robot.kinematics, T_world_base, T_target, rng if rng is not None else np.random.default_rng(0),
+                                  reach, free=world.free)
+        self.robot.set_arm(HOME)
+        if chain is None:
+            outcome.failure, outcome.stage = "unreachable", stage
+            return outcome
+        outcome.reachable, outcome.flipped, outcome.joint_targets = True, chain.flipped, chain.targets()
         state = p.saveState(physicsClientId=self.client)
         try:
-            self._run(outcome, body, T_world_base, opening, T_target)
+            self._run(outcome, body, chain, opening, T_target)
         finally:
             p.restoreState(state, physicsClientId=self.client)
             p.removeState(state, physicsClientId=self.client)
@@ -151,54 +196,30 @@ class TrialWorld:
             self.robot.set_opening(self.gripper.max_width)
         return outcome
 
-    def _run(self, outcome: GraspOutcome, body: int, T_base: np.ndarray, opening: float, T_target: np.ndarray) -> None:
+    def _run(self, outcome: GraspOutcome, body: int, chain: Chain, opening: float, T_target: np.ndarray) -> None:
         cfg, robot, c = self.config, self.robot, self.client
         outcome.executed = True
         pos0, quat0 = p.getBasePositionAndOrientation(body, physicsClientId=c)
         T_obj0 = pq_to_pose(pos0, quat0)
-        back = np.eye(4)
-        back[2, 3] = -cfg.pre_grasp
-        T_pre = T_base @ back
         robot.set_arm(HOME)
         robot.set_opening(opening)
-        q_pre = robot.inverse_kinematics(T_pre)
-        if q_pre is None:
-            outcome.failure, outcome.stage = "unreachable", "pre_grasp_ik"
-            return
-        path = plan_joint_path(CollisionWorld(robot, self.obstacles), HOME, q_pre)
+        path = plan_joint_path(CollisionWorld(robot, self.obstacles), HOME, chain.q_pre)
         if path is None:
-            outcome.failure, outcome.stage = "unreachable", "pre_grasp_plan"
+            outcome.failure, outcome.stage = "no_path", "pre_grasp_plan"
             return
         follow(robot, path)
-        approach = cartesian_path(robot, robot.base_pose(), T_base)
-        if approach is None:
-            outcome.failure, outcome.stage = "unreachable", "approach"
-            return
-        follow(robot, approach, steps_per_waypoint=8)
+        follow(robot, chain.approach, steps_per_waypoint=8)
         robot.command_fingers(0.0)
         step(c, 180)
-        lifted = robot.base_pose()
-        lifted[2, 3] += cfg.lift
-        up = cartesian_path(robot, robot.base_pose(), lifted)
-        if up is None:
-            outcome.failure, outcome.stage = "unreachable", "lift"
-            return
-        follow(robot, up, steps_per_waypoint=16)
+        follow(robot, chain.lift, steps_per_waypoint=16)
         z_gain = p.getBasePositionAndOrientation(body, physicsClientId=c)[0][2] - pos0[2]
         if z_gain < 0.5 * cfg.lift:
             outcome.failure = "slipped"
             return
-        T_goal = T_target @ T_base
-        T_goal_pre = T_goal.copy()
-        T_goal_pre[2, 3] += cfg.lift
-        q_goal_pre = robot.inverse_kinematics(T_goal_pre, seed=robot.arm_q())
-        if q_goal_pre is None:
-            outcome.failure, outcome.stage = "unreachable", "goal_ik"
-            return
         others = [o for o in self.obstacles if o != body]
-        carry = plan_joint_path(CollisionWorld(robot, others, held=body), robot.arm_q(), q_goal_pre)
+        carry = plan_joint_path(CollisionWorld(robot, others, held=body), robot.arm_q(), chain.q_goal_pre)
         if carry is None:
-            outcome.failure, outcome.stage = "unreachable", "carry_plan"
+            outcome.failure, outcome.stage = "no_path", "carry_plan"
             return
         T_hold = np.linalg.inv(robot.base_pose()) @ pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         follow(robot, carry, steps_per_waypoint=16)
@@ -206,15 +227,12 @@ class TrialWorld:
         if np.linalg.norm(T_now[:3, 3] - T_hold[:3, 3]) > 0.03:
             outcome.failure = "dropped"
             return
-        down = cartesian_path(robot, robot.base_pose(), T_goal @ _lift(0.005))
-        if down is None:
-            outcome.failure, outcome.stage = "unreachable", "place"
-            return
-        follow(robot, down, steps_per_waypoint=8)
+        follow(robot, chain.place, steps_per_waypoint=8)
         robot.command_fingers(self.gripper.max_width)  # release wide, so that no finger drags the object along
         step(c, 120)
-        retreat = robot.base_pose() @ back
-        away = cartesian_path(robot, robot.base_pose(), retreat)
+        back = np.eye(4)
+        back[2, 3] = -cfg.pre_grasp
+        away = robot.kinematics.straight_line(robot.arm_q(), robot.base_pose() @ back)
         if away is not None:
             follow(robot, away, steps_per_waypoint=8)
         step(c, 120)
@@ -224,12 +242,7 @@ class TrialWorld:
         cos = (np.trace(T_final[:3, :3].T @ T_goal_obj[:3, :3]) - 1) / 2
         outcome.angle_error_deg = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
         outcome.success = outcome.position_error < cfg.position_tolerance and outcome.angle_error_deg < cfg.angle_tolerance_deg
+        outcome.success_strict = (outcome.position_error < cfg.strict_position_tolerance
+                                  and outcome.angle_error_deg < cfg.strict_angle_tolerance_deg)
         if not outcome.success:
             outcome.failure = "misplaced"
-
-
-def _lift(dz: float) -> np.ndarray:
-    """A world-independent offset back along the gripper's approach (its -z), as a right factor."""
-    T = np.eye(4)
-    T[2, 3] = -dz
-    return T

@@ -123,7 +123,10 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
     import subprocess
     import sys
 
-    from gacgn_sim_eval.benchmark import BenchmarkConfig, read_records, run, wilson, write_report
+    from gacgn_sim_eval.metrics import wilson
+    from gacgn_sim_eval.trial import FAILURES
+    from gacgn_sim_eval.report import write_report
+    from gacgn_sim_eval.runner import BenchmarkConfig, read_records, run
 
     config = BenchmarkConfig(trials=2, grippers=("panda_large",), methods=("labels_con", "geometric"), workers=1, proposals=20)
     server = f"127.0.0.1:{eval_server.port}"
@@ -140,18 +143,19 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
         if r["status"] == "ok":
             assert len(r["grasps"]) <= config.trial.grasps_per_trial and 0.0 <= r["coverage"] <= 1.0
             for g in r["grasps"]:
-                assert g["failure"] in ("", "start_collision", "goal_collision", "unreachable", "slipped", "dropped", "misplaced")
-                assert g["success"] == (g["failure"] == "")
+                assert g["failure"] in ("", *FAILURES)
+                assert g["success"] == (g["failure"] == "") and (not g["success_strict"] or g["success"])
+                assert not g["executed"] or (g["reachable"] and len(g["joint_targets"]) == 5)
     assert (tmp_path / "report.md").exists()
     again = run(server, tmp_path, config, progress=False)
     assert len(again) == len(records), "a rerun keeps finished trials and adds none"
     report = write_report(tmp_path, read_records(tmp_path / "trials.jsonl"), config, "test")
     text = report.read_text()
-    assert "paper Fig. 4" in text and "Labels + CON" in text and "Geometric" in text
+    assert "paper Fig. 4" in text and "strict criterion" in text and "Labels + CON" in text and "Geometric" in text
     assert (tmp_path / "success.png").stat().st_size > 5000
-    cell = json.loads((tmp_path / "metrics.json").read_text())["geometric"]["panda_large"]
+    cell = json.loads((tmp_path / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
     assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, 1, 0)
-    assert sum(b[3] for b in cell["success_by_width"]) == cell["executed"], "every executed grasp lands in one width bin"
+    assert sum(b[3] for b in cell["success_by_width"]) == cell["reachable"], "every executed grasp lands in one width bin"
     assert "by grasp width" in text and ">= 8 cm" in text
     assert "panda_large: scene indices 0-2, 2 valid, 1 failed scenes replaced" in text
     rate, lo, hi = wilson(3, 10)
@@ -162,7 +166,8 @@ def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
 
 def test_failed_scenes_are_replaced_by_further_indices():
     """--trials N means N valid trials per gripper: scheduling and the report's selection skip failed scenes."""
-    from gacgn_sim_eval.benchmark import BenchmarkConfig, _schedule, select_trials
+    from gacgn_sim_eval.metrics import select_trials
+    from gacgn_sim_eval.runner import BenchmarkConfig, _schedule
 
     config = BenchmarkConfig(trials=3, grippers=("panda", "robotiq_2f_140"), methods=("geometric", "gacgn"))
     methods = list(config.methods)
@@ -187,7 +192,7 @@ def test_failed_scenes_are_replaced_by_further_indices():
 
 def test_watch_trial_records_a_gif(eval_server, tmp_path):
     """`gacgn-sim-eval trial --gif`: one trial in-process, every executed grasp in an animated GIF."""
-    from gacgn_sim_eval.benchmark import BenchmarkConfig, watch_trial
+    from gacgn_sim_eval.runner import BenchmarkConfig, watch_trial
     from PIL import Image
 
     config = BenchmarkConfig(proposals=6)

@@ -1,0 +1,182 @@
+"""Inverse kinematics of the benchmark's Panda, solvers side by side: share of poses solved and time per pose.
+
+Solvers (each honours the joint limits and gets the same seed and restart budget):
+  pinocchio   gacgn_sim_eval.kinematics.ArmKinematics: damped least squares on pinocchio's model
+  ikpy        ikpy's Chain (scipy least squares with bounds) on the same URDF text
+  pybullet    p.calculateInverseKinematics with limit lists covering every movable joint (9 of them)
+
+Pose sets (world frame of the benchmark, gripper base frame as the tip):
+  benchmark   pre-grasp poses (8 cm back along the approach) and goal pre-place poses (T_target @ grasp,
+              12 cm up) of Panda label grasps of test-split objects placed on the table at random, as the
+              benchmark's oracle draws them; not all are reachable by any posture
+  reachable   tips of random joint configurations within the limits, above the table: all reachable,
+              so the share solved is the solver's own completeness
+
+A solution counts when it lies within the limits and its forward kinematics (pinocchio, checked
+against PyBullet's for the same joints) is within 2 mm and 1 deg of the pose.
+
+Usage: python bench/bench_ik.py [--poses 1000] [--reachable 300] [--solvers pinocchio,ikpy,pybullet] [--out runs/bench/ik.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import tempfile
+import time
+import warnings
+
+import numpy as np
+
+from gacgn.grippers import PRESETS
+from gacgn.labels import LabelConfig, generate_labels
+from gacgn.objects import build_with_mass, library
+
+RESTARTS = 8
+"""Random restarts after the seed's, for every solver."""
+
+
+def benchmark_poses(count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 4, 4): half pre-grasp, half goal pre-place poses of Panda label grasps on placed test objects."""
+    from gacgn_sim_eval.methods import label_candidates
+
+    gripper = PRESETS["panda"]
+    specs = [s for s in library() if s.split == "test"]
+    back = np.eye(4)
+    back[2, 3] = -0.08
+    pre, goal = [], []
+    while len(pre) < count // 2 or len(goal) < count - count // 2:
+        model = build_with_mass(specs[int(rng.integers(len(specs)))])
+        labels = generate_labels(model.mesh, LabelConfig(num_pairs=1000), seed=int(rng.integers(1 << 30)))
+        T_obj = np.eye(4)
+        yaw = rng.uniform(-np.pi, np.pi)
+        T_obj[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T_obj[:3, 3] = (*rng.uniform(-0.15, 0.15, 2), -model.mesh.bounds[0, 2])
+        T_base = label_candidates(labels, T_obj, gripper)[0]
+        if not len(T_base):
+            continue
+        pick = T_base[rng.choice(len(T_base), min(10, len(T_base)), replace=False)]
+        pre += list(pick @ back)
+        yaw = rng.uniform(-np.pi, np.pi)
+        T_target = np.eye(4)
+        T_target[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T_target[:2, 3] = rng.uniform(-0.2, 0.2, 2) - T_target[:2, :2] @ T_obj[:2, 3]
+        lifted = T_target @ pick
+        lifted[:, 2, 3] += 0.12
+        goal += list(lifted)
+    return np.array(pre[: count // 2] + goal[: count - count // 2])
+
+
+def reachable_poses(kin, count: int, rng: np.random.Generator) -> np.ndarray:
+    out = []
+    while len(out) < count:
+        T = kin.fk(rng.uniform(kin.lower, kin.upper))
+        if T[2, 3] > 0.02:
+            out.append(T)
+    return np.array(out)
+
+
+class PinocchioSolver:
+    def __init__(self, kin) -> None:
+        self.kin = kin
+
+    def solve(self, T: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+        return self.kin.ik(T, rng=rng, restarts=RESTARTS)
+
+
+class IkpySolver:
+    """ikpy's chain from panda_link0 to gripper_base (the finger joint after it inactive)."""
+
+    def __init__(self, urdf_text: str, kin) -> None:
+        from ikpy.chain import Chain
+
+        with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
+            f.write(urdf_text)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.chain = Chain.from_urdf_file(f.name, base_elements=["panda_link0"])
+        pathlib.Path(f.name).unlink()
+        self.active = [i for i, link in enumerate(self.chain.links) if link.joint_type == "revolute"]
+        self.chain.active_links_mask = np.array([i in self.active for i in range(len(self.chain.links))])
+        self.kin = kin
+
+    def solve(self, T: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+        T_root = T.copy()
+        T_root[:3, 3] -= self.kin.T_world_root.translation
+        for k, q0 in enumerate(self.kin.starts(None, rng)):
+            if k > RESTARTS:
+                break
+            full = np.zeros(len(self.chain.links))
+            full[self.active] = q0
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = self.chain.inverse_kinematics(T_root[:3, 3], T_root[:3, :3], orientation_mode="all", initial_position=full)
+            q = np.asarray(sol)[self.active]
+            if _reached(self.kin, q, T):
+                return q
+        return None
+
+
+class PybulletSolver:
+    """PyBullet's IK on the benchmark's robot body, limit lists over all 9 movable joints (fingers fixed)."""
+
+    def __init__(self, gripper) -> None:
+        import pybullet as p
+        from gacgn_sim_eval.robot import Robot
+
+        self.p = p
+        self.client = p.connect(p.DIRECT)
+        self.robot = Robot(self.client, gripper)
+
+    def solve(self, T: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+        return self.robot.pybullet_ik(T, rng, restarts=RESTARTS)
+
+
+def _reached(kin, q: np.ndarray, T: np.ndarray) -> bool:
+    if not kin.within_limits(q):
+        return False
+    R = kin.fk(q)
+    angle = np.degrees(np.arccos(np.clip((np.trace(R[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+    return bool(np.linalg.norm(R[:3, 3] - T[:3, 3]) < 0.002 and angle < 1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gacgn_sim_eval.robot import arm_kinematics, robot_urdf
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--poses", type=int, default=1000)
+    parser.add_argument("--reachable", type=int, default=300)
+    parser.add_argument("--solvers", default="pinocchio,ikpy,pybullet")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/ik.json"))
+    args = parser.parse_args(argv)
+    gripper = PRESETS["panda"]
+    kin = arm_kinematics(gripper)
+    rng = np.random.default_rng(args.seed)
+    sets = {"benchmark": benchmark_poses(args.poses, rng), "reachable": reachable_poses(kin, args.reachable, rng)}
+    makers = {"pinocchio": lambda: PinocchioSolver(kin), "ikpy": lambda: IkpySolver(robot_urdf(gripper), kin),
+              "pybullet": lambda: PybulletSolver(gripper)}
+    results: dict = {"restarts": RESTARTS, "seed": args.seed, "poses": {k: len(v) for k, v in sets.items()}, "solvers": {}}
+    print(f"{'solver':<10} {'set':<10} {'solved':>8} {'ms/pose':>8}")
+    for name in args.solvers.split(","):
+        solver = makers[name]()
+        results["solvers"][name] = {}
+        for set_name, poses in sets.items():
+            solved, t0 = 0, time.perf_counter()
+            for i, T in enumerate(poses):
+                q = solver.solve(T, np.random.default_rng([args.seed, i]))
+                solved += q is not None and _reached(kin, q, T)
+            elapsed = time.perf_counter() - t0
+            row = {"solved": solved, "share": solved / len(poses), "ms_per_pose": 1e3 * elapsed / len(poses)}
+            results["solvers"][name][set_name] = row
+            print(f"{name:<10} {set_name:<10} {100 * row['share']:>7.1f}% {row['ms_per_pose']:>8.1f}", flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Metrics of the pick-and-place benchmark's records, each rate with a Wilson 95 % interval.
+
+Per cell (method x gripper), over the proposed top grasps of its valid trials:
+  feasible                 ground truth finds the grasp collision-free at start and at goal
+  reachable                feasible, and the arm has a kinematic chain for it (gacgn_sim_eval.reach)
+  success_reachable        successes / feasible and reachable grasps                 (paper Fig. 4)
+  success_overall          successes / proposed grasps, unreachable ones failures    (paper Fig. 5)
+  trial_success            trials in which some proposed grasp succeeded
+Success under two criteria, both computed from the recorded errors: `paper` (placed and released,
+the object within 5 cm and 30 deg of its goal) and `strict` (2 cm and 15 deg).
+
+Records of an older version (no `reachable` field: every feasible grasp was executed, unreachable
+ones failing during the motion) read as reachable when they got past the motion, so the
+before / after comparison uses the same definitions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+CRITERIA = {"paper": (0.05, 30.0), "strict": (0.02, 15.0)}
+"""Criterion -> (position tolerance m, angle tolerance deg) of the object's resting pose at its goal."""
+WIDTH_BINS = (0.0, 0.02, 0.04, 0.06, 0.08, math.inf)
+"""Edges (m) of the grasp-width bins of the success-by-width table."""
+SOURCES = ("procedural", "named", "random_urdfs", "objects_dir")
+"""Object sources of the per-source rows, by object id prefix (proc_, named_, random_, mesh_)."""
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float]:
+    """(rate, low, high) of a binomial proportion with the Wilson score interval; low <= rate <= high."""
+    if n == 0:
+        return float("nan"), float("nan"), float("nan")
+    phat = successes / n
+    denom = 1 + z * z / n
+    centre = (phat + z * z / (2 * n)) / denom
+    half = z * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
+    return phat, min(phat, max(0.0, centre - half)), max(phat, min(1.0, centre + half))
+
+
+def source_of(object_id: str) -> str:
+    """The SOURCES entry an object id comes from."""
+    for prefix, source in (("proc_", "procedural"), ("named_", "named"), ("random_", "random_urdfs"), ("mesh_", "objects_dir")):
+        if object_id.startswith(prefix):
+            return source
+    return "other"
+
+
+def feasible(g: dict) -> bool:
+    return bool(g["start_feasible"] and g["goal_feasible"])
+
+
+def reachable(g: dict) -> bool:
+    if "reachable" in g:
+        return bool(g["reachable"])
+    return feasible(g) and g["executed"] and g["failure"] != "unreachable"
+
+
+def success(g: dict, criterion: str = "paper") -> bool:
+    """Placed, released and resting within the criterion's tolerances of the goal (from the recorded errors)."""
+    if not g.get("executed") or g["failure"] not in ("", "misplaced"):
+        return False
+    pos, ang = CRITERIA[criterion]
+    e, a = g.get("position_error", math.nan), g.get("angle_error_deg", math.nan)
+    return bool(math.isfinite(e) and math.isfinite(a) and e < pos and a < ang)
+
+
+def cell_metrics(records: list[dict]) -> dict:
+    """The metrics of one cell's records (see the module docstring)."""
+    ok = [r for r in records if r.get("status") == "ok"]
+    scene_failures = sum(r.get("status") == "scene_failed" for r in records)
+    grasps = [g for r in ok for g in r["grasps"]]
+    feas = [g for g in grasps if feasible(g)]
+    reach = [g for g in feas if reachable(g)]
+    out: dict = {
+        "trials": len(ok),
+        "scene_failures": scene_failures,
+        "errors": len(records) - len(ok) - scene_failures,
+        "proposed": len(grasps),
+        "feasible": len(feas),
+        "reachable": len(reach),
+        "feasible_share": wilson(len(feas), len(grasps)),
+        "reachable_share": wilson(len(reach), len(feas)),
+        "start_feasible": wilson(sum(bool(g["start_feasible"]) for g in grasps), len(grasps)),
+        "goal_feasible": wilson(sum(bool(g["goal_feasible"]) for g in grasps), len(grasps)),
+        "coverage": float(np.mean([r["coverage"] for r in ok])) if ok else float("nan"),
+        "latency_ms": _median([r.get("latency_ms") for r in ok]),
+        "failures": {},
+        "unreachable_stages": {},
+    }
+    for c in CRITERIA:
+        out[f"success_reachable_{c}"] = wilson(sum(success(g, c) for g in reach), len(reach))
+        out[f"success_overall_{c}"] = wilson(sum(success(g, c) for g in grasps), len(grasps))
+        out[f"trial_success_{c}"] = wilson(sum(any(success(g, c) for g in r["grasps"]) for r in ok), len(ok))
+    for r in ok:
+        if r.get("failure"):
+            out["failures"][r["failure"]] = out["failures"].get(r["failure"], 0) + 1
+    for g in grasps:
+        if g["failure"]:
+            out["failures"][g["failure"]] = out["failures"].get(g["failure"], 0) + 1
+        if g["failure"] == "unreachable" and feasible(g):
+            stage = g.get("stage") or "?"
+            out["unreachable_stages"][stage] = out["unreachable_stages"].get(stage, 0) + 1
+    out["success_by_width"] = [
+        (*wilson(sum(success(g) for g in b), len(b)), len(b))
+        for b in ([g for g in reach if lo <= g["width"] < hi] for lo, hi in zip(WIDTH_BINS[:-1], WIDTH_BINS[1:], strict=True))
+    ]
+    return out
+
+
+def _median(values: list) -> float:
+    v = [x for x in values if x is not None and not math.isnan(x)]
+    return float(np.median(v)) if v else float("nan")
+
+
+def summarise(records: list[dict]) -> dict:
+    """method -> gripper -> cell_metrics."""
+    cells: dict = {}
+    for r in records:
+        cells.setdefault(r["method"], {}).setdefault(r["gripper"], []).append(r)
+    return {m: {g: cell_metrics(rs) for g, rs in by_g.items()} for m, by_g in cells.items()}
+
+
+def summarise_by_source(records: list[dict]) -> dict:
+    """method -> source of the target -> cell_metrics over every gripper (valid trials only)."""
+    cells: dict = {}
+    for r in records:
+        if r.get("status") == "ok":
+            cells.setdefault(r["method"], {}).setdefault(source_of(r["target"]), []).append(r)
+    return {m: {s: cell_metrics(rs) for s, rs in by_s.items()} for m, by_s in cells.items()}
+
+
+def current(records: list[dict]) -> list[dict]:
+    """The records that count: per (trial, gripper, method) the last one, an error record only where no
+    other record of that key exists (a rerun retries errors and appends what it gets)."""
+    last: dict[tuple, dict] = {}
+    for r in records:
+        key = (r["trial"], r["gripper"], r["method"])
+        if r["status"] != "error" or key not in last or last[key]["status"] == "error":
+            last[key] = r
+    return list(last.values())
+
+
+def scene_status(records: list[dict]) -> dict[tuple[str, int], bool]:
+    """(gripper, trial index) -> whether its scene was usable (no record of it says scene_failed)."""
+    usable: dict[tuple[str, int], bool] = {}
+    for r in records:
+        key = (r["gripper"], r["trial"])
+        usable[key] = usable.get(key, True) and r["status"] != "scene_failed"
+    return usable
+
+
+def trial_indices(records: list[dict], gripper: str, trials: int) -> list[int]:
+    """The first `trials` scene indices with a usable scene for `gripper`, in order (fewer if not run yet)."""
+    usable = scene_status(records)
+    return sorted(i for (g, i), ok in usable.items() if g == gripper and ok)[:trials]
+
+
+def select_trials(records: list[dict], trials: int) -> list[dict]:
+    """The records a report of `trials` valid trials per cell uses: per gripper, those of the first
+    `trials` usable scene indices and of the failed scenes before the last of them."""
+    keep: dict[str, int] = {}
+    for g in {r["gripper"] for r in records}:
+        indices = trial_indices(records, g, trials)
+        keep[g] = indices[-1] if len(indices) == trials else max(r["trial"] for r in records if r["gripper"] == g)
+    return [r for r in records if r["trial"] <= keep[r["gripper"]]]
