@@ -58,7 +58,7 @@ class BenchmarkConfig:
     proposals: int = 50
     """Grasps requested per call (coverage is measured on all of them; the top ones are executed)."""
     objects: tuple[str, ...] = ()
-    """Folders of meshes to draw the objects from (gacgn_sim_eval.mesh_objects); empty: the library's test split."""
+    """Folders of meshes to draw the objects from (gacgn.user_meshes); empty: the library's test split."""
     object_scale: float = 1.0
     """Metres per mesh unit of the --objects meshes."""
     trial: TrialConfig = field(default_factory=TrialConfig)
@@ -127,7 +127,7 @@ class Worker:
     def specs(self) -> list[ObjectSpec]:
         if self._specs is None:
             if self.config.objects:
-                from gacgn_sim_eval.mesh_objects import folder_objects
+                from gacgn.user_meshes import folder_objects
 
                 self._specs = folder_objects([pathlib.Path(d) for d in self.config.objects], self.config.object_scale, self.cache)[0]
             else:
@@ -136,9 +136,9 @@ class Worker:
 
     def build(self, spec: ObjectSpec):
         if spec.source == "mesh":
-            from gacgn_sim_eval.mesh_objects import build_mesh_object
+            from gacgn.user_meshes import build_object
 
-            return build_mesh_object(spec, self.cache)
+            return build_object(spec, self.cache)
         return build_with_mass(spec)
 
     def run_cell(self, task: tuple[int, str, list[str]]) -> list[dict]:
@@ -293,7 +293,7 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
     prov = provenance(info, config)
     _write_versions(out, prov)
     if config.objects:  # prepare (decompose, cache) the meshes once, before the workers share the cache
-        from gacgn_sim_eval.mesh_objects import folder_objects
+        from gacgn.user_meshes import folder_objects
 
         _, skipped = folder_objects([pathlib.Path(d) for d in config.objects], config.object_scale, out / "cache")
         (out / "skipped_objects.json").write_text(json.dumps(skipped, indent=2))

@@ -29,6 +29,14 @@ def running_server(server_config):
     running.stop(0).wait()
 
 
+@pytest.fixture(scope="session")
+def eval_server():
+    """A server with the default settings (the bundled models), as the benchmark talks to."""
+    running = create_server(ServerConfig(host="127.0.0.1", port=0, warmup=False))
+    yield running
+    running.stop(0).wait()
+
+
 @pytest.fixture()
 def client(running_server):
     with GraspPlannerClient(f"127.0.0.1:{running_server.port}", timeout=60.0, retries=0) as c:

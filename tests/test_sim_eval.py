@@ -106,62 +106,115 @@ def test_label_grasp_executes_in_simulation(world, tmp_path):
     np.testing.assert_allclose(p.getBasePositionAndOrientation(body, physicsClientId=sim.client)[0], pos, atol=1e-6)
 
 
-@pytest.fixture(scope="module")
-def eval_server():
-    from gacgn_server.app import create_server
-    from gacgn_server.config import ServerConfig
+def _readme_command(prefix: str) -> str:
+    """The README's command line that starts with `prefix`, as a user copies it (without its comment)."""
+    import pathlib
 
-    running = create_server(ServerConfig(host="127.0.0.1", port=0, warmup=False))
-    yield running
-    running.stop(0).wait()
+    readme = (pathlib.Path(__file__).resolve().parent.parent / "README.md").read_text()
+    (line,) = [ln for ln in readme.splitlines() if ln.startswith(prefix)]
+    return line.split("#")[0].strip()
 
 
-def test_benchmark_quick_run_resumes_and_reports(eval_server, tmp_path):
-    """`gacgn-sim-eval run --quick` through the gRPC client (one gripper, two methods, to keep CI short):
-    records, resume, the report and the charts."""
+def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
+    """The README's `gacgn-sim-eval run --quick ...`, exactly as written (every gripper and method, a server of its
+    own), in a fresh folder: records, resume, the report and the charts."""
     import json
+    import os
+    import pathlib
+    import shlex
     import subprocess
     import sys
 
     from gacgn_sim_eval.metrics import wilson
-    from gacgn_sim_eval.trial import FAILURES
     from gacgn_sim_eval.report import write_report
-    from gacgn_sim_eval.runner import BenchmarkConfig, read_records, run
+    from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
+    from gacgn_sim_eval.trial import FAILURES
 
-    config = BenchmarkConfig(trials=2, grippers=("panda_large",), methods=("labels_con", "geometric"), workers=1, proposals=20)
-    server = f"127.0.0.1:{eval_server.port}"
-    cli = [sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--quick", "--server", server, "--out", str(tmp_path),
-           "--grippers", "panda_large", "--methods", "labels_con,geometric", "--workers", "1", "--quiet"]
-    done = subprocess.run(cli, capture_output=True, text=True, timeout=900)
-    assert done.returncode == 0, done.stderr
-    records = read_records(tmp_path / "trials.jsonl")
+    command = _readme_command("gacgn-sim-eval run --quick")
+    env = {**os.environ, "PATH": f"{pathlib.Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    done = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=1500, cwd=tmp_path, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = tmp_path / shlex.split(command)[shlex.split(command).index("--out") + 1]
+    records = read_records(out / "trials.jsonl")
+    config = BenchmarkConfig(trials=2, workers=1, proposals=20)
+    methods = config.methods
     # Scene 1 of seed 0 fails (no free-standing target), so index 2 replaces it: two valid trials per cell.
-    assert {(r["trial"], r["method"]) for r in records} == {(i, m) for i in (0, 1, 2) for m in ("labels_con", "geometric")}
+    assert {(r["trial"], r["gripper"], r["method"]) for r in records} == {(i, g, m) for i in (0, 1, 2) for g in GRIPPERS for m in methods}
     assert {r["trial"] for r in records if r["status"] == "scene_failed"} == {1}
     assert all(r["status"] != "error" for r in records), [r.get("reason") for r in records]
+    assert len({r["version"] for r in records}) == 1
+    versions = json.loads((out / "versions.json").read_text())
+    (prov,) = versions.values()
+    assert len(prov["commit"]) in (0, 40) and set(prov["models"]) >= {"gacgn_occupancy"}
     for r in records:
         if r["status"] == "ok":
             assert len(r["grasps"]) <= config.trial.grasps_per_trial and 0.0 <= r["coverage"] <= 1.0
+            assert len(r["T_target"]) == 16 and len(r["T_world_camera"]) == 16 and r["camera"]["fx"] > 0
+            assert len(r["object_poses"]) == len(r["objects"]) and r["target"] in r["objects"]
             for g in r["grasps"]:
-                assert g["failure"] in ("", *FAILURES)
+                assert g["failure"] in ("", *FAILURES) and len(g["T_world_base"]) == 16
                 assert g["success"] == (g["failure"] == "") and (not g["success_strict"] or g["success"])
                 assert not g["executed"] or (g["reachable"] and len(g["joint_targets"]) == 5)
-    assert (tmp_path / "report.md").exists()
-    again = run(server, tmp_path, config, progress=False)
+                assert g["reachable"] or not g["executed"]
+                if g["failure"] == "unreachable":
+                    assert g["stage"] and not g["executed"] and g["start_feasible"] and g["goal_feasible"]
+    assert any(g["executed"] for r in records if r["status"] == "ok" for g in r["grasps"])
+    assert (out / "report.md").exists() and (out / "success.png").stat().st_size > 5000
+    again = run(f"127.0.0.1:{eval_server.port}", out, config, progress=False)
     assert len(again) == len(records), "a rerun keeps finished trials and adds none"
-    report = write_report(tmp_path, read_records(tmp_path / "trials.jsonl"), config, "test")
+    report = write_report(out, read_records(out / "trials.jsonl"), config, "test")
     text = report.read_text()
     assert "paper Fig. 4" in text and "strict criterion" in text and "Labels + CON" in text and "Geometric" in text
-    assert (tmp_path / "success.png").stat().st_size > 5000
-    cell = json.loads((tmp_path / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
+    assert "By object source" in text and "Where feasible grasps are unreachable" in text
+    cell = json.loads((out / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
     assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, 1, 0)
+    assert cell["reachable"] <= cell["feasible"] <= cell["proposed"]
     assert sum(b[3] for b in cell["success_by_width"]) == cell["reachable"], "every executed grasp lands in one width bin"
     assert "by grasp width" in text and ">= 8 cm" in text
     assert "panda_large: scene indices 0-2, 2 valid, 1 failed scenes replaced" in text
     rate, lo, hi = wilson(3, 10)
     assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
-    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
+    assert wilson(0, 7)[1] == 0.0 and wilson(7, 7)[2] == 1.0
+    rep = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(out)], capture_output=True, text=True)
+    assert rep.returncode == 0, rep.stderr
+    # Records of another version are refused in one table, unless --allow-mixed, which the header then states.
+    other = dict(next(r for r in records if r["status"] == "ok"), version="0123456789ab")
+    with (out / "trials.jsonl").open("a") as f:
+        f.write(json.dumps(other) + "\n")
+    rep = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(out)], capture_output=True, text=True)
+    assert rep.returncode == 2 and "versions" in rep.stderr and "--allow-mixed" in rep.stderr
+    rep = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(out), "--allow-mixed"], capture_output=True, text=True)
+    assert rep.returncode == 0 and "Mixed versions" in (out / "report.md").read_text()
+
+
+def test_current_records_and_torn_lines(tmp_path):
+    """A rerun's record replaces an error record of the same cell; a torn last line is skipped, not fatal."""
+    from gacgn_sim_eval.metrics import current
+    from gacgn_sim_eval.runner import read_records
+
+    err = {"trial": 0, "gripper": "panda", "method": "geometric", "status": "error", "reason": "boom"}
+    ok = {**err, "status": "ok", "reason": ""}
+    assert current([err, ok]) == [ok] and current([ok, err]) == [ok] and current([err]) == [err]
+    path = tmp_path / "trials.jsonl"
+    import json
+
+    path.write_text(json.dumps(ok) + "\n" + json.dumps(err)[:20])
+    assert read_records(path) == [ok]
+    path.write_text(json.dumps(ok)[:20] + "\n" + json.dumps(ok) + "\n")
+    with pytest.raises(json.JSONDecodeError):
+        read_records(path)  # damage before the last line is not an interrupted write: it is reported
+
+
+def test_success_criteria_from_recorded_errors():
+    from gacgn_sim_eval.metrics import reachable, success
+
+    g = {"executed": True, "failure": "misplaced", "position_error": 0.03, "angle_error_deg": 20.0,
+         "start_feasible": True, "goal_feasible": True, "reachable": True}
+    assert success(g, "paper") and not success(g, "strict")
+    assert not success({**g, "failure": "dropped"}, "paper")
+    assert success({**g, "failure": "", "position_error": 0.01, "angle_error_deg": 5.0}, "strict")
+    old = {k: v for k, v in g.items() if k != "reachable"}  # a record of the older executor
+    assert reachable(old) and not reachable({**old, "failure": "unreachable"})
 
 
 def test_failed_scenes_are_replaced_by_further_indices():

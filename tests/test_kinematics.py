@@ -1,0 +1,134 @@
+"""The arm's kinematics (pinocchio) and the grasp chain's reachability (both symmetries)."""
+
+import numpy as np
+import pybullet as p
+import pytest
+from gacgn_sim_eval.reach import STAGES, ReachConfig, flipped, plan_chain
+from gacgn_sim_eval.robot import HOME, Robot, arm_kinematics
+
+from gacgn.grippers import PRESETS
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return arm_kinematics(PRESETS["panda"])
+
+
+def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def test_forward_kinematics_matches_pybullet():
+    client = p.connect(p.DIRECT)
+    try:
+        for name in sorted(PRESETS):
+            robot = Robot(client, PRESETS[name])
+            rng = np.random.default_rng(1)
+            for _ in range(5):
+                q = rng.uniform(robot.lower, robot.upper)
+                robot.set_arm(q)
+                np.testing.assert_allclose(robot.kinematics.fk(q), robot.base_pose(), atol=1e-5)
+            assert robot.kinematics.dof == 7
+            np.testing.assert_allclose(robot.kinematics.lower, robot.lower)
+    finally:
+        p.disconnect(client)
+
+
+def test_ik_solves_reachable_poses_within_limits(kin):
+    rng = np.random.default_rng(0)
+    solved = 0
+    for i in range(40):
+        q_true = rng.uniform(kin.lower, kin.upper)
+        T = kin.fk(q_true)
+        q = kin.ik(T, rng=np.random.default_rng(i))
+        if q is None:
+            continue
+        solved += 1
+        assert kin.within_limits(q)
+        reached = kin.fk(q)
+        assert np.linalg.norm(reached[:3, 3] - T[:3, 3]) < kin.config.position_tolerance
+        assert _angle_deg(reached, T) < kin.config.angle_tolerance_deg
+    assert solved >= 36, f"only {solved} of 40 reachable poses solved"
+
+
+def test_ik_prefers_the_seed_and_refuses_unreachable_poses(kin):
+    T = kin.fk(HOME)
+    np.testing.assert_allclose(kin.ik(T), HOME, atol=1e-9)  # home is its own first start
+    far = T.copy()
+    far[:3, 3] = (2.0, 0.0, 0.5)  # 2.4 m from the base: beyond the Panda's ~0.86 m reach
+    assert kin.ik(far, rng=np.random.default_rng(0), restarts=3) is None
+
+
+def test_ik_restarts_differ_between_generators(kin):
+    starts_a = list(kin.starts(None, np.random.default_rng(1)))
+    starts_b = list(kin.starts(None, np.random.default_rng(2)))
+    np.testing.assert_allclose(starts_a[0], starts_b[0])  # both begin at home
+    assert not np.allclose(starts_a[1], starts_b[1])
+
+
+def test_straight_line_is_straight_and_continuous(kin):
+    T0 = kin.fk(HOME)
+    T1 = T0.copy()
+    T1[2, 3] -= 0.1
+    path = kin.straight_line(HOME, T1)
+    assert path is not None and len(path) >= 10
+    steps = np.abs(np.diff(np.asarray(path), axis=0)).max()
+    assert steps < 0.25
+    for q in path:
+        tip = kin.fk(q)
+        assert abs(tip[0, 3] - T0[0, 3]) < 0.003 and abs(tip[1, 3] - T0[1, 3]) < 0.003  # stays on the vertical line
+    np.testing.assert_allclose(kin.fk(path[-1])[:3, 3], T1[:3, 3], atol=0.003)
+
+
+def test_flipped_is_the_same_grasp_turned_about_its_approach():
+    rng = np.random.default_rng(0)
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=1).as_matrix()
+    T[:3, 3] = rng.normal(size=3)
+    F = flipped(T)
+    np.testing.assert_allclose(F[:3, 2], T[:3, 2])  # same approach
+    np.testing.assert_allclose(F[:3, 0], -T[:3, 0])  # closing axis reversed: the fingers swap
+    np.testing.assert_allclose(F[:3, 3], T[:3, 3])
+    np.testing.assert_allclose(flipped(F), T)
+
+
+def _top_down(x: float, y: float, z: float, yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def test_chain_takes_the_twin_when_only_it_is_reachable(kin):
+    """A top-down grasp whose wrist would pass its limit at the goal's yaw is executed as its 180 deg twin."""
+    T_grasp = _top_down(0.0, 0.0, 0.25, 0.0)
+    travel = {}
+    for yaw in np.linspace(-np.pi, np.pi, 13):
+        T_target = np.eye(4)
+        T_target[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
+        chain, stage = plan_chain(kin, T_grasp, T_target, np.random.default_rng(0))
+        assert chain is not None, f"yaw {np.degrees(yaw):.0f} deg unreachable at {stage}"
+        travel[round(float(np.degrees(yaw)))] = (chain.flipped, chain.travel)
+        for q in (chain.q_pre, *chain.approach, *chain.lift, chain.q_goal_pre, *chain.place):
+            assert kin.within_limits(q)
+        goal = T_target @ (flipped(T_grasp) if chain.flipped else T_grasp)
+        np.testing.assert_allclose(kin.fk(chain.place[-1])[:3, 3], goal[:3, 3] - 0.005 * goal[:3, 2], atol=0.003)  # 5 mm short
+    assert any(f for f, _ in travel.values()) and not all(f for f, _ in travel.values()), travel
+
+
+def test_chain_reports_the_stage_it_fails_at(kin):
+    below = _top_down(0.0, 0.0, 0.25, 0.0)
+    below[:3, :3] = below[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # approach from below, through the table
+    below[:3, 3] = (1.5, 0.0, 0.2)  # and out of reach
+    chain, stage = plan_chain(kin, below, np.eye(4), np.random.default_rng(0), ReachConfig(postures=2))
+    assert chain is None and stage == "pre_grasp_ik"
+    T_grasp = _top_down(0.1, 0.0, 0.2, 0.0)
+    T_far = np.eye(4)
+    T_far[0, 3] = 1.5  # the goal beyond reach
+    chain, stage = plan_chain(kin, T_grasp, T_far, np.random.default_rng(0), ReachConfig(postures=2))
+    assert chain is None and stage == "goal_ik" and stage in STAGES
+    blocked, stage = plan_chain(kin, T_grasp, np.eye(4), np.random.default_rng(0), ReachConfig(postures=2), free=lambda q: False)
+    assert blocked is None and stage == "pre_grasp_blocked"
