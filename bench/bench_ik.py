@@ -158,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     sets = {"benchmark": benchmark_poses(args.poses, rng), "reachable": reachable_poses(kin, args.reachable, rng)}
     makers = {"pinocchio": lambda: PinocchioSolver(kin), "ikpy": lambda: IkpySolver(robot_urdf(gripper), kin),
               "pybullet": lambda: PybulletSolver(gripper)}
-    results: dict = {"restarts": RESTARTS, "seed": args.seed, "poses": {k: len(v) for k, v in sets.items()}, "solvers": {}}
+    from gacgn_sim_eval.runner import git_state
+
+    commit, dirty = git_state()
+    results: dict = {"command": "python bench/bench_ik.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+                     "commit": commit, "dirty": dirty, "restarts": RESTARTS, "seed": args.seed, "poses": {k: len(v) for k, v in sets.items()}, "solvers": {}}
     print(f"{'solver':<10} {'set':<10} {'solved':>8} {'ms/pose':>8}")
     for name in args.solvers.split(","):
         solver = makers[name]()

@@ -3,6 +3,7 @@
   gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
                      [--workers N] [--seed S] [--quick] [--objects DIR [--objects DIR2]] [--object-scale S]
   gacgn-sim-eval report [--out runs/sim_eval] [--allow-mixed]
+  gacgn-sim-eval compare --before DIR --after DIR --output FILE [--trials 60]
   gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
 
 Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
@@ -69,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
     rep.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
     rep.add_argument("--allow-mixed", action="store_true", help="report records of several versions in one table (the header says so)")
+    cmp = sub.add_parser("compare", help="two runs on the same scenes side by side (e.g. before and after a change)")
+    cmp.add_argument("--before", type=pathlib.Path, required=True, help="a run folder or its trials.jsonl")
+    cmp.add_argument("--after", type=pathlib.Path, required=True, help="a run folder or its trials.jsonl")
+    cmp.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
+    cmp.add_argument("--output", type=pathlib.Path, required=True, help="the markdown file to write")
     t = sub.add_parser("trial", help="run one trial in this process, to watch it (--gui) or record it (--gif)")
     t.add_argument("--server", default="", help="HOST:PORT of a running server (default: start one)")
     t.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"), help="its cache/ is shared with run")
@@ -88,6 +94,14 @@ def main(argv: list[str] | None = None) -> int:
         except MixedVersions as e:
             parser.error(str(e))
         print(f"wrote {report}")
+        return 0
+    if args.command == "compare":
+        from gacgn_sim_eval.report import write_comparison
+
+        def records(p: pathlib.Path) -> list[dict]:
+            return read_records(p / "trials.jsonl" if p.is_dir() else p)
+
+        print(f"wrote {write_comparison(records(args.before), records(args.after), args.trials, args.output, command)}")
         return 0
     if args.command == "trial":
         return _trial(args, parser)

@@ -91,6 +91,7 @@ def cell_metrics(records: list[dict]) -> dict:
     }
     for c in CRITERIA:
         out[f"success_reachable_{c}"] = wilson(sum(success(g, c) for g in reach), len(reach))
+        out[f"success_feasible_{c}"] = wilson(sum(success(g, c) for g in feas), len(feas))
         out[f"success_overall_{c}"] = wilson(sum(success(g, c) for g in grasps), len(grasps))
         out[f"trial_success_{c}"] = wilson(sum(any(success(g, c) for g in r["grasps"]) for r in ok), len(ok))
     for r in ok:
@@ -102,11 +103,32 @@ def cell_metrics(records: list[dict]) -> dict:
         if g["failure"] == "unreachable" and feasible(g):
             stage = g.get("stage") or "?"
             out["unreachable_stages"][stage] = out["unreachable_stages"].get(stage, 0) + 1
+    out["unreachable_reasons"] = {}
+    for r in ok:
+        for g in r["grasps"]:
+            reason = unreachable_reason(r, g)
+            if reason:
+                key = f"{g['stage']}/{reason}"
+                out["unreachable_reasons"][key] = out["unreachable_reasons"].get(key, 0) + 1
     out["success_by_width"] = [
         (*wilson(sum(success(g) for g in b), len(b)), len(b))
         for b in ([g for g in reach if lo <= g["width"] < hi] for lo, hi in zip(WIDTH_BINS[:-1], WIDTH_BINS[1:], strict=True))
     ]
     return out
+
+
+def unreachable_reason(record: dict, g: dict) -> str:
+    """gacgn_sim_eval.reach.why_unreachable of a feasible grasp recorded unreachable (its goal pose for the goal
+    stages), "" for any other grasp or a record without the poses."""
+    if g["failure"] != "unreachable" or not feasible(g) or len(g.get("T_world_base", ())) != 16 or "T_target" not in record:
+        return ""
+    from gacgn_sim_eval.reach import why_unreachable
+    from gacgn_sim_eval.robot import ROBOT_BASE
+
+    T = np.asarray(g["T_world_base"], dtype=float).reshape(4, 4)
+    if g.get("stage") in ("goal_ik", "place"):
+        T = np.asarray(record["T_target"], dtype=float).reshape(4, 4) @ T
+    return why_unreachable(T, ROBOT_BASE)
 
 
 def _median(values: list) -> float:

@@ -117,6 +117,32 @@ def _variant(kin: ArmKinematics, T_base: np.ndarray, T_target: np.ndarray, cfg: 
     return None, furthest
 
 
+REASONS = ("from_below", "towards_base", "beyond_reach", "other")
+"""Geometric reasons a chain stage is out of reach (why_unreachable)."""
+
+
+def why_unreachable(T_world_base: np.ndarray, base_position: np.ndarray, shoulder_height: float = 0.333,
+                    pre_grasp: float = 0.08, reach: float = 0.75) -> str:
+    """The likely reason the arm on `base_position` (3,) m cannot take the gripper to T_world_base (4, 4) (the pose
+    of the stage that failed, e.g. T_target @ grasp for goal stages), 8 cm back along its approach a:
+    from_below    a points up: the gripper comes from under the horizontal;
+    towards_base  a points within 60 deg of the direction to the arm's base, and is not steep (a_z > -0.7):
+                  the hand would have to face the arm from the far side;
+    beyond_reach  the pre-grasp is farther than `reach` m from the shoulder (joint 2);
+    other         none of these (wrist or elbow limits, or the IK's restarts missed it)."""
+    a = T_world_base[:3, 2]
+    if a[2] > 0.0:
+        return "from_below"
+    to_base = (np.asarray(base_position) - T_world_base[:3, 3])[:2]
+    horizontal = float(np.linalg.norm(a[:2]))
+    if a[2] > -0.7 and horizontal > 1e-9 and a[:2] @ to_base / max(float(np.linalg.norm(to_base)), 1e-9) > 0.5 * horizontal:
+        return "towards_base"
+    shoulder = np.asarray(base_position) + np.array([0.0, 0.0, shoulder_height])
+    if np.linalg.norm(T_world_base[:3, 3] - pre_grasp * a - shoulder) > reach:
+        return "beyond_reach"
+    return "other"
+
+
 def plan_chain(kin: ArmKinematics, T_world_base: np.ndarray, T_target: np.ndarray, rng: np.random.Generator,
                config: ReachConfig = ReachConfig(), free: Callable[[np.ndarray], bool] | None = None) -> tuple[Chain | None, str]:
     """The reachable chain of a grasp (either symmetry, the smaller joint travel first), or (None, the stage

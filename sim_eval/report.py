@@ -13,6 +13,7 @@ import pathlib
 import numpy as np
 from gacgn_sim_eval import metrics as M
 from gacgn_sim_eval.methods import METHODS
+from gacgn_sim_eval.runner import GRIPPERS as GRIPPERS_ORDER
 from gacgn_sim_eval.runner import BenchmarkConfig
 from gacgn_sim_eval.trial import FAILURES
 
@@ -117,6 +118,16 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(str(cell["unreachable_stages"].get(s, 0)) for s in STAGES) + " |")
+    from gacgn_sim_eval.reach import REASONS
+
+    keys = [f"{st}/{why}" for st in STAGES for why in REASONS]
+    totals = {k: sum(c["unreachable_reasons"].get(k, 0) for m in methods for c in summary.get(m, {}).values()) for k in keys}
+    keys = [k for k in keys if totals[k]]
+    lines += ["", "## Why (stage / geometric reason, gacgn_sim_eval.reach.why_unreachable; all grippers)", "",
+              "| method | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for m in methods:
+        if m in summary:
+            lines.append(f"| {METHODS[m]} | " + " | ".join(str(sum(c["unreachable_reasons"].get(k, 0) for c in summary[m].values())) for k in keys) + " |")
     sources = [s for s in (*M.SOURCES, "other") if any(s in by_source.get(m, {}) for m in methods)]
     lines += ["", "## By object source (all grippers): success of feasible and reachable grasps, paper's criterion; trials", "",
               "| method | " + " | ".join(sources) + " |", "|---|" + "---|" * len(sources)]
@@ -141,6 +152,47 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     report.write_text("\n".join(lines))
     _bar_chart(out / "success.png", summary, config, methods)
     return report
+
+
+COMPARED = (
+    ("unreachable share of feasible grasps", lambda c: _complement(c["reachable_share"]), "feasible"),
+    ("success of feasible grasps, strict", lambda c: c["success_feasible_strict"], "feasible"),
+    ("success of feasible and reachable grasps, paper", lambda c: c["success_reachable_paper"], "reachable"),
+    ("overall success, paper", lambda c: c["success_overall_paper"], "proposed"),
+    ("overall success, strict", lambda c: c["success_overall_strict"], "proposed"),
+)
+"""Rows of the before / after comparison: (name, metric of a cell, its count)."""
+
+
+def _complement(metric):
+    rate, lo, hi = metric
+    return 1 - rate, 1 - hi, 1 - lo
+
+
+def write_comparison(before: list[dict], after: list[dict], trials: int, path: pathlib.Path, command: str) -> pathlib.Path:
+    """A markdown table of two runs on the same scenes (same seed, trial indices and objects), per method and gripper."""
+    before, after = M.select_trials(M.current(before), trials), M.select_trials(M.current(after), trials)
+    scenes_b = {(r["trial"], r["gripper"]): r.get("objects") for r in before if r["status"] == "ok"}
+    scenes_a = {(r["trial"], r["gripper"]): r.get("objects") for r in after if r["status"] == "ok"}
+    shared = [k for k in scenes_a if k in scenes_b]
+    same = sum(scenes_a[k] == scenes_b[k] for k in shared)
+    sb, sa = M.summarise(before), M.summarise(after)
+    lines = [f"# Before / after on the same scenes (`{command}`)", "",
+             f"{same} of {len(shared)} (trial, gripper) scenes shared by both runs hold the same objects; "
+             f"before: versions {sorted({r.get('version', '') or 'unversioned' for r in before})}, "
+             f"after: {sorted({r.get('version', '') or 'unversioned' for r in after})}. Cells: rate [Wilson 95 %] (n).", "",
+             "| method | gripper | " + " | ".join(f"{name}: before | after" for name, _, _ in COMPARED) + " |",
+             "|---|---|" + "---|---|" * len(COMPARED)]
+    for m in METHODS:
+        for g in GRIPPERS_ORDER:
+            if g not in sb.get(m, {}) or g not in sa.get(m, {}):
+                continue
+            cells = []
+            for _, metric, count in COMPARED:
+                cells += [_fmt(metric(sb[m][g]), sb[m][g][count]), _fmt(metric(sa[m][g]), sa[m][g][count])]
+            lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(cells) + " |")
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def _bar_chart(path: pathlib.Path, summary: dict, config: BenchmarkConfig, methods: list[str]) -> None:

@@ -132,3 +132,19 @@ def test_chain_reports_the_stage_it_fails_at(kin):
     assert chain is None and stage == "goal_ik" and stage in STAGES
     blocked, stage = plan_chain(kin, T_grasp, np.eye(4), np.random.default_rng(0), ReachConfig(postures=2), free=lambda q: False)
     assert blocked is None and stage == "pre_grasp_blocked"
+
+
+def test_why_unreachable_names_the_geometry():
+    from gacgn_sim_eval.reach import why_unreachable
+
+    base = np.array([-0.45, 0.0, 0.0])
+    up = _top_down(0.0, 0.0, 0.2, 0.0)
+    up[:3, :3] = up[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    assert why_unreachable(up, base) == "from_below"
+    back = np.eye(4)
+    back[:3, :3] = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # approach -x: towards the base
+    back[:3, 3] = (0.25, 0.0, 0.1)
+    assert back[:3, 2] @ np.array([-1.0, 0, 0]) > 0.99 and why_unreachable(back, base) == "towards_base"
+    far = _top_down(0.6, 0.3, 0.1, 0.0)
+    assert why_unreachable(far, base) == "beyond_reach"
+    assert why_unreachable(_top_down(0.0, 0.0, 0.2, 0.0), base) == "other"
