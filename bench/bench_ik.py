@@ -158,12 +158,13 @@ def main(argv: list[str] | None = None) -> int:
     sets = {"benchmark": benchmark_poses(args.poses, rng), "reachable": reachable_poses(kin, args.reachable, rng)}
     makers = {"pinocchio": lambda: PinocchioSolver(kin), "ikpy": lambda: IkpySolver(robot_urdf(gripper), kin),
               "pybullet": lambda: PybulletSolver(gripper)}
+    from gacgn_sim_eval.metrics import wilson
     from gacgn_sim_eval.runner import git_state
 
     commit, dirty = git_state()
     results: dict = {"command": "python bench/bench_ik.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                      "commit": commit, "dirty": dirty, "restarts": RESTARTS, "seed": args.seed, "poses": {k: len(v) for k, v in sets.items()}, "solvers": {}}
-    print(f"{'solver':<10} {'set':<10} {'solved':>8} {'ms/pose':>8}")
+    print(f"{'solver':<10} {'set':<10} {'solved [Wilson 95 %]':>22} {'ms/pose':>8}")
     for name in args.solvers.split(","):
         solver = makers[name]()
         results["solvers"][name] = {}
@@ -173,9 +174,10 @@ def main(argv: list[str] | None = None) -> int:
                 q = solver.solve(T, np.random.default_rng([args.seed, i]))
                 solved += q is not None and _reached(kin, q, T)
             elapsed = time.perf_counter() - t0
-            row = {"solved": solved, "share": solved / len(poses), "ms_per_pose": 1e3 * elapsed / len(poses)}
+            _, lo, hi = wilson(solved, len(poses))
+            row = {"solved": solved, "share": solved / len(poses), "wilson95": [lo, hi], "ms_per_pose": 1e3 * elapsed / len(poses)}
             results["solvers"][name][set_name] = row
-            print(f"{name:<10} {set_name:<10} {100 * row['share']:>7.1f}% {row['ms_per_pose']:>8.1f}", flush=True)
+            print(f"{name:<10} {set_name:<10} {100 * row['share']:>7.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] {row['ms_per_pose']:>8.1f}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")

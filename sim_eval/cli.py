@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         proc, server = start_server()
     try:
         t0 = time.perf_counter()
-        records = run(server, args.out, config, progress=not args.quiet)
+        records = run(server, args.out, config, progress=not args.quiet, command=command)
         try:
             report = write_report(args.out, records, config, command, allow_mixed=args.allow_mixed)
         except MixedVersions as e:
@@ -163,9 +163,12 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             proc.terminate()
             proc.wait(30)
     grasps = record.get("grasps", [])
-    print(json.dumps({k: v for k, v in record.items() if k != "grasps"}))
+    summary = ("trial", "gripper", "method", "target", "status", "reason", "proposed", "latency_ms", "coverage", "failure", "gif", "gif_frames")
+    print(json.dumps({k: record[k] for k in summary if k in record}))
     for i, g in enumerate(grasps):
-        print(f"grasp {i}: width {g['width']:.3f} m, " + ("success" if g["success"] else f"failed: {g['failure']} {g['stage']}".rstrip()))
+        twin = ", as its 180 deg twin" if g["flipped"] else ""
+        print(f"grasp {i}: width {g['width']:.3f} m{twin}, " + ("success" if g["success"] else f"failed: {g['failure']} {g['stage']}".rstrip())
+              + (f" ({100 * g['position_error']:.1f} cm, {g['angle_error_deg']:.0f} deg from the goal)" if g["executed"] and g["failure"] in ("", "misplaced") else ""))
     return 0
 
 

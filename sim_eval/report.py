@@ -57,9 +57,13 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
         models = ", ".join(f"{k} {s[:12]}" for k, s in sorted(prov.get("models", {}).items()))
         lines.append(f"- version `{v}`: commit {prov.get('commit', '?')[:12]}{' (dirty tree)' if prov.get('dirty') else ''}, "
                      f"package {prov.get('package_version', '?')}, models: {models or '?'}")
+    runs = out / "runs.jsonl"
+    for entry in (json.loads(line) for line in runs.read_text().splitlines() if line.strip()) if runs.exists() else ():
+        lines.append(f"- run `{entry['command']}` ({entry['version']}), started {entry['started']}, {entry['seconds']:.0f} s, "
+                     f"{entry['workers']} workers, {entry['new_records']} new records")
     lines += [
         "",
-        f"Command: `{command}`. {config.trials} valid trials per cell requested (a scene index whose scene failed "
+        f"Report: `{command}`. {config.trials} valid trials per cell requested (a scene index whose scene failed "
         f"to settle, had no free-standing target, or hid it is replaced by the next index); seed {config.seed}; top "
         f"{t.grasps_per_trial} grasps per trial checked with ground truth at start and goal, each feasible one's "
         "kinematic chain (pre-grasp, approach, lift, goal, place; the grasp or its 180 deg twin) checked, and each "

@@ -273,14 +273,20 @@ def _write_versions(out: pathlib.Path, prov: dict) -> None:
     tmp.replace(path)
 
 
-def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool = True) -> list[dict]:
+def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool = True, command: str = "") -> list[dict]:
     """Run (or resume) the benchmark against `server` until every cell has `config.trials` valid
-    trials (or `max_indices` scene indices were tried); returns every record."""
+    trials (or `max_indices` scene indices were tried); returns every record. Each call appends
+    its command, version id, start time and duration to runs.jsonl."""
+    import time
+
     from tqdm import tqdm
+
+    started, t0 = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), time.perf_counter()
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "trials.jsonl"
     records = read_records(path)
+    records_at_start = list(records)
     with GraspPlannerClient(server, timeout=60) as client:
         client.wait_until_ready(120)
         info = client.server_info()
@@ -320,6 +326,10 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
             if not finished:  # every task of the round failed: a rerun retries them
                 break
     (out / "availability.json").write_text(json.dumps(availability, indent=2))
+    entry = {"command": command, "version": prov["id"], "started": started, "seconds": round(time.perf_counter() - t0, 1),
+             "workers": workers, "new_records": len(read_records(path)) - len(records_at_start)}
+    with (out / "runs.jsonl").open("a") as f:
+        f.write(json.dumps(entry) + "\n")
     return read_records(path)
 
 

@@ -146,6 +146,8 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
     versions = json.loads((out / "versions.json").read_text())
     (prov,) = versions.values()
     assert len(prov["commit"]) in (0, 40) and set(prov["models"]) >= {"gacgn_occupancy"}
+    (logged,) = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert "--quick" in logged["command"] and logged["version"] == prov["id"] and logged["new_records"] == len(records)
     for r in records:
         if r["status"] == "ok":
             assert len(r["grasps"]) <= config.trial.grasps_per_trial and 0.0 <= r["coverage"] <= 1.0
@@ -164,6 +166,7 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
     assert len(again) == len(records), "a rerun keeps finished trials and adds none"
     report = write_report(out, read_records(out / "trials.jsonl"), config, "test")
     text = report.read_text()
+    assert "- run `gacgn-sim-eval run --quick" in text
     assert "paper Fig. 4" in text and "strict criterion" in text and "Labels + CON" in text and "Geometric" in text
     assert "By object source" in text and "Where feasible grasps are unreachable" in text
     cell = json.loads((out / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
