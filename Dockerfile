@@ -25,10 +25,10 @@ WORKDIR /src
 COPY requirements.txt pyproject.toml ./
 COPY client ./client
 COPY gacgn ./gacgn
-COPY server ./server
-COPY sim_eval ./sim_eval
+COPY gacgn_server ./gacgn_server
+COPY gacgn_sim_eval ./gacgn_sim_eval
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
-    && /opt/venv/bin/python -c "import gacgn.backends as b; r = b.default_registry(); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))"
+    && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))"
 
 FROM ${PYTHON_IMAGE}
 LABEL org.opencontainers.image.title="gacgn-server" \

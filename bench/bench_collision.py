@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
-from gacgn import synthetic
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
-from gacgn.occupancy import gripper_query_points
+from gacgn.core.grippers import PRESETS
+from gacgn.data import synthetic
+from gacgn.planning.backends import default_registry
+from gacgn.planning.occupancy import gripper_query_points
 
 
 def grasp_like_poses(object_points: np.ndarray, gripper, count: int, rng: np.random.Generator) -> np.ndarray:

@@ -16,7 +16,7 @@ import pathlib
 import sys
 import time
 
-from gacgn.dataset import DatasetConfig, generate
+from gacgn.data.dataset import DatasetConfig, generate
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,9 +30,9 @@ import warnings
 
 import numpy as np
 
-from gacgn.grippers import PRESETS
-from gacgn.labels import LabelConfig, generate_labels
-from gacgn.objects import build_with_mass, library
+from gacgn.core.grippers import PRESETS
+from gacgn.data.labels import LabelConfig, generate_labels
+from gacgn.data.objects import build_with_mass, library
 
 RESTARTS = 8
 """Random restarts after the seed's, for every solver."""
@@ -124,6 +124,7 @@ class PybulletSolver:
 
     def __init__(self, gripper) -> None:
         import pybullet as p
+
         from gacgn_sim_eval.robot import Robot
 
         self.p = p

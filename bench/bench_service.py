@@ -5,7 +5,7 @@ Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend 
 Starts `gacgn-server` on loopback in its own process, then, interleaving the two
 so that machine noise hits both alike, times the same request (same scene,
 gripper and seed) through the Python client and as a direct call of
-gacgn.planner.plan_grasps in this process. The request is a pick-and-place task: the
+gacgn.planning.planner.plan_grasps in this process. The request is a pick-and-place task: the
 target (a 12 x 5 x 5 cm box) is to be moved on the table by --move (start and goal checks both
 run). Prints the figures side by side, with the grasps returned, the server's stage timings and the
 candidates each stage rejected, and writes them as JSON.
@@ -30,10 +30,10 @@ import numpy as np
 from gacgn_client import GraspPlannerClient
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from gacgn import synthetic
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
-from gacgn.planner import PlanOptions, Scene, plan_grasps
+from gacgn.core.grippers import PRESETS
+from gacgn.data import synthetic
+from gacgn.planning.backends import default_registry
+from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
 
 
 def free_port() -> int:

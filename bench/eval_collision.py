@@ -28,15 +28,15 @@ import numpy as np
 import pybullet as p
 import torch
 import trimesh
-from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
-from gacgn.learned import sha256_of
-from gacgn.objects import build_with_mass, library
-from gacgn.scenes import CameraConfig, SceneConfig, Simulator, UnstableScene, render, sample_camera
+from gacgn.core.grippers import PRESETS
+from gacgn.data.objects import build_with_mass, library
+from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, UnstableScene, render, sample_camera
+from gacgn.nets.weights import sha256_of
+from gacgn.planning.backends import default_registry
+from gacgn_sim_eval.ground_truth import GroundTruthChecker
 
 THRESHOLDS = np.round(np.arange(0.3, 0.96, 0.05), 2)
 """Occupancy thresholds of the sweep."""

@@ -1,6 +1,6 @@
 """How well the learned backends' widths match the geometry: signed error and MAE against ray-cast truth.
 
-On synthetic table scenes (gacgn.synthetic.table_scene, known meshes) or, with --data, on a
+On synthetic table scenes (gacgn.data.synthetic.table_scene, known meshes) or, with --data, on a
 generated dataset's held-out views (its object meshes at their recorded poses), each object in turn is the
 target; the backend's candidates on it (before any gripper filter) get a true width by casting a
 ray from the contact along the candidate's baseline b (as the backend returns it) into the object's mesh (the distance to where
@@ -27,10 +27,10 @@ import sys
 import numpy as np
 import trimesh
 
-from gacgn import synthetic
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
-from gacgn.planner import GraspCandidates, PlanOptions, Scene
+from gacgn.core.grippers import PRESETS
+from gacgn.data import synthetic
+from gacgn.planning.backends import default_registry
+from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene
 
 
 def true_widths(candidates: GraspCandidates, mesh) -> np.ndarray:
@@ -53,7 +53,7 @@ def synthetic_targets(scenes: int):
 
 def dataset_targets(data: pathlib.Path, split: str, samples: int):
     """(index, Scene, mesh) for every visible object of the first `samples` views of a dataset split."""
-    from gacgn.dataset import load_sample
+    from gacgn.data.dataset import load_sample
 
     paths = sorted((data / "samples" / split).glob("*.npz"))[:samples]
     if not paths:

@@ -20,12 +20,12 @@ import tempfile
 import matplotlib
 import numpy as np
 
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS, GripperSpec
-from gacgn.objects import build_with_mass, library
-from gacgn.planner import PlanOptions, Scene, plan_grasps
-from gacgn.scenes import CameraConfig, SceneConfig, Simulator, render
-from gacgn.synthetic import look_at
+from gacgn.core.grippers import PRESETS, GripperSpec
+from gacgn.data.objects import build_with_mass, library
+from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, render
+from gacgn.data.synthetic import look_at
+from gacgn.planning.backends import default_registry
+from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

@@ -1,4 +1,4 @@
-"""Generate the Python stubs of proto/gacgn/v1 into client/gacgn_client/_pb.
+"""Generate the Python stubs of proto/gacgn/v1 into client/gacgn_client/pb.
 
 Usage: python scripts/gen_proto.py [--out DIR]
 
@@ -48,7 +48,7 @@ def generate(out_dir: pathlib.Path) -> list[pathlib.Path]:
         for name in GENERATED:
             text = (pathlib.Path(tmp) / "gacgn" / "v1" / name).read_text()
             text = text.replace(
-                "from gacgn.v1 import grasp_planner_pb2", "from gacgn_client._pb import grasp_planner_pb2"
+                "from gacgn.v1 import grasp_planner_pb2", "from gacgn_client.pb import grasp_planner_pb2"
             )
             path = out_dir / name
             path.write_text(HEADER + text)

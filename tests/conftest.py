@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gacgn_client import GraspPlannerClient
+
+from gacgn.data import synthetic
 from gacgn_server.app import create_server
 from gacgn_server.config import ServerConfig
-
-from gacgn import synthetic
 
 
 @pytest.fixture(scope="session")

@@ -5,11 +5,11 @@ import re
 import numpy as np
 import pytest
 
-from gacgn import synthetic
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
-from gacgn.learned import WEIGHTS_DIR, sha256_of
-from gacgn.planner import Scene
+from gacgn.core.grippers import PRESETS
+from gacgn.data import synthetic
+from gacgn.nets.weights import WEIGHTS_DIR, sha256_of
+from gacgn.planning.backends import default_registry
+from gacgn.planning.planner import Scene
 from tests.conftest import camera_frame_request
 
 WEIGHTS = WEIGHTS_DIR / "gacgn_grasp.pt"
@@ -33,7 +33,7 @@ def test_panda_only_model_is_bundled_carded_and_trained_like_the_main_one():
     assert PANDA_WEIGHTS.exists() and PANDA_WEIGHTS.stat().st_size < 20 * 2**20
     card = PANDA_WEIGHTS.with_suffix(".md").read_text()
     assert sha256_of(PANDA_WEIGHTS) in card and "--label-filter panda" in card
-    from gacgn.network import NetworkConfig
+    from gacgn.nets.grasp_network import NetworkConfig
 
     main, panda = (NetworkConfig.from_dict(torch.load(w, weights_only=True)["config"]) for w in (WEIGHTS, PANDA_WEIGHTS))
     assert main == panda, "the same architecture"
@@ -87,7 +87,7 @@ def test_fused_batchnorm_gives_the_trained_networks_outputs():
     """The backend serves the network with its BatchNorms folded into the Linears: the same outputs."""
     import torch
 
-    from gacgn.learned import load_network
+    from gacgn.nets.weights import load_network
 
     plain = load_network(WEIGHTS_DIR / "gacgn_grasp.pt")
     fused = load_network(WEIGHTS_DIR / "gacgn_grasp.pt", fuse=True)
@@ -97,7 +97,7 @@ def test_fused_batchnorm_gives_the_trained_networks_outputs():
         with torch.no_grad():
             torch.testing.assert_close(a(inp), b(inp), rtol=1e-4, atol=1e-5)
     sc = synthetic.table_scene(seed=0, resolution=(120, 90))
-    from gacgn.network import collate_groupings, group_cloud
+    from gacgn.nets.grasp_network import collate_groupings, group_cloud
 
     n = plain.config.num_points
     xyz = np.resize(sc.points_world - sc.T_world_camera[:3, 3], (n, 3)).astype(np.float32)
@@ -207,7 +207,7 @@ def test_occupancy_check_decides_as_decoding_every_query_point():
     give exactly the decisions of decoding all of a pose's query points and adding the observed-point test."""
     import sys
 
-    from gacgn.occupancy import gripper_query_points
+    from gacgn.planning.occupancy import gripper_query_points
 
     sys.path.insert(0, str(WEIGHTS_DIR.parents[1] / "bench"))
     from bench_collision import grasp_like_poses

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 from gacgn_client import codec
-from gacgn_client._pb import grasp_planner_pb2 as pb
+from gacgn_client.pb import grasp_planner_pb2 as pb
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.uint8, np.int32, bool])

@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from gacgn import datagen_cli
-from gacgn.dataset import DatasetConfig, generate, load_sample, sample_paths
-from gacgn.grippers import PRESETS
-from gacgn.labels import LabelConfig
-from gacgn.scenes import CameraConfig
+from gacgn.core.grippers import PRESETS
+from gacgn.data import cli as datagen_cli
+from gacgn.data.dataset import DatasetConfig, generate, load_sample, sample_paths
+from gacgn.data.labels import LabelConfig
+from gacgn.data.scenes import CameraConfig
 
 TINY = DatasetConfig(
     scenes=3,
@@ -88,7 +88,7 @@ def test_stats_and_show_write_pngs(tiny, tmp_path):
 
 
 def test_empty_scene_is_skipped_with_a_message(tmp_path):
-    from gacgn import dataset
+    from gacgn.data import dataset
 
     dataset._init_worker(str(tmp_path), TINY)
     (tmp_path / "scenes").mkdir()
@@ -97,9 +97,9 @@ def test_empty_scene_is_skipped_with_a_message(tmp_path):
 
 
 def test_camera_that_sees_no_object_is_skipped(tmp_path):
-    from gacgn import dataset, objects
-    from gacgn.scene_labels import SceneGraspLabels
-    from gacgn.scenes import SettledScene
+    from gacgn.data import dataset, objects
+    from gacgn.data.scene_labels import SceneGraspLabels
+    from gacgn.data.scenes import SettledScene
 
     model = objects.build_with_mass(next(s for s in objects.library() if s.category == "can"))
     pose = np.eye(4)

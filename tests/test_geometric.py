@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gacgn import synthetic
-from gacgn.collision import PointCloudCollisionChecker
-from gacgn.geometric import GeometricGraspGenerator
-from gacgn.grippers import PRESETS
-from gacgn.planner import PlanOptions, Scene, plan_grasps
-from gacgn.transforms import invert
+from gacgn.core.grippers import PRESETS
+from gacgn.core.transforms import invert
+from gacgn.data import synthetic
+from gacgn.planning.collision import PointCloudCollisionChecker
+from gacgn.planning.geometric import GeometricGraspGenerator
+from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
 
 
 def plan(sc: synthetic.SyntheticScene, obj: int, gripper: str, **options):
@@ -37,7 +37,7 @@ def test_point_cloud_checker_counts_exactly_the_points_inside(gripper):
 
     import trimesh
 
-    from gacgn.gripper_mesh import BodyMesh
+    from gacgn.core.gripper_mesh import BodyMesh
 
     rng = np.random.default_rng(1)
     if gripper == "panda_with_camera":  # a wrist camera overlapping the palm: shared points count once

@@ -3,8 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gacgn.errors import InvalidInput
-from gacgn.grippers import PRESETS, preset
+from gacgn.core.errors import InvalidInput
+from gacgn.core.grippers import PRESETS, preset
 
 
 def test_presets_are_valid_and_match_their_data_sheets():
@@ -58,8 +58,8 @@ def wrist_camera(gripper=PRESETS["panda"]):
 
 
 def test_body_mesh_adds_geometry_beside_the_boxes():
-    from gacgn.gripper_mesh import BodyMesh
-    from gacgn.occupancy import gripper_query_points
+    from gacgn.core.gripper_mesh import BodyMesh
+    from gacgn.planning.occupancy import gripper_query_points
 
     g = PRESETS["panda"]
     cam = wrist_camera(g)
@@ -79,7 +79,7 @@ def test_body_mesh_adds_geometry_beside_the_boxes():
 def test_invalid_body_meshes_name_the_field():
     import trimesh
 
-    from gacgn.gripper_mesh import BodyMesh
+    from gacgn.core.gripper_mesh import BodyMesh
 
     cam = wrist_camera()
     cases = [

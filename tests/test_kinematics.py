@@ -3,10 +3,10 @@
 import numpy as np
 import pybullet as p
 import pytest
+
+from gacgn.core.grippers import PRESETS
 from gacgn_sim_eval.reach import STAGES, ReachConfig, flipped, plan_chain
 from gacgn_sim_eval.robot import HOME, Robot, arm_kinematics
-
-from gacgn.grippers import PRESETS
 
 
 @pytest.fixture(scope="module")

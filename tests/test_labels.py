@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from gacgn.labels import LabelConfig, approach_directions, finger_depths, generate_labels
+from gacgn.core.transforms import approach_directions
+from gacgn.data.labels import LabelConfig, finger_depths, generate_labels
 
 EXTENTS = np.array([0.06, 0.04, 0.1])
 

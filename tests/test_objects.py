@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from gacgn import objects
+from gacgn.data import objects
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from gacgn import synthetic
-from gacgn.learned import viewing_frame
-from gacgn.occupancy_network import (
+from gacgn.core.pointcloud import DepthBuffer, viewing_frame
+from gacgn.data import synthetic
+from gacgn.nets.occupancy_network import (
     PLANES,
     ConvOccupancyNetwork,
     OccupancyConfig,
@@ -14,7 +14,6 @@ from gacgn.occupancy_network import (
     plane_cells,
     scatter_max,
 )
-from gacgn.pointcloud import DepthBuffer
 
 
 def test_bilinear_lookup_matches_grid_sample():

@@ -11,6 +11,6 @@ def test_stubs_are_fresh(tmp_path):
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
     gen.generate(tmp_path)
-    committed = ROOT / "client" / "gacgn_client" / "_pb"
+    committed = ROOT / "client" / "gacgn_client" / "pb"
     stale = [p.name for p in tmp_path.iterdir() if p.read_text() != (committed / p.name).read_text()]
     assert not stale, f"stale generated stubs {stale}: run `make proto`"

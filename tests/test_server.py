@@ -6,13 +6,13 @@ import grpc
 import numpy as np
 import pytest
 from gacgn_client import GraspPlannerClient, GraspPlannerError
-from gacgn_server.app import SERVICE_NAME, create_server, mark_ready
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
-from gacgn.transforms import check_rigid_batch
+from gacgn.core.grippers import PRESETS
+from gacgn.core.transforms import check_rigid_batch
+from gacgn.planning.backends import default_registry
+from gacgn_server.app import SERVICE_NAME, create_server, mark_ready
 from tests.conftest import camera_frame_request
 
 

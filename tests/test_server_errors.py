@@ -8,14 +8,14 @@ import grpc
 import numpy as np
 import pytest
 from gacgn_client import GraspPlannerClient, GraspPlannerError, codec
-from gacgn_client._pb import grasp_planner_pb2 as pb
-from gacgn_client._pb import grasp_planner_pb2_grpc as pb_grpc
-from gacgn_server.app import create_server
+from gacgn_client.pb import grasp_planner_pb2 as pb
+from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 from google.rpc import error_details_pb2
 from grpc_status import rpc_status
 
-from gacgn.backends import default_registry
-from gacgn.grippers import PRESETS
+from gacgn.core.grippers import PRESETS
+from gacgn.planning.backends import default_registry
+from gacgn_server.app import create_server
 
 
 def box_cloud(n: int = 400) -> tuple[np.ndarray, np.ndarray]:

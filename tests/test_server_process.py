@@ -18,7 +18,7 @@ import pytest
 from gacgn_client import GraspPlannerClient
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from gacgn import synthetic
+from gacgn.data import synthetic
 
 SERVER = pathlib.Path(sys.executable).with_name("gacgn-server")
 
@@ -60,7 +60,7 @@ def test_server_process_serves_logs_and_drains(tmp_path):
         scene = synthetic.table_scene(seed=1, resolution=(400, 300))  # ~84k points: a call of about a second
         # A client in yet another process, as a robot stack would call it.
         script = (
-            "import numpy as np, sys; from gacgn import synthetic; from gacgn_client import GraspPlannerClient\n"
+            "import numpy as np, sys; from gacgn.data import synthetic; from gacgn_client import GraspPlannerClient\n"
             "s = synthetic.table_scene(seed=1, resolution=(200, 150))\n"
             f"c = GraspPlannerClient('127.0.0.1:{port}')\n"
             "g = c.propose_grasps(s.points_camera, s.mask(0), gripper='robotiq_2f_140', camera_pose=s.T_world_camera)\n"

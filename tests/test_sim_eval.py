@@ -3,12 +3,12 @@
 import numpy as np
 import pybullet as p
 import pytest
+
+from gacgn.core.grippers import PRESETS
+from gacgn.data import objects
+from gacgn.data.scenes import SceneConfig, Simulator
 from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from gacgn_sim_eval.robot import Robot
-
-from gacgn import objects
-from gacgn.grippers import PRESETS
-from gacgn.scenes import SceneConfig, Simulator
 
 
 @pytest.fixture(scope="module")
@@ -248,8 +248,9 @@ def test_failed_scenes_are_replaced_by_further_indices():
 
 def test_watch_trial_records_a_gif(eval_server, tmp_path):
     """`gacgn-sim-eval trial --gif`: one trial in-process, every executed grasp in an animated GIF."""
-    from gacgn_sim_eval.runner import BenchmarkConfig, watch_trial
     from PIL import Image
+
+    from gacgn_sim_eval.runner import BenchmarkConfig, watch_trial
 
     config = BenchmarkConfig(proposals=6)
     record = watch_trial(f"127.0.0.1:{eval_server.port}", tmp_path, config, 2, "panda", "labels_con", gif=tmp_path / "t.gif")

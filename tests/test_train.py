@@ -8,12 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from gacgn import synthetic
-from gacgn.collision import PointCloudCollisionChecker
-from gacgn.dataset import generate
-from gacgn.grippers import PRESETS
-from gacgn.learned import LearnedGraspGenerator
-from gacgn.network import (
+from gacgn.core.grippers import PRESETS
+from gacgn.data import synthetic
+from gacgn.data.dataset import generate
+from gacgn.nets.grasp_network import (
     GACGN,
     NetworkConfig,
     collate_groupings,
@@ -23,9 +21,11 @@ from gacgn.network import (
     width_targets,
     widths_for_range,
 )
-from gacgn.planner import PlanOptions, Scene, plan_grasps
-from gacgn.pointnet2 import SharedMLP, gather
-from gacgn.train_grasp import TrainConfig, initialise_from, restrict_to_gripper, train
+from gacgn.nets.pointnet2 import SharedMLP, gather
+from gacgn.planning.collision import PointCloudCollisionChecker
+from gacgn.planning.learned import LearnedGraspGenerator
+from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
+from gacgn.training.grasp import TrainConfig, initialise_from, restrict_to_gripper, train
 from tests.test_dataset import TINY
 
 SMALL = NetworkConfig(num_points=4000, num_contacts=512, centres=(512, 128, 32))
@@ -76,7 +76,7 @@ def test_learning_rate_anneals_over_a_step_budget(trained):
 
 
 def test_train_cli_takes_the_architecture_of_saved_weights(trained, tmp_path):
-    from gacgn.train_cli import _network_of
+    from gacgn.training.cli import _network_of
 
     _, out, _, _ = trained
     assert _network_of(out / "weights.pt") == SMALL
@@ -160,7 +160,7 @@ def test_a_run_starts_from_weights_with_another_width_head(trained, tmp_path):
 
 def test_train_cli_regressed_width_run_started_from_another(trained, tmp_path):
     """gacgn-train grasp --no-width-bins --init-from: the two-stage recipe of the bundled model's card."""
-    from gacgn.train_cli import _started_from, main
+    from gacgn.training.cli import _started_from, main
 
     root, out, _, _ = trained
     args = ["grasp", "--data", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1", "--quiet"]
@@ -262,9 +262,9 @@ def test_panda_label_filter():
 
 
 def test_occupancy_training_and_checker(trained, tmp_path):
-    from gacgn.occupancy import OccupancyCollisionChecker, gripper_query_points
-    from gacgn.train_occupancy import OccupancyTrainConfig
-    from gacgn.train_occupancy import train as train_occupancy
+    from gacgn.planning.occupancy import OccupancyCollisionChecker, gripper_query_points
+    from gacgn.training.occupancy import OccupancyTrainConfig
+    from gacgn.training.occupancy import train as train_occupancy
 
     root = trained[0]
     config = OccupancyTrainConfig(max_steps=2, batch_size=2, input_points=2000, queries_per_sample=512, validate_every=2, val_samples=1)
@@ -285,7 +285,7 @@ def test_occupancy_training_and_checker(trained, tmp_path):
 
 
 def test_occupancy_cli_takes_the_network_sizes(trained, tmp_path):
-    from gacgn.train_cli import main
+    from gacgn.training.cli import main
 
     root = trained[0]
     argv = ["occupancy", "--data", str(root), "--out", str(tmp_path), "--max-steps", "1", "--batch-size", "1"]

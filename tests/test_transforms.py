@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gacgn.errors import InvalidInput
-from gacgn.transforms import (
+from gacgn.core.errors import InvalidInput
+from gacgn.core.transforms import (
     check_rigid,
     check_rigid_batch,
     frames_from_axes,

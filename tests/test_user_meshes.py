@@ -1,4 +1,4 @@
-"""The user's own meshes (gacgn.user_meshes) and the benchmark on them (`gacgn-sim-eval run --objects DIR`)."""
+"""The user's own meshes (gacgn.data.user_meshes) and the benchmark on them (`gacgn-sim-eval run --objects DIR`)."""
 
 import json
 import pathlib
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from gacgn.user_meshes import build_object, folder_objects
+from gacgn.data.user_meshes import build_object, folder_objects
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,9 @@ import grpc
 import numpy as np
 
 from gacgn_client import codec
-from gacgn_client._pb import grasp_planner_pb2 as pb
-from gacgn_client._pb import grasp_planner_pb2_grpc as pb_grpc
 from gacgn_client.errors import GraspPlannerError
+from gacgn_client.pb import grasp_planner_pb2 as pb
+from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 
 _COLLISION_CHECKS = {
     "start_and_goal": pb.COLLISION_CHECKS_START_AND_GOAL,

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gacgn_client._pb import grasp_planner_pb2 as pb
+from gacgn_client.pb import grasp_planner_pb2 as pb
 
 _TO_NUMPY: dict[int, np.dtype] = {
     pb.DATA_TYPE_FLOAT32: np.dtype("<f4"),

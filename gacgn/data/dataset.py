@@ -1,0 +1,399 @@
+"""Dataset generation, storage and loading.
+
+Layout of a dataset folder:
+  manifest.json              version, configuration, seeds, software versions, counts, timings
+  objects.json               the objects used: id, category, source, split, mass, status
+  objects/<id>.npz           the object's grasp labels (gacgn.data.labels.GraspLabels)
+  objects/<id>.obj           its collision pieces for PyBullet (cache)
+  samples/<split>/sNNNNN_vVV.npz   one rendered view with its labels (see Sample)
+  scenes/sNNNNN.json         a finished scene: its status and views (lets a rerun resume)
+  failures.jsonl             every skipped object, scene or view with its reason
+
+Every file is written to a temporary name and renamed, so an interrupted run leaves only whole
+files, and a rerun with the same arguments continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import pathlib
+import platform
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gacgn.core.files import temporary_sibling
+from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
+from gacgn.data.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library
+from gacgn.data.scene_labels import SceneLabelConfig, assign_point_labels, occupancy_queries, scene_grasp_labels
+from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, UnstableScene, render, sample_camera
+
+VERSION = "gacgn-data-1"
+SCENE_SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What `gacgn-data generate` makes."""
+
+    scenes: int = 200
+    views: int = 10
+    seed: int = 0
+    num_points: int = 20_000
+    """Points kept per view (uniformly subsampled from the rendered ones)."""
+    workspace_half_size: float = 0.3
+    """Points farther than this from the table centre (in x or y, world frame) are cropped before
+    subsampling, so the point budget goes to the clutter rather than the empty table."""
+    random_objects: int = 150
+    """pybullet_data random_urdfs joining the procedural and named objects."""
+    object_limit: int = 0
+    """Use only this many objects of the pool (0: all), drawn evenly from each split; for quick runs."""
+    scene_attempts: int = 4
+    """Draws of objects for a scene before it is skipped as unstable."""
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    scene_labels: SceneLabelConfig = field(default_factory=SceneLabelConfig)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def scene_split(index: int, total: int) -> str:
+    """Scenes 0..80 % are train, then val, then test."""
+    edges = np.cumsum(SCENE_SPLIT_FRACTIONS) * total
+    return SPLITS[int(np.searchsorted(edges, index, side="right"))]
+
+
+def object_pool(config: DatasetConfig) -> list[ObjectSpec]:
+    """The objects this dataset draws from: every procedural and named object plus some random_urdfs."""
+    specs = library(seed=0)
+    fixed = [s for s in specs if s.source != "random"]
+    randoms = [s for s in specs if s.source == "random"]
+    rng = np.random.default_rng(config.seed)
+    pick = rng.choice(len(randoms), min(config.random_objects, len(randoms)), replace=False)
+    pool = fixed + [randoms[i] for i in sorted(pick)]
+    if config.object_limit:
+        per_split = {s: [o for o in pool if o.split == s] for s in SPLITS}
+        share = max(1, config.object_limit // len(SPLITS))
+        pool = [o for s in SPLITS for o in (per_split[s][i] for i in sorted(rng.permutation(len(per_split[s]))[:share]))]
+    return pool
+
+
+# --------------------------------------------------------------------------- storage
+
+
+def _atomic_savez(path: pathlib.Path, **arrays) -> None:
+    tmp = temporary_sibling(path, ".npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _atomic_json(path: pathlib.Path, data) -> None:
+    tmp = temporary_sibling(path)
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One view. Camera frame unless said otherwise; metres.
+
+    points: (N, 3) float32. segmentation: (N,) int16, 0 table, i + 1 object i.
+    T_world_camera: (4, 4). intrinsics: (3, 3). object_ids: (n,) str. object_poses: (n, 4, 4) world.
+    visible: (n,) bool. grasp_index: (M,) int32 points with a label; grasp_baselines (M, 3);
+    grasp_widths (M,); grasp_depths (M, K) NaN = invalid approach bin.
+    occupancy_points: (Q, 3) float32; occupancy: (Q,) bool.
+    """
+
+    points: np.ndarray
+    segmentation: np.ndarray
+    T_world_camera: np.ndarray
+    intrinsics: np.ndarray
+    object_ids: np.ndarray
+    object_poses: np.ndarray
+    visible: np.ndarray
+    grasp_index: np.ndarray
+    grasp_baselines: np.ndarray
+    grasp_widths: np.ndarray
+    grasp_depths: np.ndarray
+    occupancy_points: np.ndarray
+    occupancy: np.ndarray
+
+    def dense_grasp_labels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per point: positive (N,) bool, baselines (N, 3), widths (N,), depths (N, K) (NaN where none)."""
+        n, K = len(self.points), self.grasp_depths.shape[1]
+        positive = np.zeros(n, dtype=bool)
+        positive[self.grasp_index] = True
+        b = np.zeros((n, 3), np.float32)
+        w = np.zeros(n, np.float32)
+        d = np.full((n, K), np.nan, np.float32)
+        b[self.grasp_index], w[self.grasp_index], d[self.grasp_index] = self.grasp_baselines, self.grasp_widths, self.grasp_depths
+        return positive, b, w, d
+
+
+def save_sample(path: pathlib.Path, sample: Sample) -> None:
+    """Compressed: points float32; labels and world-frame occupancy points float16; occupancy as bits."""
+    occ_world = sample.occupancy_points @ sample.T_world_camera[:3, :3].T + sample.T_world_camera[:3, 3]
+    _atomic_savez(
+        path,
+        points=sample.points.astype(np.float32),
+        segmentation=sample.segmentation.astype(np.int16),
+        T_world_camera=sample.T_world_camera,
+        intrinsics=sample.intrinsics,
+        object_ids=np.asarray(sample.object_ids, dtype=str),
+        object_poses=sample.object_poses.astype(np.float32),
+        visible=sample.visible,
+        grasp_index=sample.grasp_index.astype(np.int32),
+        grasp_baselines=sample.grasp_baselines.astype(np.float16),
+        grasp_widths=sample.grasp_widths.astype(np.float16),
+        grasp_depths=sample.grasp_depths.astype(np.float16),
+        occupancy_points_world=occ_world.astype(np.float16),
+        occupancy_bits=np.packbits(sample.occupancy),
+        occupancy_count=np.int64(len(sample.occupancy)),
+    )
+
+
+def load_sample(path: str | pathlib.Path) -> Sample:
+    """Read a sample written by save_sample (labels back as float32, occupancy points in the camera frame)."""
+    with np.load(path) as z:
+        T = z["T_world_camera"]
+        T_camera_world = np.linalg.inv(T)
+        occ_world = z["occupancy_points_world"].astype(np.float64)
+        baselines = z["grasp_baselines"].astype(np.float32)
+        baselines /= np.maximum(np.linalg.norm(baselines, axis=1, keepdims=True), 1e-6)
+        return Sample(
+            points=z["points"],
+            segmentation=z["segmentation"],
+            T_world_camera=T,
+            intrinsics=z["intrinsics"],
+            object_ids=z["object_ids"],
+            object_poses=z["object_poses"].astype(np.float64),
+            visible=z["visible"],
+            grasp_index=z["grasp_index"],
+            grasp_baselines=baselines,
+            grasp_widths=z["grasp_widths"].astype(np.float32),
+            grasp_depths=z["grasp_depths"].astype(np.float32),
+            occupancy_points=(occ_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]).astype(np.float32),
+            occupancy=np.unpackbits(z["occupancy_bits"])[: int(z["occupancy_count"])].astype(bool),
+        )
+
+
+def sample_paths(root: str | pathlib.Path, split: str) -> list[pathlib.Path]:
+    """The sample files of a split, sorted."""
+    return sorted((pathlib.Path(root) / "samples" / split).glob("s*_v*.npz"))
+
+
+# --------------------------------------------------------------------------- workers
+
+_worker: dict = {}
+
+
+def _init_worker(root: str, config: DatasetConfig) -> None:
+    _worker.clear()
+    _worker.update(root=pathlib.Path(root), config=config, models={}, sim=None)
+
+
+def _model(spec: ObjectSpec) -> ObjectModel:
+    models = _worker["models"]
+    if spec.object_id not in models:
+        if len(models) > 300:
+            models.clear()
+        models[spec.object_id] = build_with_mass(spec)
+    return models[spec.object_id]
+
+
+def object_task(spec: ObjectSpec) -> dict:
+    """Build one object and write its grasp labels; returns its status record."""
+    root, config = _worker["root"], _worker["config"]
+    path = root / "objects" / f"{spec.object_id}.npz"
+    record = {"object_id": spec.object_id, "category": spec.category, "source": spec.source, "split": spec.split}
+    try:
+        model = _model(spec)
+    except BrokenMesh as e:
+        return {**record, "status": "rejected", "reason": str(e)}
+    record["mass"] = model.spec.mass
+    record["extents"] = [round(float(x), 4) for x in model.extents]
+    if not path.exists():
+        seed = int.from_bytes(spec.object_id.encode()[-6:].rjust(6, b"\0"), "little") ^ config.seed
+        labels = generate_labels(model.mesh, config.labels, seed=seed)
+        if len(labels) == 0:
+            return {**record, "status": "rejected", "reason": f"{spec.object_id}: no antipodal pair found"}
+        tmp = temporary_sibling(path, ".npz")
+        labels.save(tmp)
+        os.replace(tmp, path)
+    with np.load(path) as z:
+        record["pairs"] = int(len(z["p1"]))
+    return {**record, "status": "ok"}
+
+
+def scene_task(args: tuple[int, list[ObjectSpec]]) -> dict:
+    """Settle, render and label one scene with all its views; returns its record (also written to scenes/)."""
+    index, pool = args
+    root, config = _worker["root"], _worker["config"]
+    record_path = root / "scenes" / f"s{index:05d}.json"
+    if record_path.exists():
+        return json.loads(record_path.read_text())
+    split = scene_split(index, config.scenes)
+    if not pool:
+        record = {"scene": index, "split": split, "views": [], "status": "empty"}
+        record["failures"] = [f"scene {index}: empty scene: no usable {split} object"]
+        _atomic_json(record_path, record)
+        return record
+    if _worker["sim"] is None:
+        _worker["sim"] = Simulator(root / "objects", config.scene)
+    rng = np.random.default_rng([config.seed, index])
+    record: dict = {"scene": index, "split": split, "views": [], "failures": []}
+    t0 = time.perf_counter()
+    settled = None
+    for attempt in range(config.scene_attempts):
+        n = int(rng.integers(config.scene.min_objects, config.scene.max_objects + 1))
+        chosen = [pool[i] for i in rng.choice(len(pool), min(n, len(pool)), replace=False)]
+        models = [_model(s) for s in chosen]
+        try:
+            settled = _worker["sim"].settle(models, rng)
+            break
+        except UnstableScene as e:
+            record["failures"].append(f"scene {index} attempt {attempt}: unstable: {e}")
+    if settled is None:
+        record["status"] = "unstable"
+        _atomic_json(record_path, record)
+        return record
+    object_labels = [GraspLabels.load(root / "objects" / f"{m.spec.object_id}.npz") for m in settled.models]
+    labels = scene_grasp_labels(settled, object_labels, config.scene_labels, rng)
+    meshes = settled.posed_meshes()
+    out_dir = root / "samples" / split
+    for view in range(config.views):
+        path = out_dir / f"s{index:05d}_v{view:02d}.npz"
+        sample, reason = _render_view(settled, meshes, labels, config, rng)
+        if sample is None:
+            record["failures"].append(f"scene {index} view {view}: {reason}")
+            continue
+        save_sample(path, sample)
+        record["views"].append(
+            {"view": view, "points": int(len(sample.points)), "labelled_points": int(len(sample.grasp_index))}
+        )
+    record["objects"] = [m.spec.object_id for m in settled.models]
+    record["label_contacts"] = int(len(labels.contacts))
+    record["status"] = "ok" if record["views"] else "no_views"
+    record["seconds"] = round(time.perf_counter() - t0, 2)
+    _atomic_json(record_path, record)
+    return record
+
+
+def _render_view(settled, meshes, labels, config: DatasetConfig, rng) -> tuple[Sample | None, str]:
+    sl = config.scene_labels
+    for _ in range(3):
+        T_world_camera = sample_camera(config.camera, rng)
+        view = render(meshes, T_world_camera, config.camera, rng)
+        counts = np.bincount(view.labels, minlength=len(meshes) + 1)[1:]
+        visible = counts >= sl.min_visible_points
+        if visible.any():
+            break
+    else:
+        return None, "the camera sees no object (3 tries)"
+    world = view.points_camera.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]
+    keep = np.flatnonzero(np.all(np.abs(world[:, :2]) <= config.workspace_half_size, axis=1))
+    if len(keep) > config.num_points:
+        keep = np.sort(rng.choice(keep, config.num_points, replace=False))
+    points = view.points_camera[keep]
+    seg = view.labels[keep]
+    points_world = points.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]
+    T_camera_world = np.linalg.inv(T_world_camera)
+    grasp = assign_point_labels(points_world, seg, labels, T_camera_world, sl.point_radius)
+    occ_world, occ = occupancy_queries(settled, visible, sl, rng)
+    occ_camera = occ_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
+    sample = Sample(
+        points=points,
+        segmentation=seg,
+        T_world_camera=T_world_camera,
+        intrinsics=config.camera.intrinsics(),
+        object_ids=np.array([m.spec.object_id for m in settled.models]),
+        object_poses=settled.poses,
+        visible=visible,
+        grasp_index=grasp.point_index,
+        grasp_baselines=grasp.baselines,
+        grasp_widths=grasp.widths,
+        grasp_depths=grasp.depths,
+        occupancy_points=occ_camera.astype(np.float32),
+        occupancy=occ,
+    )
+    return sample, ""
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | None = None, progress: bool = True) -> dict:
+    """Generate (or resume) a dataset in `root`; returns the manifest it writes."""
+    from tqdm import tqdm
+
+    root = pathlib.Path(root)
+    for sub in ("objects", "scenes", *(f"samples/{s}" for s in SPLITS)):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    manifest_path = root / "manifest.json"
+    if manifest_path.exists():
+        previous = json.loads(manifest_path.read_text())
+        if previous.get("config") != json.loads(json.dumps(config.as_dict())):
+            raise ValueError(f"{root} holds a dataset made with another configuration; use a new folder")
+    _atomic_json(manifest_path, {"version": VERSION, "config": config.as_dict(), "status": "in progress"})
+    workers = workers or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    pool_specs = object_pool(config)
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(root), config)) as pool:
+        objects = list(
+            tqdm(pool.imap(object_task, pool_specs, chunksize=2), total=len(pool_specs), desc="object labels", disable=not progress)
+        )
+        t_objects = time.perf_counter() - t0
+        _atomic_json(root / "objects.json", objects)
+        usable = {s: [spec for spec, rec in zip(pool_specs, objects, strict=True) if rec["status"] == "ok" and spec.split == s] for s in SPLITS}
+        tasks = [(i, usable[scene_split(i, config.scenes)]) for i in range(config.scenes)]
+        scenes = list(
+            tqdm(pool.imap_unordered(scene_task, tasks), total=len(tasks), desc="scenes", disable=not progress)
+        )
+    scenes.sort(key=lambda r: r["scene"])
+    failures = [f for r in scenes for f in r.get("failures", [])] + [o["reason"] for o in objects if o["status"] != "ok"]
+    (root / "failures.jsonl").write_text("".join(json.dumps({"reason": f}) + "\n" for f in failures))
+    samples = {s: sum(len(r["views"]) for r in scenes if r["split"] == s) for s in SPLITS}
+    manifest = {
+        "version": VERSION,
+        "status": "complete",
+        "config": config.as_dict(),
+        "software": _versions(),
+        "objects": {
+            "total": len(objects),
+            "ok": sum(o["status"] == "ok" for o in objects),
+            "rejected": sum(o["status"] != "ok" for o in objects),
+            "per_split": dict(Counter(o["split"] for o in objects if o["status"] == "ok")),
+            "categories": dict(Counter(o["category"] for o in objects if o["status"] == "ok")),
+        },
+        "scenes": dict(Counter(r["status"] for r in scenes)),
+        "samples": samples,
+        "unstable_attempts": sum(": unstable: " in f for r in scenes for f in r.get("failures", [])),
+        "skipped_views": sum(" view " in f for r in scenes for f in r.get("failures", [])),
+        "labelled_points": sum(v["labelled_points"] for r in scenes for v in r["views"]),
+        "seconds": {"objects": round(t_objects, 1), "total": round(time.perf_counter() - t0, 1)},
+        "bytes": sum(p.stat().st_size for p in root.rglob("*.npz")),
+    }
+    _atomic_json(manifest_path, manifest)
+    return manifest
+
+
+def _versions() -> dict:
+    import pybullet
+    import scipy
+    import trimesh
+
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "trimesh": trimesh.__version__,
+        "pybullet": str(pybullet.getAPIVersion()),
+    }

@@ -1,0 +1,80 @@
+"""The registry of planner backends and collision checkers a server or evaluator can choose from."""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass, field
+
+from gacgn.core.errors import InvalidInput
+from gacgn.planning.collision import CollisionChecker, PointCloudCollisionChecker
+from gacgn.planning.geometric import GeometricGraspGenerator
+from gacgn.planning.planner import GraspGenerator
+
+
+@dataclass
+class Registry:
+    """Named backends and checkers with defaults. Lookups raise InvalidInput naming the request field."""
+
+    backends: dict[str, GraspGenerator] = field(default_factory=dict)
+    checkers: dict[str, CollisionChecker] = field(default_factory=dict)
+    default_backend: str = ""
+    default_checker: str = ""
+
+    def backend(self, name: str, field_name: str = "backend") -> GraspGenerator:
+        """The backend called `name`, or the default for ""."""
+        name = name or self.default_backend
+        if name not in self.backends:
+            raise InvalidInput(field_name, f"unknown backend {name!r}; available: {sorted(self.backends)}", "UNKNOWN_BACKEND")
+        return self.backends[name]
+
+    def checker(self, name: str, field_name: str = "collision_checker") -> CollisionChecker:
+        """The collision checker called `name`, or the default for ""."""
+        name = name or self.default_checker
+        if name not in self.checkers:
+            raise InvalidInput(
+                field_name, f"unknown collision checker {name!r}; available: {sorted(self.checkers)}", "UNKNOWN_CHECKER"
+            )
+        return self.checkers[name]
+
+
+LEARNED_BACKENDS = {"gacgn": "gacgn_grasp", "gacgn_panda": "gacgn_grasp_panda"}
+"""Backend name -> weights file stem. A backend is offered when its weights are found."""
+
+
+OCCUPANCY_WEIGHTS = "gacgn_occupancy"
+"""Weights file stem of the learned collision checker `occupancy`."""
+
+
+def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "") -> Registry:
+    """Every backend and checker this build ships, with the given defaults.
+
+    backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
+    weights are found, else `pointcloud`. weights_dir: where to look for
+    the learned models' weights (default: those bundled in the package).
+    """
+    from gacgn.nets.weights import bundled_weights
+    from gacgn.planning.learned import LearnedGraspGenerator
+
+    geometric = GeometricGraspGenerator()
+    pointcloud = PointCloudCollisionChecker()
+    backends: dict[str, GraspGenerator] = {geometric.name: geometric}
+    folder = pathlib.Path(weights_dir) if weights_dir else None
+    for name, stem in LEARNED_BACKENDS.items():
+        path = bundled_weights(stem, folder)
+        if path is not None:
+            backends[name] = LearnedGraspGenerator(path, name=name)
+    checkers: dict[str, CollisionChecker] = {pointcloud.name: pointcloud}
+    occupancy_path = bundled_weights(OCCUPANCY_WEIGHTS, folder)
+    if occupancy_path is not None:
+        from gacgn.planning.occupancy import OccupancyCollisionChecker
+
+        occupancy = OccupancyCollisionChecker(occupancy_path)
+        checkers[occupancy.name] = occupancy
+    if not backend:
+        backend = "gacgn" if "gacgn" in backends else geometric.name
+    if not checker:
+        checker = "occupancy" if "occupancy" in checkers else pointcloud.name
+    registry = Registry(backends=backends, checkers=checkers, default_backend=backend, default_checker=checker)
+    registry.backend("", "backend")
+    registry.checker("", "collision_checker")
+    return registry

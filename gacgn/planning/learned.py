@@ -1,0 +1,210 @@
+"""The `gacgn` backend: grasp candidates from the trained GACGN network.
+
+The network works in a camera frame. The planner's Scene gives the camera's position only; the
+network was trained with random rolls about the optical axis, so any roll serves: the frame used
+here looks from the camera at the cloud's centroid. Of the num_contacts prediction points,
+`target_contacts` are farthest-point samples of the target (the network's first level is local,
+so where its centres lie does not change what it sees) and the rest cover the scene.
+
+Widths. A network with width bins gives each grasp a distribution over the width it needs; the
+backend asks it the gripper's question: the probability p_fit that the width lies in the gripper's
+range [min_width, max_width - width_margin]. Where p_fit >= fit_threshold the candidate's width is
+the median of the distribution within that range, and its score is multiplied by p_fit (grasps
+that surely fit rank first); elsewhere the width is the unrestricted median, which the planner's
+width filter then drops unless it fits anyway. A network with one regressed width gives that.
+
+Baselines. A predicted baseline within snap_angle (30 deg) of the observed inward surface normal at
+its contact takes that normal, the approach made orthogonal again (snap_to_surface): the network's
+baselines scatter about their labels' (median 19 deg on the test set), and an antipodal grasp closes
+along the normal up to its friction cone. In the pick-and-place benchmark this lifted the Panda's
+success per collision-free grasp from 45 to 55 % (docs/reports/sim_eval).
+
+Scores. The network's confidence times the approach bin's probability times p_fit, times
+view_factor: approaches from the camera's side (through observed space) rank up to twice as high
+as those facing away from it, as the geometric backend ranks its grasps; in the benchmark this cut
+the large hands' unreachable pre-grasp poses by half and lifted their success per grasp to 54 / 52 %.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from scipy.special import softmax
+from torch.nn import functional as F
+
+from gacgn.core.grippers import GripperSpec
+from gacgn.core.pointcloud import estimate_normals, from_camera_side, kdtree, viewing_frame
+from gacgn.nets.grasp_network import (
+    FIT_THRESHOLD,
+    GACGN,
+    NetworkConfig,
+    camera_approaches,
+    collate_groupings,
+    group_cloud,
+    width_quantile,
+    widths_for_range,
+)
+from gacgn.nets.pointnet2 import farthest_point_indices
+from gacgn.nets.weights import ModelInfo, load_network, sha256_of
+from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene
+
+
+@dataclass
+class LearnedGraspGenerator:
+    """GACGN network backend. Thresholds are on sigmoid outputs in [0, 1]."""
+
+    weights: pathlib.Path
+    name: str = "gacgn"
+    description: str = "Gripper-Aware GraspNet: learned grasps with the width and finger depth each needs"
+    target_contacts: int = 768
+    approach_threshold: float = 0.3
+    """Approach bins with at least this probability become candidates (the best bin always does)."""
+    max_approaches: int = 3
+    fit_threshold: float = FIT_THRESHOLD
+    """With width bins: candidates at least this likely to fit the gripper's width range take their
+    width within it (see the module docstring)."""
+    opening_quantile: float = 0.9
+    """With width bins: the fingers approach opened to this quantile of the width distribution within
+    the gripper's range (plus the margin), not just its median: a width that comes out short would
+    put the far finger into the object."""
+    snap_angle: float = float(np.deg2rad(30.0))
+    """Radians: a predicted baseline within this angle of the observed inward surface normal at its
+    contact takes that normal (snap_to_surface); 0: the network's baselines as they are. The network's
+    baselines are off their labels' by a median 19 deg on the test set (model card: baseline_cos_median
+    0.946), while an antipodal grasp closes along the normal up to its friction cone: a tilted one
+    pushes or twists thin parts as the fingers close, and tilts the approach towards the table."""
+    normal_neighbours: int = 16
+    """Neighbours in the normals' PCA (snap_to_surface)."""
+    view_weight: float = 0.5
+    """How much a grasp's score favours approaching from the camera's side (view_factor): such a gripper
+    travels through space the camera saw free, where the collision checks know most, and on a table
+    it comes from above rather than from under a neighbour or the far side; 0: the network's scores."""
+    width_margin: float = PlanOptions().width_margin
+    """Metres kept free below the gripper's max_width (the planner's width filter margin)."""
+    device: str = "cpu"
+    models: tuple[ModelInfo, ...] = field(default=())
+    _model: GACGN | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.weights = pathlib.Path(self.weights)
+        self._model = load_network(self.weights, self.device, fuse=True)
+        digest = sha256_of(self.weights)
+        self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
+
+    @property
+    def config(self) -> NetworkConfig:
+        return self._model.config
+
+    def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
+        cfg = self.config
+        cam = scene.camera_position_world
+        R = viewing_frame(scene.points_world, cam)
+        target = np.flatnonzero(scene.target_mask)
+        n = len(scene.points_world)
+        # Keep every target point (up to half the budget) and fill with others.
+        keep_target = target if len(target) <= cfg.num_points // 2 else rng.choice(target, cfg.num_points // 2, replace=False)
+        kept = np.zeros(n, dtype=bool)
+        kept[keep_target] = True
+        others = np.flatnonzero(~kept)  # the points not kept as target points, ascending (as np.setdiff1d)
+        room = cfg.num_points - len(keep_target)
+        keep_other = others if len(others) <= room else rng.choice(others, room, replace=False)
+        keep = np.concatenate([keep_target, keep_other])
+        if len(keep) < cfg.num_points:
+            keep = np.concatenate([keep, rng.choice(keep, cfg.num_points - len(keep))])
+        xyz = ((scene.points_world[keep].astype(np.float64) - cam) @ R).astype(np.float32)
+        on_target = scene.target_mask[keep]
+        t_local = np.flatnonzero(on_target)
+        n_t = min(self.target_contacts, len(t_local))
+        seed = int(rng.integers(2**31))
+        contacts = np.concatenate(
+            [
+                t_local[farthest_point_indices(xyz[t_local], n_t, seed)] if n_t else np.zeros(0, np.int64),
+                farthest_point_indices(xyz, cfg.num_contacts - n_t, seed + 1),
+            ]
+        )
+        tree = kdtree(xyz)  # the input points' tree serves the first ball query and the surface pooling
+        centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts, tree=tree)
+        grouping = collate_groupings([(centres, groups)])
+        model = self._model
+        point = centres[0]
+        sel = np.flatnonzero(on_target[point])  # stage two runs for the contacts on the target only
+        with torch.inference_mode():
+            x = torch.from_numpy(xyz)[None].to(self.device)
+            contacts_t, feat = model.encode(x, grouping.to(self.device))
+            one = model.stage_one(feat)
+            select = torch.from_numpy(sel)[None].to(self.device)
+            baseline_t = F.normalize(one[0, sel, 1:4], dim=1)[None]
+            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select, trees=[tree])
+        conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
+        b = baseline_t[0].cpu().numpy().astype(np.float64)
+        w, fit, opening = self.widths_for(heads, gripper)
+        p_app = torch.sigmoid(heads["approach_logit"][0]).cpu().numpy()
+        depth = heads["depth"][0].cpu().numpy().astype(np.float64)
+        K = cfg.num_approach_bins
+        order = np.argsort(-p_app, axis=1)[:, : self.max_approaches]
+        rows = np.repeat(np.arange(len(sel)), order.shape[1])
+        bins = order.ravel()
+        prob = p_app[rows, bins]
+        take = (prob >= self.approach_threshold) | (np.tile(np.arange(order.shape[1]), len(sel)) == 0)
+        rows, bins, prob = rows[take], bins[take], prob[take]
+        b_view = b[rows] / np.linalg.norm(b[rows], axis=1, keepdims=True)
+        a_view = camera_approaches(b_view, K)[np.arange(len(rows)), bins]
+        original = keep[point[sel[rows]]]
+        baselines, approaches = self.snap_to_surface(scene, original, b_view @ R.T, a_view @ R.T)
+        contacts = scene.points_world[original].astype(np.float64)
+        return GraspCandidates(
+            contact_indices=original,
+            contacts=contacts,
+            baselines=baselines,
+            approaches=approaches,
+            widths=w[rows],
+            depths=depth[rows, bins],
+            scores=conf[rows] * prob * fit[rows] * self.view_factor(contacts, approaches, cam),
+            width_verified=np.ones(len(rows), dtype=bool),
+            openings=opening[rows],
+        )
+
+    def snap_to_surface(
+        self, scene: Scene, contact_indices: np.ndarray, baselines: np.ndarray, approaches: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Baselines and approaches (K, 3), world frame, of grasps at contact_indices (K,) (target points of
+        the scene), each baseline within snap_angle of the observed inward surface normal at its contact
+        replaced by that normal (gacgn.core.pointcloud.estimate_normals over the target's points), and each
+        approach made orthogonal to its baseline again (its component along the new baseline removed)."""
+        if self.snap_angle <= 0 or not len(contact_indices):
+            return baselines, approaches
+        target = np.flatnonzero(scene.target_mask)
+        unique, inverse = np.unique(contact_indices, return_inverse=True)
+        normals = estimate_normals(scene.points_world[target], scene.camera_position_world, self.normal_neighbours,
+                                   at=np.searchsorted(target, unique))
+        inward = -normals[inverse.reshape(-1)]
+        snap = np.einsum("ij,ij->i", baselines, inward) >= np.cos(self.snap_angle)
+        baselines = np.where(snap[:, None], inward, baselines)
+        approaches = approaches - np.einsum("ij,ij->i", approaches, baselines)[:, None] * baselines
+        return baselines, approaches / np.linalg.norm(approaches, axis=1, keepdims=True)
+
+    def view_factor(self, contacts: np.ndarray, approaches: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
+        """(K,) score factors in [1 - view_weight, 1] of grasps at contacts (K, 3) approaching along
+        approaches (K, 3) (world frame, m): 1 - view_weight + view_weight * clip(-a . v, 0, 1), v the unit
+        vector from the contact to the camera (3,) (gacgn.core.pointcloud.from_camera_side, as the geometric backend)."""
+        return 1.0 - self.view_weight + self.view_weight * from_camera_side(contacts, approaches, camera_position)
+
+    def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per selected contact (M',): the width (m) to use for this gripper, the score factor p_fit
+        (network.widths_for_range), and the opening (m) to approach with: the opening_quantile of the
+        width distribution within the gripper's range plus 2 x width_margin (at most max_width). A
+        network with one regressed width gives factor 1 and NaN openings (the planner's rule), as do
+        widths not likely to fit (p_fit < fit_threshold) for the opening."""
+        w = heads["width"][0].cpu().numpy()
+        if "width_logit" not in heads:
+            return w.astype(np.float64), np.ones(len(w)), np.full(len(w), np.nan)
+        prob = softmax(heads["width_logit"][0].cpu().numpy().astype(np.float64), axis=-1)
+        edges = self.config.width_edges
+        low, high = gripper.min_width, gripper.max_width - self.width_margin
+        width, fit = widths_for_range(w, prob, edges, low, high, self.fit_threshold)
+        upper = width_quantile(prob, edges, self.opening_quantile, low, high)
+        opening = np.where(fit >= self.fit_threshold, np.minimum(upper + 2.0 * self.width_margin, gripper.max_width), np.nan)
+        return width, fit, opening

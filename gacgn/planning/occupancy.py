@@ -1,0 +1,194 @@
+"""The learned collision checker: gripper query points decoded by the occupancy network.
+
+Gripper query points (base frame, metres) fill the finger and palm boxes of a GripperSpec on a
+regular grid of `spacing` (the boxes' surfaces and interiors, at least two points per side) and its
+optional body mesh (grid points inside plus surface samples), cached per gripper at its max_width (the
+fingers are moved to each pose's opening in the batched transform). A pose
+collides when the largest predicted occupancy over its query points reaches the threshold chosen on
+validation data (stored with the weights), or when observed points lie inside the gripper (what the
+camera saw). The observed-point test runs first; the network then decodes a coarse quarter of each
+remaining pose's points and the rest only for poses still below the threshold. Query points the
+camera saw through (more than 1 cm in front of every observed surface near their ray) are free by
+observation and skip the decoder; occluded, unobserved and near-surface points go to the network.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from gacgn.core.grippers import GripperSpec
+from gacgn.core.pointcloud import DepthBuffer, viewing_frame
+from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
+from gacgn.planning.collision import BOX_SIDES, CollisionResult, PointCloudScene
+
+
+@functools.lru_cache(maxsize=64)
+def gripper_query_template(gripper: GripperSpec, spacing: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The gripper's query points at its max_width, (Q, 3) base frame (m), and the side (Q,) of each:
+    -1 left finger, +1 right finger, 0 palm and body mesh (gacgn.planning.collision.BOX_SIDES). The points fill
+    the boxes on a grid about `spacing` apart (at least two points per side), then the body mesh if
+    it has one (gacgn.core.gripper_mesh.BodyMesh.query_points). The finger boxes keep their size at every
+    opening, so the points at opening o are these with x moved by side * (o - max_width) / 2."""
+    out, sides = [], []
+    for side, (lo, hi) in zip(BOX_SIDES, gripper.boxes(gripper.max_width), strict=True):
+        axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / spacing)) + 1)) for a, b in zip(lo, hi, strict=True)]
+        out.append(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3))
+        sides.append(np.full(len(out[-1]), side))
+    if gripper.body_mesh is not None:
+        out.append(gripper.body_mesh.query_points(spacing))
+        sides.append(np.zeros(len(out[-1])))
+    return np.concatenate(out), np.concatenate(sides)
+
+
+def gripper_query_points(gripper: GripperSpec, opening: float, spacing: float = 0.01) -> np.ndarray:
+    """(Q, 3) query points of the gripper at `opening` (m), base frame (see gripper_query_template)."""
+    q, side = gripper_query_template(gripper, spacing)
+    q = q.copy()
+    q[:, 0] += side * 0.5 * (float(opening) - gripper.max_width)
+    return q
+
+
+class OccupancyScene:
+    """One encoded scene: the feature planes and the frame they live in."""
+
+    def __init__(self, checker: OccupancyCollisionChecker, points_world: np.ndarray, camera_position: np.ndarray) -> None:
+        self.checker = checker
+        self.camera = np.asarray(camera_position, dtype=np.float64)
+        self.R = viewing_frame(points_world, self.camera)
+        view = (np.asarray(points_world, np.float64) - self.camera) @ self.R
+        self.centre = view.mean(axis=0)
+        self.half = 0.5 * checker.model.config.extent
+        self.free_space = DepthBuffer(points_world, self.camera, self.R) if checker.cull_free_space else None
+        self.observed = PointCloudScene(points_world, min_points=1, score_points=1) if checker.observed_points else None
+        model = checker.model
+        if checker.input_points and len(view) > checker.input_points:
+            view = view[np.random.default_rng(0).choice(len(view), checker.input_points, replace=False)]
+        with torch.inference_mode():
+            pts = torch.from_numpy(view.astype(np.float32))[None]
+            centre = torch.from_numpy(self.centre.astype(np.float32))[None]
+            self.planes = model.encode(model.normalise(pts, centre))
+
+    def to_normalised(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (3, 3), b (3,)): normalised network coordinates = world @ A + b."""
+        A = self.R / self.half
+        return A, -(self.camera @ self.R + self.centre) / self.half
+
+    def decode(self, q: np.ndarray) -> np.ndarray:
+        """Occupancy probability (M,) at normalised points q (M, 3) float32; 0 where the camera saw free space."""
+        out = np.zeros(len(q), dtype=np.float32)
+        todo = np.arange(len(q))
+        if self.free_space is not None:
+            todo = np.flatnonzero(~self.free_space.is_free_in_frame(q * np.float32(self.half) + self.centre.astype(np.float32)))
+        if len(todo):
+            with torch.inference_mode():
+                out[todo] = torch.sigmoid(self.checker.model.decode(self.planes, torch.from_numpy(q[todo])[None]))[0].numpy()
+        return out
+
+    def occupancy(self, points_world: np.ndarray) -> np.ndarray:
+        """Occupancy probability (M,) of world-frame points (M, 3); 0 where the camera saw free space."""
+        A, b = self.to_normalised()
+        return self.decode((np.asarray(points_world, np.float64) @ A + b).astype(np.float32))
+
+    def points_in_collision(self, points_world: np.ndarray, min_fraction: float = 0.02) -> tuple[bool, float]:
+        """Whether (M, 3) surface points of another body (the moved target) collide: at least min_fraction
+        of them reach the occupancy threshold (as PointCloudScene.points_in_collision: a crossing of two
+        surfaces is a band of points, while a few points within the planes' 1.4 cm blur of an unseen
+        support are not), or (observed_points) they cross observed points. Score: the occupancy the
+        min_fraction-th most occupied point reaches (collides when >= threshold), or 1 for observed."""
+        if len(points_world) == 0:
+            return False, 0.0
+        occupancy = self.occupancy(points_world)
+        k = max(1, int(np.ceil(min_fraction * len(occupancy))))
+        score = float(np.partition(occupancy, len(occupancy) - k)[len(occupancy) - k])
+        hit = score >= self.checker.threshold
+        if self.observed is not None:
+            seen_hit, _ = self.observed.points_in_collision(points_world)
+            hit, score = hit or seen_hit, 1.0 if seen_hit else score
+        return hit, score
+
+    def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
+        """Collision of the gripper at poses T_world_base (K, 4, 4), fingers at `opening` (m, scalar or (K,)).
+
+        Cheapest test first: poses with observed points inside the gripper collide (score 1) and skip the
+        network; the others decode a coarse quarter of their query points, and only those still below the
+        threshold decode the rest. in_collision is exactly that of decoding every point; the score of a
+        network collision is the largest occupancy found before the decision (>= threshold)."""
+        T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
+        openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (len(T),))
+        score = np.zeros(len(T), dtype=np.float32)
+        todo = np.arange(len(T))
+        if self.observed is not None:  # what the camera saw is a fact: observed points inside the gripper collide
+            seen = self.observed.check(T, gripper, openings).in_collision
+            score[seen] = 1.0
+            todo = np.flatnonzero(~seen)
+        A, b = self.to_normalised()
+        rotations = np.einsum("kji,jl->kil", T[todo, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
+        offsets = (T[todo, :3, 3] @ A + b).astype(np.float32)
+        q, side = gripper_query_template(gripper, self.checker.spacing)
+        half_shift = (0.5 * (openings[todo] - gripper.max_width)).astype(np.float32)
+        score[todo] = self._max_occupancy(q.astype(np.float32), side.astype(np.float32), half_shift, rotations, offsets)
+        return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
+
+    def _max_occupancy(
+        self, q: np.ndarray, side: np.ndarray, half_shift: np.ndarray, rotations: np.ndarray, offsets: np.ndarray, stride: int = 4
+    ) -> np.ndarray:
+        """(K,) largest occupancy over the query points q (Q, 3, base frame, at max_width; side (Q,) from
+        gripper_query_template) at K poses: fingers moved by half_shift (K,) m along x, then rotations
+        (K, 3, 3) and offsets (K, 3) map base frame -> normalised. Coarse to fine: every stride-th point
+        first, the rest only for poses still below the threshold; fewer than checker.coarse_min_poses poses
+        decode every point in one pass (one call costs less than two there)."""
+        coarse = np.zeros(len(q), dtype=bool)
+        coarse[:: stride if len(rotations) >= self.checker.coarse_min_poses else 1] = True
+        out = np.zeros(len(rotations), dtype=np.float32)
+        pending = np.arange(len(rotations))
+        for part, part_side in ((q[coarse], side[coarse]), (q[~coarse], side[~coarse])):
+            if not len(pending) or not len(part):
+                break
+            rot = rotations[pending]
+            normalised = np.einsum("qj,kjl->kql", part, rot) + offsets[pending, None, :]
+            normalised += (half_shift[pending, None] * part_side[None, :])[..., None] * rot[:, None, 0, :]  # finger x moves
+            occ = self.decode(normalised.reshape(-1, 3)).reshape(len(pending), len(part)).max(axis=1)
+            out[pending] = np.maximum(out[pending], occ)
+            pending = pending[out[pending] < self.checker.threshold]
+        return out
+
+
+@dataclass
+class OccupancyCollisionChecker:
+    """Convolutional occupancy network collision checker."""
+
+    weights: pathlib.Path
+    spacing: float = 0.015
+    """Grid spacing of the gripper query points, m: about the 1.4 cm the network's planes resolve
+    (extent / resolution), at least two points per box side (600 points for the Panda hand)."""
+    threshold: float = -1.0
+    """Decision threshold on occupancy; -1 takes the one stored with the weights."""
+    coarse_min_poses: int = 8
+    """Checks of at least this many poses decode a coarse quarter of the query points first
+    (OccupancyScene._max_occupancy); smaller ones decode all at once."""
+    input_points: int = 10_000
+    """Points the encoder sees (a random subset of larger clouds, as in training); 0 keeps all."""
+    cull_free_space: bool = True
+    """Skip the decoder for query points the camera saw through (gacgn.core.pointcloud.DepthBuffer): they are free."""
+    observed_points: bool = True
+    """Also reject poses with observed points inside the gripper's boxes (the pointcloud checker's test):
+    the network's 1.4 cm planes blur thin visible geometry that the points show exactly."""
+    name: str = "occupancy"
+    description: str = "learned occupancy of the scene, occluded parts included, at points filling the gripper, plus the observed points"
+    models: tuple[ModelInfo, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        self.weights = pathlib.Path(self.weights)
+        self.model, stored = load_occupancy_network(self.weights)
+        if self.threshold < 0:
+            self.threshold = stored
+        digest = sha256_of(self.weights)
+        self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
+
+    def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> OccupancyScene:
+        return OccupancyScene(self, points_world, camera_position_world)

@@ -1,0 +1,387 @@
+"""The grasp-planning pipeline, shared by every backend.
+
+A backend (a `GraspGenerator`) proposes gripper-agnostic candidates: a contact
+point on the cloud, the baseline b (closing axis, from the contact towards the
+opposite contact), the approach a (orthogonal to b), the width w and finger
+depth d the grasp needs, and a score. `plan_grasps` then, in order: keeps
+contacts on the target mask, filters by the gripper (min_width <= w <=
+max_width - width_margin, d <= finger_depth), drops low scores, ranks, and
+walks the ranking in batches, suppressing near-duplicates and collision-checking
+the start pose (gripper at T_world_base) and the goal pose (gripper at
+T_target @ T_world_base against the scene without the target) until
+max_grasps are found. When the target itself, moved by T_target, would hit the
+rest of the scene, every candidate fails the goal check. With T_target the
+identity (a grasp, no move) the start check decides the goal as well: the goal
+scene is the start's without the target, so the second encoding is skipped.
+The checker encodes the scenes, and the moved target is checked, on a worker thread while the
+backend proposes candidates.
+
+Frames: all points and poses in the world frame; grasp frame R = [b, a x b, a],
+origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.core.grippers.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from gacgn.core.errors import InvalidInput
+from gacgn.core.grippers import CONTACT_FRACTIONS, GripperSpec
+from gacgn.core.pointcloud import check_mask, check_points, kdtree
+from gacgn.core.transforms import check_rigid, frames_from_axes, translation
+from gacgn.planning.collision import CollisionChecker, SceneCollisionModel
+
+REJECTION_STAGES = (
+    "candidates",
+    "not_on_target",
+    "width",
+    "depth",
+    "score",
+    "duplicate",
+    "start_collision",
+    "goal_collision",
+    "truncated",
+)
+"""Keys of PlanResult.rejected, in pipeline order ("candidates" counts the backend's output)."""
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A single-view observation, world frame.
+
+    points_world: (N, 3) float32, metres. camera_position_world: (3,) float64, metres.
+    target_mask: (N,) bool, the target object's points.
+    """
+
+    points_world: np.ndarray
+    camera_position_world: np.ndarray
+    target_mask: np.ndarray
+
+    @staticmethod
+    def create(points_world: np.ndarray, target_mask: np.ndarray, camera_position_world: np.ndarray) -> Scene:
+        """Validate and build a Scene; raises InvalidInput naming `points` / `target_mask` / `camera_pose`."""
+        points = check_points(points_world, "points")
+        mask = check_mask(target_mask, len(points), "target_mask")
+        cam = np.asarray(camera_position_world, dtype=np.float64).reshape(-1)
+        if cam.shape != (3,) or not np.isfinite(cam).all():
+            raise InvalidInput("camera_pose", f"camera position must be 3 finite values, got {cam.tolist()}", "BAD_SHAPE")
+        return Scene(points, cam, mask)
+
+
+@dataclass(frozen=True)
+class GraspCandidates:
+    """K gripper-agnostic grasp candidates, world frame.
+
+    contact_indices: (K,) int64 index of the contact point in Scene.points_world.
+    contacts: (K, 3) metres. baselines, approaches: (K, 3) unit, orthogonal.
+    widths, depths: (K,) metres. scores: (K,) in [0, 1].
+    width_verified: (K,) bool; False where w is only a lower bound (the far side was not seen):
+    such grasps are approached with the fingers fully open.
+    openings: optional (K,) metres, the opening the backend suggests for the approach (e.g. to cover
+    its uncertainty about w); NaN or None: w + 2 x width_margin (or max_width, unverified). The
+    planner keeps it within [w, max_width].
+    """
+
+    contact_indices: np.ndarray
+    contacts: np.ndarray
+    baselines: np.ndarray
+    approaches: np.ndarray
+    widths: np.ndarray
+    depths: np.ndarray
+    scores: np.ndarray
+    width_verified: np.ndarray
+    openings: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.contact_indices)
+
+    def subset(self, index: np.ndarray) -> GraspCandidates:
+        """The candidates at `index` (an index array or boolean mask)."""
+        pick = lambda a: None if a is None else a[index]  # noqa: E731
+        return GraspCandidates(*(pick(getattr(self, f)) for f in self.__dataclass_fields__))
+
+    @staticmethod
+    def empty() -> GraspCandidates:
+        z3 = np.zeros((0, 3))
+        z1 = np.zeros(0)
+        return GraspCandidates(np.zeros(0, np.int64), z3, z3, z3, z1, z1, z1, np.zeros(0, bool))
+
+
+class GraspGenerator(Protocol):
+    """A planner backend: proposes candidates for a scene."""
+
+    name: str
+    description: str
+
+    def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
+        """Candidates on the scene. The gripper may guide sampling; the pipeline does the filtering."""
+        ...
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Tunables of plan_grasps."""
+
+    max_grasps: int = 20
+    """Most grasps returned."""
+    score_threshold: float = 0.0
+    """Candidates scoring below are dropped."""
+    check_start: bool = True
+    """Collision-check the start pose."""
+    check_goal: bool = True
+    """Collision-check the goal pose."""
+    seed: int = 0
+    """Seed of the backend's sampling."""
+    width_margin: float = 0.005
+    """Metres of opening beyond the required width on each side when the fingers approach; the
+    width filter keeps w <= max_width - width_margin."""
+    nms_distance: float = 0.01
+    """Grasps whose TCPs are closer than this (m) and whose approaches differ by less than
+    nms_angle are duplicates; the better one is kept."""
+    nms_angle: float = float(np.deg2rad(30.0))
+    """Radians, see nms_distance."""
+    collision_batch: int = 64
+    """Candidates collision-checked in the first batch; each further batch is twice the one before
+    (the walk stops once max_grasps are found; where most candidates collide, few large batches cost
+    less than many small ones, and the grasps returned are the same)."""
+    resting_clearance: float = 0.01
+    """Target points within this (m) of other points at the start count as resting contacts and are
+    left out of the check of the moved target at the goal."""
+
+
+@dataclass(frozen=True)
+class PlannedGrasps:
+    """K grasps for one gripper, best first, world frame.
+
+    T_world_tcp, T_world_base, T_goal_tcp, T_goal_base: (K, 4, 4) (goal = T_target @ start).
+    contacts: (K, 3) m. widths, depths, openings: (K,) m. scores: (K,). width_verified: (K,) bool.
+    start_score, goal_score: (K,) collision scores (0 where not checked; with T_target the identity, the
+    start check decides the goal and goal_score is start_score).
+    """
+
+    T_world_tcp: np.ndarray
+    T_world_base: np.ndarray
+    T_goal_tcp: np.ndarray
+    T_goal_base: np.ndarray
+    contacts: np.ndarray
+    widths: np.ndarray
+    depths: np.ndarray
+    openings: np.ndarray
+    scores: np.ndarray
+    width_verified: np.ndarray
+    start_score: np.ndarray
+    goal_score: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+@dataclass
+class PlanResult:
+    """Grasps plus how the pipeline got there: rejected counts per REJECTION_STAGES key; timings_ms per
+    stage, in order and not overlapping (their sum is the call's time): candidates (the backend),
+    encode_wait (waiting for the scene encodings left after the candidates), filter, collision."""
+
+    grasps: PlannedGrasps
+    start_checked: bool
+    goal_checked: bool
+    rejected: dict[str, int] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def grasp_frames(candidates: GraspCandidates) -> np.ndarray:
+    """T_world_tcp (K, 4, 4): R = [b, a x b, a], origin at contact + (w / 2) b."""
+    origins = candidates.contacts + 0.5 * candidates.widths[:, None] * candidates.baselines
+    return frames_from_axes(origins, candidates.baselines, candidates.approaches)
+
+
+def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray, fraction: float = CONTACT_FRACTIONS[0]) -> np.ndarray:
+    """T_world_base (K, 4, 4) = T_world_tcp @ Trans(0, 0, -gripper.tcp_offset(depths, fraction))."""
+    offsets = gripper.tcp_offset(depths, fraction)
+    T_tcp_base = np.repeat(translation()[None], len(offsets), axis=0)
+    T_tcp_base[:, 2, 3] = -offsets
+    return T_world_tcp @ T_tcp_base
+
+
+def _not_near_kept(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options: PlanOptions) -> np.ndarray:
+    """(M,) bool: which of M grasps (TCP positions t (M, 3), approaches a (M, 3)) duplicate none of the kept ones."""
+    if not kept_t:
+        return np.ones(len(t), dtype=bool)
+    kt, ka = np.asarray(kept_t), np.asarray(kept_a)
+    near = np.linalg.norm(t[:, None, :] - kt[None], axis=2) < options.nms_distance
+    similar = a @ ka.T > np.cos(options.nms_angle)
+    return ~np.any(near & similar, axis=1)
+
+
+def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, options: PlanOptions) -> bool:
+    """Whether the target's observed points, moved by T_target, hit the scene without the target.
+
+    Target points already touching the rest of the scene at the start (where it rests on the table or
+    leans on a neighbour) are left out: after a planar move they touch the support again by design."""
+    target = scene.points_world[scene.target_mask].astype(np.float64)
+    others = scene.points_world[~scene.target_mask]
+    if len(target):  # only points near the target's bounding box can be within resting_clearance of it
+        lo, hi = target.min(axis=0) - options.resting_clearance, target.max(axis=0) + options.resting_clearance
+        others = others[np.all((others >= lo) & (others <= hi), axis=1)].astype(np.float64)
+    if len(others):
+        dist, _ = kdtree(others).query(target, k=1, distance_upper_bound=options.resting_clearance)
+        target = target[~np.isfinite(dist)]
+    moved = target @ T_target[:3, :3].T + T_target[:3, 3]
+    hit, _ = goal_model.points_in_collision(moved)
+    return bool(hit)
+
+
+def _encode_goal(scene: Scene, T_target: np.ndarray, checker: CollisionChecker, options: PlanOptions) -> tuple[SceneCollisionModel, bool]:
+    """The goal scene (the start's without the target) encoded by checker, and whether the target itself,
+    moved by T_target, hits it (_target_collides_at_goal): neither needs the candidates."""
+    model = checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
+    return model, _target_collides_at_goal(scene, T_target, model, options)
+
+
+def _first_free_insertion(
+    idx, T_tcp, T_base, T_goal_base, T_target, openings, depths, gripper, start_model, goal_model, start_score, goal_score, rejected
+) -> np.ndarray:
+    """Collision-check candidates idx at each insertion of CONTACT_FRACTIONS in turn; a candidate keeps the
+    first one free at start and goal (T_base, T_goal_base and the scores are updated in place).
+    Returns (len(idx),) bool free; counts the rest by the check that failed at their last insertion."""
+    pending = np.ones(len(idx), dtype=bool)
+    cause = np.zeros(len(idx), dtype=np.int8)  # 1: start collision, 2: goal collision
+    for fraction in CONTACT_FRACTIONS if len(idx) else ():
+        rows = np.flatnonzero(pending)
+        sub = idx[rows]
+        if fraction != CONTACT_FRACTIONS[0]:
+            T_base[sub] = base_poses(T_tcp[sub], gripper, depths[sub], fraction)
+            T_goal_base[sub] = T_target @ T_base[sub]
+        ok = np.ones(len(sub), dtype=bool)
+        if start_model is not None:
+            res = start_model.check(T_base[sub], gripper, openings[sub])
+            start_score[sub] = res.score
+            cause[rows[res.in_collision]] = 1
+            ok &= ~res.in_collision
+        if goal_model is not None and ok.any():
+            res = goal_model.check(T_goal_base[sub[ok]], gripper, openings[sub[ok]])
+            goal_score[sub[ok]] = res.score
+            cause[rows[ok][res.in_collision]] = 2
+            ok[np.flatnonzero(ok)[res.in_collision]] = False
+        pending[rows[ok]] = False
+        if not pending.any():
+            break
+    rejected["start_collision"] += int((pending & (cause == 1)).sum())
+    rejected["goal_collision"] += int((pending & (cause == 2)).sum())
+    return ~pending
+
+
+def plan_grasps(
+    scene: Scene,
+    T_target: np.ndarray,
+    gripper: GripperSpec,
+    generator: GraspGenerator,
+    checker: CollisionChecker | None,
+    options: PlanOptions = PlanOptions(),
+) -> PlanResult:
+    """Plan grasps of scene's target for `gripper`, feasible at the start and after T_target (4, 4, world).
+
+    Raises InvalidInput for a non-rigid T_target or an invalid gripper.
+    """
+    T_target = check_rigid(T_target, "target_transform")
+    gripper.validate("gripper")
+    if options.max_grasps < 1:
+        raise InvalidInput("options.max_grasps", f"must be >= 1, got {options.max_grasps}", "INVALID_VALUE")
+    check_start = options.check_start and checker is not None
+    check_goal = options.check_goal and checker is not None
+    timings: dict[str, float] = {}
+    rejected = dict.fromkeys(REJECTION_STAGES, 0)
+
+    # A target left where it is: the goal pose is the start pose, and the goal scene (the start's without the
+    # target) holds nothing the start check did not see, so a start check decides the goal too.
+    goal_is_start = check_start and np.allclose(T_target, np.eye(4), rtol=0.0, atol=1e-9)
+    # The scenes are encoded on a worker thread while the backend proposes candidates: neither needs the
+    # other, and the backends' numpy / scipy stages leave a core that the encoder's torch ops take up.
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gacgn-encode")
+    try:
+        start_future = pool.submit(checker.encode, scene.points_world, scene.camera_position_world) if check_start else None
+        goal_future = pool.submit(_encode_goal, scene, T_target, checker, options) if check_goal and not goal_is_start else None
+        t0 = time.perf_counter()
+        cands = generator.generate(scene, gripper, np.random.default_rng(options.seed))
+        timings["candidates"] = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        start_model = start_future.result() if start_future is not None else None
+        goal_model, target_hits_goal = goal_future.result() if goal_future is not None else (None, False)
+        timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+    rejected["candidates"] = len(cands)
+
+    t0 = time.perf_counter()
+    for stage, keep in (
+        ("not_on_target", lambda c: scene.target_mask[c.contact_indices]),
+        ("width", lambda c: (c.widths >= gripper.min_width) & (c.widths <= gripper.max_width - options.width_margin)),
+        ("depth", lambda c: c.depths <= gripper.finger_depth),
+        ("score", lambda c: c.scores >= options.score_threshold),
+    ):
+        mask = keep(cands)
+        rejected[stage] = int((~mask).sum())
+        cands = cands.subset(mask)
+    cands = cands.subset(np.argsort(-cands.scores, kind="stable"))
+    T_tcp = grasp_frames(cands)
+    T_base = base_poses(T_tcp, gripper, cands.depths)
+    T_goal_base = T_target @ T_base
+    openings = np.where(
+        cands.width_verified, np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin), gripper.max_width
+    )
+    if cands.openings is not None:
+        suggested = np.clip(cands.openings, cands.widths, gripper.max_width)
+        openings = np.where(np.isfinite(suggested), suggested, openings)
+    timings["filter"] = 1e3 * (time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    if target_hits_goal and len(cands):
+        # The object itself would hit the scene at its goal: no grasp can make this move.
+        rejected["goal_collision"] += len(cands)
+        cands = cands.subset(np.zeros(0, dtype=np.int64))
+        T_tcp, T_base, T_goal_base, openings = T_tcp[:0], T_base[:0], T_goal_base[:0], openings[:0]
+    kept: list[int] = []
+    kept_t: list[np.ndarray] = []
+    kept_a: list[np.ndarray] = []
+    start_score = np.zeros(len(cands), np.float32)
+    goal_score = np.zeros(len(cands), np.float32)
+    position, batch_size = 0, max(1, options.collision_batch)
+    while position < len(cands) and len(kept) < options.max_grasps:
+        batch = np.arange(position, min(position + batch_size, len(cands)))
+        position, batch_size = batch[-1] + 1, 2 * batch_size
+        idx = batch[_not_near_kept(T_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
+        rejected["duplicate"] += len(batch) - len(idx)
+        free = _first_free_insertion(idx, T_tcp, T_base, T_goal_base, T_target, openings, cands.depths, gripper,
+                                     start_model, goal_model, start_score, goal_score, rejected)
+        for i in idx[free]:
+            if len(kept) >= options.max_grasps:
+                rejected["truncated"] += 1
+            elif _not_near_kept(T_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
+                kept.append(int(i))
+                kept_t.append(T_tcp[i, :3, 3])
+                kept_a.append(cands.approaches[i])
+            else:
+                rejected["duplicate"] += 1
+    rejected["truncated"] += int(len(cands) - position)
+    timings["collision"] = 1e3 * (time.perf_counter() - t0)
+
+    k = np.asarray(kept, dtype=np.int64)
+    grasps = PlannedGrasps(
+        T_world_tcp=T_tcp[k],
+        T_world_base=T_base[k],
+        T_goal_tcp=T_target @ T_tcp[k],
+        T_goal_base=T_goal_base[k],
+        contacts=cands.contacts[k],
+        widths=cands.widths[k],
+        depths=cands.depths[k],
+        openings=openings[k],
+        scores=cands.scores[k],
+        width_verified=cands.width_verified[k],
+        start_score=start_score[k],
+        goal_score=start_score[k] if check_goal and goal_is_start else goal_score[k],
+    )
+    return PlanResult(grasps, check_start, check_goal, rejected, timings)

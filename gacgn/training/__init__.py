@@ -1,0 +1,1 @@
+"""Training the networks (gacgn-train). Imports every layer below it."""

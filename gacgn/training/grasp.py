@@ -1,0 +1,397 @@
+"""Training and validation of the GACGN grasp network on a generated dataset.
+
+Per sample (camera frame): augmentation (a roll about the optical axis, which keeps what the camera
+sees consistent with a single view; Gaussian jitter; point dropout), the network's sampling and
+grouping, and the labels of the num_contacts prediction points: positive, baseline, width, and
+finger depth per approach bin (re-binned from the dataset's world-frame bins to the network's).
+
+Losses: confidence BCE averaged over the top-k hardest points (Contact-GraspNet); on positives,
+1 - cos for the baseline, cross-entropy against two-hot width bins (smooth L1 in cm for networks
+with one regressed width), multi-label BCE over the approach bins, smooth L1 (in cm) for the depth
+of each valid bin.
+
+A run can start from another run's weights (`init_from`): every tensor whose name and shape match
+is copied, the rest (e.g. a head whose outputs changed) starts fresh; the optimizer and schedule
+start fresh too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from gacgn.core.grippers import PRESETS
+from gacgn.core.transforms import approach_directions
+from gacgn.data.dataset import load_sample, sample_paths
+from gacgn.data.labels import rebin_approaches
+from gacgn.nets.grasp_network import (
+    FIT_THRESHOLD,
+    GACGN,
+    NetworkConfig,
+    camera_approaches,
+    collate_groupings,
+    group_cloud,
+    width_targets,
+    widths_for_range,
+)
+from gacgn.planning.planner import PlanOptions
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings."""
+
+    batch_size: int = 2
+    learning_rate: float = 1e-3
+    minutes: float = 90.0
+    """Wall-clock budget; training stops at max_steps or here, whichever comes first."""
+    max_steps: int = 100_000
+    topk_negatives: int = 512
+    jitter: float = 0.001
+    dropout: float = 0.2
+    """Up to this fraction of points is dropped (and refilled by duplicates)."""
+    roll: bool = True
+    label_filter: str = ""
+    """"panda": keep only labels the Panda hand can execute (w <= 0.075 m, depth <= 0.046 m per bin)."""
+    seed: int = 0
+    checkpoint_every: int = 200
+    validate_every: int = 600
+    val_samples: int = 40
+    init_from: str = ""
+    """Weights or checkpoint file to start a new run from (matching tensors only); ignored on resume."""
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def restrict_to_gripper(widths: np.ndarray, depths: np.ndarray, max_width: float, finger_depth: float) -> np.ndarray:
+    """depths (n, K) with bins the gripper cannot execute set to NaN (rows too wide: all NaN)."""
+    out = np.where(depths <= finger_depth, depths, np.nan)
+    out[widths > max_width] = np.nan
+    return out
+
+
+@dataclass
+class Batch:
+    xyz: torch.Tensor
+    grouping: object
+    positive: torch.Tensor
+    baseline: torch.Tensor
+    width: torch.Tensor
+    depth: torch.Tensor
+    valid_bins: torch.Tensor
+    segmentation: torch.Tensor
+
+
+def prepare_sample(path: pathlib.Path, net: NetworkConfig, train: TrainConfig, rng: np.random.Generator, augment: bool) -> dict:
+    """Numpy arrays of one sample ready for the network (see the module docstring)."""
+    s = load_sample(path)
+    xyz = s.points.astype(np.float64)
+    positive, b, w, d = s.dense_grasp_labels()
+    seg = s.segmentation.astype(np.int64)
+    K = net.num_approach_bins
+    # Label bins are around the world-frame baseline (orthonormal_basis); express them in the camera frame.
+    R_wc = s.T_world_camera[:3, :3]
+    label_approaches = np.zeros((len(xyz), K, 3))
+    if positive.any():
+        label_approaches[positive] = approach_directions(b[positive] @ R_wc.T, d.shape[1]) @ R_wc
+    R = np.eye(3)
+    if augment and train.roll:
+        angle = rng.uniform(-np.pi, np.pi)
+        R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    xyz = xyz @ R.T
+    b = b @ R.T
+    label_approaches = label_approaches @ R.T
+    if augment:
+        xyz = xyz + np.clip(rng.normal(0.0, train.jitter, xyz.shape), -3 * train.jitter, 3 * train.jitter)
+    n = net.num_points
+    keep = np.arange(len(xyz))
+    if augment and train.dropout > 0:
+        keep = rng.permutation(len(xyz))[: int(len(xyz) * (1.0 - rng.uniform(0.0, train.dropout)))]
+    if len(keep) >= n:
+        keep = rng.choice(keep, n, replace=False)
+    else:
+        keep = np.concatenate([keep, rng.choice(keep, n - len(keep))])
+    xyz, positive, b, w, d, seg, label_approaches = (a[keep] for a in (xyz, positive, b, w, d, seg, label_approaches))
+    centres, groups = group_cloud(xyz.astype(np.float32), net, seed=int(rng.integers(2**31)))
+    c = centres[0]
+    pos, bc, wc = positive[c], b[c], w[c]
+    dc = np.full((len(c), K), np.nan, np.float32)
+    if pos.any():
+        dc[pos] = rebin_approaches(d[c][pos], label_approaches[c][pos], camera_approaches(bc[pos], K))
+        if train.label_filter:
+            g = PRESETS[train.label_filter]
+            dc[pos] = restrict_to_gripper(wc[pos], dc[pos], g.max_width - 0.005, g.finger_depth)
+            pos = pos & np.isfinite(dc).any(axis=1)
+    return {
+        "xyz": xyz.astype(np.float32),
+        "grouping": (centres, groups),
+        "positive": pos,
+        "baseline": bc.astype(np.float32),
+        "width": wc.astype(np.float32),
+        "depth": np.nan_to_num(dc, nan=0.0).astype(np.float32),
+        "valid_bins": np.isfinite(dc),
+        "segmentation": seg[c],
+    }
+
+
+def collate(items: list[dict]) -> Batch:
+    stack = lambda k: torch.from_numpy(np.stack([it[k] for it in items]))  # noqa: E731
+    return Batch(
+        xyz=stack("xyz"),
+        grouping=collate_groupings([it["grouping"] for it in items]),
+        positive=stack("positive"),
+        baseline=stack("baseline"),
+        width=stack("width"),
+        depth=stack("depth"),
+        valid_bins=stack("valid_bins"),
+        segmentation=stack("segmentation"),
+    )
+
+
+def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int, edges: tuple[float, ...] = ()) -> dict[str, torch.Tensor]:
+    """The training losses (scalars); edges: the network's width bins (NetworkConfig.width_edges)."""
+    pos = batch.positive
+    bce = F.binary_cross_entropy_with_logits(out["confidence_logit"], pos.float(), reduction="none")
+    conf = bce.topk(min(topk, bce.shape[1]), dim=1).values.mean() + bce.mean()
+    zero = out["width"].sum() * 0.0
+    if pos.any():
+        cos = (out["baseline"][pos] * batch.baseline[pos]).sum(dim=1)
+        baseline = (1.0 - cos).mean()
+        if "width_logit" in out:
+            target = width_targets(batch.width[pos], edges)
+            width = -(target * F.log_softmax(out["width_logit"][pos], dim=1)).sum(dim=1).mean()
+        else:
+            width = F.smooth_l1_loss(out["width"][pos] / 0.01, batch.width[pos] / 0.01)
+        approach = F.binary_cross_entropy_with_logits(out["approach_logit"][pos], batch.valid_bins[pos].float())
+        valid = batch.valid_bins[pos]
+        depth = F.smooth_l1_loss(out["depth"][pos][valid] / 0.01, batch.depth[pos][valid] / 0.01) if valid.any() else zero
+    else:
+        baseline = width = approach = depth = zero
+    total = conf + baseline + 0.5 * width + approach + 0.5 * depth
+    return {"total": total, "confidence": conf, "baseline": baseline, "width": width, "approach": approach, "depth": depth}
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the precision-recall curve (step-wise), labels bool."""
+    if labels.sum() == 0:
+        return float("nan")
+    order = np.argsort(-scores)
+    hits = labels[order]
+    tp = np.cumsum(hits)
+    precision = tp / np.arange(1, len(hits) + 1)
+    return float((precision * hits).sum() / hits.sum())
+
+
+@torch.no_grad()
+def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train: TrainConfig, device: torch.device, top_k: int = 50) -> dict:
+    """Metrics on held-out samples: contact AP, top-k precision overall and on each visible object
+    (share of the top-k contacts of an object that are label positives, i.e. within 1 cm of a label
+    contact), the baseline's cosine to the label's, width and depth MAE and approach top-1 accuracy
+    end to end (cylinders around the predicted baseline) and given the label's baseline (a point
+    often has several valid baselines, each with its own width), and the Panda's width question end
+    to end (network.widths_for_range over [0, max_width - the planner's margin]): precision and
+    recall of "fits" against the label widths."""
+    model.eval()
+    panda_high = PRESETS["panda"].max_width - PlanOptions().width_margin
+    fit_counts = np.zeros(3)  # predicted and true, predicted, true
+    rng = np.random.default_rng(12345)
+    aps, precisions, object_precisions = [], [], []
+    errors: dict[str, list] = {k: [] for k in ("width", "depth", "top1", "width_given_b", "depth_given_b", "top1_given_b", "baseline_cos")}
+    for path in paths:
+        item = prepare_sample(path, net, train, rng, augment=False)
+        batch = collate([item])
+        xyz, grouping = batch.xyz.to(device), batch.grouping.to(device)
+        out = model(xyz, grouping)
+        score = torch.sigmoid(out["confidence_logit"][0]).cpu().numpy()
+        pos = item["positive"]
+        aps.append(average_precision(score, pos))
+        precisions.append(pos[np.argsort(-score)[:top_k]].mean())
+        for obj in np.unique(item["segmentation"]):
+            on = np.flatnonzero(item["segmentation"] == obj)
+            if obj == 0 or len(on) < top_k or not pos[on].any():
+                continue
+            object_precisions.append(pos[on[np.argsort(-score[on])[:top_k]]].mean())
+        if not pos.any():
+            continue
+        # End to end (cylinders around the predicted baseline) and given the label's baseline.
+        given = model(xyz, grouping, teacher=(batch.baseline.to(device), batch.positive.to(device)))
+        valid = item["valid_bins"][pos]
+        for suffix, result in (("", out), ("_given_b", given)):
+            w = result["width"][0].cpu().numpy()[pos]
+            errors["width" + suffix].append(np.abs(w - item["width"][pos]))
+            d = result["depth"][0].cpu().numpy()[pos]
+            errors["depth" + suffix].append(np.abs(d - item["depth"][pos])[valid])
+            best = result["approach_logit"][0].cpu().numpy()[pos].argmax(axis=1)
+            errors["top1" + suffix].append(valid[np.arange(len(best)), best])
+        errors["baseline_cos"].append((out["baseline"][0].cpu().numpy()[pos] * item["baseline"][pos]).sum(axis=1))
+        prob = torch.softmax(out["width_logit"][0], dim=-1).cpu().numpy()[pos] if "width_logit" in out else None
+        _, fit = widths_for_range(out["width"][0].cpu().numpy()[pos], prob, net.width_edges, 0.0, panda_high)
+        predicted, true = fit >= FIT_THRESHOLD, item["width"][pos] <= panda_high
+        fit_counts += [(predicted & true).sum(), predicted.sum(), true.sum()]
+    model.train()
+    mean = lambda k: float(np.concatenate(errors[k]).mean()) if errors[k] else float("nan")  # noqa: E731
+    return {
+        "samples": len(paths),
+        "contact_ap": float(np.nanmean(aps)) if aps else float("nan"),
+        f"top{top_k}_precision": float(np.mean(precisions)) if precisions else float("nan"),
+        f"object_top{top_k}_precision": float(np.mean(object_precisions)) if object_precisions else float("nan"),
+        "baseline_cos_median": float(np.median(np.concatenate(errors["baseline_cos"]))) if errors["baseline_cos"] else float("nan"),
+        "width_mae_m": mean("width"),
+        "depth_mae_m": mean("depth"),
+        "approach_top1_accuracy": mean("top1"),
+        "width_mae_given_baseline_m": mean("width_given_b"),
+        "depth_mae_given_baseline_m": mean("depth_given_b"),
+        "approach_top1_given_baseline": mean("top1_given_b"),
+        "panda_fit_precision": float(fit_counts[0] / fit_counts[1]) if fit_counts[1] else float("nan"),
+        "panda_fit_recall": float(fit_counts[0] / fit_counts[2]) if fit_counts[2] else float("nan"),
+    }
+
+
+def training_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkConfig(), config: TrainConfig = TrainConfig(), progress: bool = True) -> dict:
+    """Train (or resume from out/checkpoint.pt) and write out/metrics.jsonl, out/loss.png, out/weights.pt, out/validation.json."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    device = training_device()
+    train_paths = sample_paths(data, "train")
+    val_paths = sample_paths(data, "val")[: config.val_samples]
+    if not train_paths:
+        raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
+    model = GACGN(net).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    ckpt_path = out / "checkpoint.pt"
+    step, elapsed = resume(ckpt_path, model, optimizer, device)
+    if step == 0 and config.init_from:
+        initialise_from(pathlib.Path(config.init_from), model)
+    rng = np.random.default_rng([config.seed, step])
+    budget = config.minutes * 60.0
+    metrics_path = out / "metrics.jsonl"
+    bar = tqdm(total=config.max_steps, initial=step, desc="train grasp", disable=not progress)
+    t_start = time.perf_counter() - elapsed
+    while step < config.max_steps and (time.perf_counter() - t_start) < budget:
+        lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
+        picks = rng.choice(len(train_paths), config.batch_size)
+        batch = collate([prepare_sample(train_paths[i], net, config, rng, augment=True) for i in picks])
+        # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
+        teacher = (batch.baseline.to(device), batch.positive.to(device))
+        result = model(batch.xyz.to(device), batch.grouping.to(device), teacher=teacher)
+        parts = losses(result, _to(batch, device), config.topk_negatives, net.width_edges)
+        optimizer.zero_grad()
+        parts["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        optimizer.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{parts['total'].item():.3f}")
+        record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, **{k: float(v.detach()) for k, v in parts.items()}}
+        if step % config.validate_every == 0 and val_paths:
+            record["val"] = validate(model, val_paths, net, config, device)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        if step % config.checkpoint_every == 0:
+            save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+    bar.close()
+    save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+    torch.save({"config": net.as_dict(), "state_dict": model.state_dict()}, out / "weights.pt")
+    val = validate(model, sample_paths(data, "val"), net, config, device) if sample_paths(data, "val") else {}
+    test = validate(model, sample_paths(data, "test"), net, config, device) if sample_paths(data, "test") else {}
+    summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
+    (out / "validation.json").write_text(json.dumps(summary, indent=2))
+    plot_losses(metrics_path, out / "loss.png")
+    return summary
+
+
+def _to(batch: Batch, device: torch.device) -> Batch:
+    return Batch(
+        batch.xyz.to(device), batch.grouping, batch.positive.to(device), batch.baseline.to(device), batch.width.to(device),
+        batch.depth.to(device), batch.valid_bins.to(device), batch.segmentation.to(device),
+    )
+
+
+def initialise_from(path: pathlib.Path, model: torch.nn.Module) -> list[str]:
+    """Copy into model every tensor of a weights file (gacgn-train's weights.pt or a bundled .pt) or a
+    checkpoint whose name and shape match; returns the names left as initialised."""
+    if not path.is_file():
+        raise FileNotFoundError(f"init_from: no weights file at {path}")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    source = blob.get("state_dict", blob.get("model"))
+    if source is None:
+        raise ValueError(f"init_from: {path} holds neither 'state_dict' nor 'model'")
+    own = model.state_dict()
+    matched = {k: v for k, v in source.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(matched, strict=False)
+    return sorted(set(own) - set(matched))
+
+
+def resume(path: pathlib.Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, device: torch.device) -> tuple[int, float]:
+    """Load model and optimizer state from a checkpoint when there is one; returns (step, elapsed seconds)."""
+    if not path.exists():
+        return 0, 0.0
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    return int(ckpt["step"]), float(ckpt["elapsed"])
+
+
+def set_cosine_lr(optimizer: torch.optim.Optimizer, base: float, progress: float) -> float:
+    """Cosine decay over the budget (progress in [0, 1]: the larger of the time and step fractions used),
+    floored at 2 % of base; returns the rate."""
+    lr = max(base * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))), 0.02 * base)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
+
+
+def save_checkpoint(path: pathlib.Path, model, optimizer, step: int, elapsed: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "elapsed": elapsed}, tmp)
+    tmp.replace(path)
+
+
+GRASP_LOSSES = ("total", "confidence", "baseline", "width", "approach", "depth")
+GRASP_VALIDATION = ("contact_ap", "top50_precision", "object_top50_precision", "approach_top1_accuracy")
+
+
+def plot_losses(
+    metrics_path: pathlib.Path, out: pathlib.Path, loss_keys=GRASP_LOSSES, val_keys=GRASP_VALIDATION
+) -> None:
+    """Loss curves (smoothed) and validation metrics from metrics.jsonl."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    steps = np.array([r["step"] for r in rows])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for key in loss_keys:
+        values = np.array([r[key] for r in rows])
+        window = max(1, len(values) // 50)
+        smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+        axes[0].plot(steps[window - 1 :], smooth, label=key)
+    axes[0].set(xlabel="step", ylabel="loss", yscale="log", title="training losses")
+    axes[0].legend()
+    val = [(r["step"], r["val"]) for r in rows if "val" in r]
+    if val:
+        for key in val_keys:
+            axes[1].plot([s for s, _ in val], [v[key] for _, v in val], "o-", label=key)
+        axes[1].set(xlabel="step", title="validation", ylim=(0, 1))
+        axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)

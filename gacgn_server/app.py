@@ -1,0 +1,128 @@
+"""Server assembly: gRPC server with the planner, health and reflection services; warm-up; graceful shutdown."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from concurrent import futures
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+from gacgn_client.pb import grasp_planner_pb2 as pb
+from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from gacgn.core.grippers import PRESETS
+from gacgn.planning.backends import Registry, default_registry
+from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
+from gacgn_server.config import ServerConfig, parse_args
+from gacgn_server.servicer import GraspPlannerServicer
+
+log = logging.getLogger("gacgn.server")
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["GraspPlannerService"].full_name
+
+
+@dataclass
+class RunningServer:
+    """A started server: `port` is the bound port (useful with port 0)."""
+
+    server: grpc.Server
+    port: int
+    servicer: GraspPlannerServicer
+    health: health.HealthServicer
+
+    def set_serving(self, serving: bool) -> None:
+        status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        for name in ("", SERVICE_NAME):
+            self.health.set(name, status)
+
+    def stop(self, grace_s: float) -> threading.Event:
+        """Report NOT_SERVING, refuse new calls and let in-flight ones finish within grace_s."""
+        self.health.enter_graceful_shutdown()
+        return self.server.stop(grace_s)
+
+
+def warm_up(registry: Registry) -> None:
+    """Run one small request through every backend and checker so the first real call is not the slow one."""
+    rng = np.random.default_rng(0)
+    points = np.concatenate(
+        [rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.0], (2000, 3)), rng.uniform([-0.02, -0.02, 0.0], [0.02, 0.02, 0.05], (500, 3))]
+    ).astype(np.float32)
+    mask = np.arange(len(points)) >= 2000
+    scene = Scene.create(points, mask, np.array([0.3, 0.0, 0.5]))
+    for generator in registry.backends.values():
+        for checker in registry.checkers.values():
+            plan_grasps(scene, np.eye(4), PRESETS["panda"], generator, checker, PlanOptions(max_grasps=4))
+
+
+def create_server(config: ServerConfig, registry: Registry | None = None, ready: bool = True) -> RunningServer:
+    """Build and start a server on config.host:config.port.
+
+    registry: backends and checkers (default: default_registry(config.backend, config.collision_checker)).
+    ready: warm up (when config.warmup) and report SERVING before returning; with False the
+    caller does that via `mark_ready`.
+    """
+    if registry is None:
+        registry = default_registry(config.backend, config.collision_checker, config.weights)
+    servicer = GraspPlannerServicer(registry, config)
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="gacgn-rpc"),
+        options=[
+            ("grpc.max_receive_message_length", config.max_message_bytes),
+            ("grpc.max_send_message_length", config.max_message_bytes),
+        ],
+        maximum_concurrent_rpcs=None,
+    )
+    pb_grpc.add_GraspPlannerServiceServicer_to_server(servicer, server)
+    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+    )
+    port = server.add_insecure_port(f"{config.host}:{config.port}")
+    if port == 0:
+        raise RuntimeError(f"could not bind {config.host}:{config.port}")
+    running = RunningServer(server, port, servicer, health_servicer)
+    running.set_serving(False)
+    server.start()
+    if ready:
+        mark_ready(running, config)
+    return running
+
+
+def mark_ready(running: RunningServer, config: ServerConfig) -> None:
+    """Warm up when configured, then accept planner calls and report SERVING."""
+    if config.warmup:
+        t0 = time.perf_counter()
+        warm_up(running.servicer.registry)
+        log.info("warm-up done in %.0f ms", 1e3 * (time.perf_counter() - t0))
+    running.servicer.ready.set()
+    running.set_serving(True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point `gacgn-server`."""
+    config = parse_args(argv)
+    logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    running = create_server(config, ready=False)
+    registry = running.servicer.registry
+    log.info("listening on %s:%d (backend=%s, checker=%s)", config.host, running.port, registry.default_backend, registry.default_checker)
+    stopped = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("received %s: draining in-flight calls for up to %.1f s", signal.Signals(signum).name, config.grace_s)
+        running.stop(config.grace_s).wait()
+        stopped.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    mark_ready(running, config)
+    log.info("SERVING")
+    while not stopped.wait(0.5):
+        pass
+    log.info("stopped")
+    return 0

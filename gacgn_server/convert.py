@@ -1,0 +1,231 @@
+"""Decoding of gacgn.v1 requests into library objects and encoding of results, with the server's limits.
+
+Field names in errors are the proto's dotted paths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gacgn_client import codec
+from gacgn_client.pb import grasp_planner_pb2 as pb
+
+from gacgn.core.errors import InvalidInput
+from gacgn.core.gripper_mesh import BodyMesh
+from gacgn.core.grippers import GripperSpec, preset
+from gacgn.core.transforms import check_rigid, check_rigid_batch, transform_points
+from gacgn.planning.collision import CollisionResult
+from gacgn.planning.planner import PlanOptions, PlanResult, Scene
+from gacgn_server.config import ServerConfig
+from gacgn_server.errors import LimitExceeded
+
+_POINT_DTYPES = (pb.DATA_TYPE_FLOAT32, pb.DATA_TYPE_FLOAT64)
+_MASK_DTYPES = (pb.DATA_TYPE_BOOL, pb.DATA_TYPE_UINT8)
+DEFAULT_MAX_GRASPS = 20
+
+
+@dataclass(frozen=True)
+class ProposeCall:
+    """A decoded ProposeGrasps request."""
+
+    scene: Scene
+    T_target: np.ndarray
+    gripper: GripperSpec
+    options: PlanOptions
+    backend: str
+    collision_checker: str
+
+
+@dataclass(frozen=True)
+class CollisionCall:
+    """A decoded CheckCollision request: world-frame points (M, 3) without the ignored ones, poses (K, 4, 4)."""
+
+    points_world: np.ndarray
+    camera_position_world: np.ndarray
+    gripper: GripperSpec
+    T_world_base: np.ndarray
+    opening: float
+    collision_checker: str
+
+
+def _require(message, name: str) -> None:
+    if not message.HasField(name):
+        raise InvalidInput(name, "is required", "MISSING_FIELD")
+
+
+def decode_gripper(gripper: pb.Gripper) -> GripperSpec:
+    """Resolve a preset name or validate an explicit GripperSpec."""
+    kind = gripper.WhichOneof("gripper")
+    if kind is None:
+        raise InvalidInput("gripper", "set either gripper.preset or gripper.spec", "MISSING_FIELD")
+    if kind == "preset":
+        return preset(gripper.preset, "gripper.preset")
+    spec = gripper.spec
+    values = {name: float(getattr(spec, name)) for name in codec.GRIPPER_FIELDS}
+    body = None
+    if spec.HasField("body_mesh"):
+        body = BodyMesh.create(*codec.decode_mesh(spec.body_mesh, "gripper.spec.body_mesh"), "gripper.spec.body_mesh")
+    return GripperSpec(name=spec.name or "custom", **values, body_mesh=body).validate("gripper.spec")
+
+
+def encode_gripper(gripper: GripperSpec) -> pb.GripperSpec:
+    message = pb.GripperSpec(**gripper.as_dict())
+    if gripper.body_mesh is not None:
+        message.body_mesh.CopyFrom(codec.encode_mesh(gripper.body_mesh.vertices, gripper.body_mesh.faces))
+    return message
+
+
+def _decode_cloud(request, config: ServerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame points (N, 3) float32 and camera position (3,) from points / points_frame / camera_pose."""
+    _require(request, "points")
+    shape = list(request.points.shape)
+    if len(shape) == 2 and shape[0] > config.max_points:
+        raise LimitExceeded("points", f"{shape[0]} points exceed the server limit of {config.max_points}", "TOO_MANY_POINTS")
+    points = codec.decode_tensor(request.points, "points", shape=(None, 3), dtypes=_POINT_DTYPES, finite=True)
+    if len(points) == 0:
+        raise InvalidInput("points", "is empty (N = 0)", "EMPTY_CLOUD")
+    T_world_camera = None
+    if request.HasField("camera_pose"):
+        T_world_camera = check_rigid(codec.decode_transform(request.camera_pose, "camera_pose"), "camera_pose")
+    frame = request.points_frame
+    if frame == pb.POINTS_FRAME_WORLD:
+        if T_world_camera is None:
+            raise InvalidInput("camera_pose", "is required when points_frame is POINTS_FRAME_WORLD", "MISSING_FIELD")
+        points_world = points.astype(np.float32)
+    elif frame in (pb.POINTS_FRAME_UNSPECIFIED, pb.POINTS_FRAME_CAMERA):
+        if T_world_camera is None:
+            T_world_camera = np.eye(4)
+        points_world = transform_points(T_world_camera, points.astype(np.float64)).astype(np.float32)
+    else:
+        raise InvalidInput("points_frame", f"unknown value {frame}", "INVALID_ENUM")
+    return points_world, T_world_camera[:3, 3].copy()
+
+
+def _decode_mask(tensor: pb.Tensor, field: str, num_points: int) -> np.ndarray:
+    mask = codec.decode_tensor(tensor, field, dtypes=_MASK_DTYPES)
+    if mask.ndim != 1 or len(mask) != num_points:
+        raise InvalidInput(
+            field, f"shape {mask.shape} does not match the {num_points} points (expected ({num_points},))",
+            "MASK_LENGTH_MISMATCH",
+        )
+    return mask.astype(bool)
+
+
+_CHECKS = {
+    pb.COLLISION_CHECKS_UNSPECIFIED: (True, True),
+    pb.COLLISION_CHECKS_START_AND_GOAL: (True, True),
+    pb.COLLISION_CHECKS_START: (True, False),
+    pb.COLLISION_CHECKS_GOAL: (False, True),
+    pb.COLLISION_CHECKS_NONE: (False, False),
+}
+
+
+def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> ProposeCall:
+    """Validate and decode a ProposeGraspsRequest. Raises InvalidInput, codec.CodecError or LimitExceeded."""
+    points_world, camera_position = _decode_cloud(request, config)
+    _require(request, "target_mask")
+    mask = _decode_mask(request.target_mask, "target_mask", len(points_world))
+    if not mask.any():
+        raise InvalidInput("target_mask", "selects no points", "EMPTY_MASK")
+    T_target = np.eye(4)
+    if request.HasField("target_transform"):
+        T_target = check_rigid(codec.decode_transform(request.target_transform, "target_transform"), "target_transform")
+    _require(request, "gripper")
+    gripper = decode_gripper(request.gripper)
+    opts = request.options
+    max_grasps = opts.max_grasps or DEFAULT_MAX_GRASPS
+    if max_grasps > config.max_grasps:
+        raise LimitExceeded(
+            "options.max_grasps", f"{max_grasps} exceeds the server limit of {config.max_grasps}", "TOO_MANY_GRASPS"
+        )
+    if not np.isfinite(opts.score_threshold) or not 0.0 <= opts.score_threshold <= 1.0:
+        raise InvalidInput("options.score_threshold", f"must lie in [0, 1], got {opts.score_threshold}", "INVALID_VALUE")
+    if opts.collision_checks not in _CHECKS:
+        raise InvalidInput("options.collision_checks", f"unknown value {opts.collision_checks}", "INVALID_ENUM")
+    check_start, check_goal = _CHECKS[opts.collision_checks]
+    options = PlanOptions(
+        max_grasps=max_grasps,
+        score_threshold=float(opts.score_threshold),
+        check_start=check_start,
+        check_goal=check_goal,
+        seed=int(opts.seed) if opts.HasField("seed") else 0,
+    )
+    return ProposeCall(
+        scene=Scene(points_world, camera_position, mask),
+        T_target=T_target,
+        gripper=gripper,
+        options=options,
+        backend=request.backend,
+        collision_checker=opts.collision_checker,
+    )
+
+
+def decode_check(request: pb.CheckCollisionRequest, config: ServerConfig) -> CollisionCall:
+    """Validate and decode a CheckCollisionRequest."""
+    points_world, camera_position = _decode_cloud(request, config)
+    if request.HasField("ignore_mask"):
+        points_world = points_world[~_decode_mask(request.ignore_mask, "ignore_mask", len(points_world))]
+    _require(request, "gripper")
+    gripper = decode_gripper(request.gripper)
+    _require(request, "poses")
+    shape = list(request.poses.shape)
+    if len(shape) == 3 and shape[0] > config.max_poses:
+        raise LimitExceeded("poses", f"{shape[0]} poses exceed the server limit of {config.max_poses}", "TOO_MANY_POSES")
+    poses = codec.decode_tensor(request.poses, "poses", shape=(None, 4, 4), dtypes=_POINT_DTYPES, finite=True)
+    poses = check_rigid_batch(poses, "poses")
+    opening = float(request.opening_width) or gripper.max_width
+    if not gripper.min_width <= opening <= gripper.max_width:
+        raise InvalidInput(
+            "opening_width",
+            f"{opening} m is outside the gripper's [{gripper.min_width}, {gripper.max_width}] m",
+            "OPENING_OUT_OF_RANGE",
+        )
+    return CollisionCall(points_world, camera_position, gripper, poses, opening, request.collision_checker)
+
+
+def _collision(checked: bool, score: float) -> pb.CollisionResult:
+    if not checked:
+        return pb.CollisionResult(status=pb.COLLISION_STATUS_NOT_CHECKED)
+    return pb.CollisionResult(status=pb.COLLISION_STATUS_FREE, score=float(score))
+
+
+def encode_propose(result: PlanResult, call: ProposeCall, backend: str, checker: str, request_id: str) -> pb.ProposeGraspsResponse:
+    """Build the ProposeGraspsResponse of a plan (returned grasps are collision-free where checked)."""
+    g = result.grasps
+    grasps = [
+        pb.Grasp(
+            grasp_pose=codec.encode_transform(g.T_world_tcp[i]),
+            base_pose=codec.encode_transform(g.T_world_base[i]),
+            contact_point=codec.encode_vector(g.contacts[i]),
+            width=float(g.widths[i]),
+            finger_depth=float(g.depths[i]),
+            score=float(g.scores[i]),
+            start_collision=_collision(result.start_checked, g.start_score[i]),
+            goal_collision=_collision(result.goal_checked, g.goal_score[i]),
+            goal_grasp_pose=codec.encode_transform(g.T_goal_tcp[i]),
+            goal_base_pose=codec.encode_transform(g.T_goal_base[i]),
+            opening_width=float(g.openings[i]),
+            width_verified=bool(g.width_verified[i]),
+        )
+        for i in range(len(g))
+    ]
+    return pb.ProposeGraspsResponse(
+        grasps=grasps,
+        timings=[pb.StageTiming(stage=k, milliseconds=v) for k, v in result.timings_ms.items()],
+        rejected=pb.RejectionCounts(**result.rejected),
+        backend=backend,
+        collision_checker=checker if (result.start_checked or result.goal_checked) else "",
+        request_id=request_id,
+        gripper=encode_gripper(call.gripper),
+    )
+
+
+def encode_check(result: CollisionResult, checker: str, request_id: str, timings: dict[str, float]) -> pb.CheckCollisionResponse:
+    return pb.CheckCollisionResponse(
+        in_collision=result.in_collision.tolist(),
+        scores=result.score.tolist(),
+        collision_checker=checker,
+        request_id=request_id,
+        timings=[pb.StageTiming(stage=k, milliseconds=v) for k, v in timings.items()],
+    )

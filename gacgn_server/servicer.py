@@ -1,0 +1,131 @@
+"""GraspPlannerService: decode -> call the gacgn planner -> encode, with one log line and one status mapping per call."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from typing import TypeVar
+
+import grpc
+from gacgn_client.codec import CodecError
+from gacgn_client.pb import grasp_planner_pb2 as pb
+from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
+
+import gacgn
+from gacgn.core.errors import InvalidInput
+from gacgn.core.grippers import PRESETS
+from gacgn.planning.backends import Registry
+from gacgn.planning.planner import plan_grasps
+from gacgn_server import convert
+from gacgn_server.config import ServerConfig
+from gacgn_server.errors import LimitExceeded, NotReady, build_status
+
+log = logging.getLogger("gacgn.server")
+Response = TypeVar("Response")
+
+
+class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
+    """The gRPC servicer. `ready` is set once models are loaded and warmed up."""
+
+    def __init__(self, registry: Registry, config: ServerConfig) -> None:
+        self.registry = registry
+        self.config = config
+        self.ready = threading.Event()
+
+    def _call(self, method: str, context: grpc.ServicerContext, body: Callable[[str], Response]) -> Response:
+        request_id = uuid.uuid4().hex[:16]
+        start = time.perf_counter()
+        status = None
+        note = ""
+        log.debug("%s request_id=%s started peer=%s", method, request_id, context.peer())
+        try:
+            if not self.ready.is_set():
+                raise NotReady("the server is loading its models; retry shortly")
+            response = body(request_id)
+        except (InvalidInput, CodecError) as e:
+            status = build_status(grpc.StatusCode.INVALID_ARGUMENT, str(e), e.reason, request_id, e.field)
+        except LimitExceeded as e:
+            status = build_status(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e), e.reason, request_id, e.field)
+        except NotReady as e:
+            status = build_status(grpc.StatusCode.UNAVAILABLE, str(e), "NOT_READY", request_id)
+        except Exception as e:  # noqa: BLE001 - any bug becomes INTERNAL, never UNKNOWN
+            log.exception("%s request_id=%s failed", method, request_id)
+            message = f"internal error ({type(e).__name__}); request_id={request_id}"
+            status = build_status(grpc.StatusCode.INTERNAL, message, "INTERNAL", request_id)
+        latency = 1e3 * (time.perf_counter() - start)
+        if status is None:
+            log.info("%s request_id=%s code=OK latency_ms=%.1f peer=%s", method, request_id, latency, context.peer())
+            return response
+        note = status.details.replace("\n", " ")
+        log.info(
+            "%s request_id=%s code=%s latency_ms=%.1f peer=%s error=%r",
+            method, request_id, status.code.name, latency, context.peer(), note,
+        )
+        context.abort_with_status(status)
+        raise AssertionError("abort_with_status returned")  # pragma: no cover
+
+    def ProposeGrasps(self, request: pb.ProposeGraspsRequest, context: grpc.ServicerContext) -> pb.ProposeGraspsResponse:
+        def body(request_id: str) -> pb.ProposeGraspsResponse:
+            t0 = time.perf_counter()
+            call = convert.decode_propose(request, self.config)
+            generator = self.registry.backend(call.backend, "backend")
+            checks = call.options.check_start or call.options.check_goal
+            checker = self.registry.checker(call.collision_checker, "options.collision_checker") if checks else None
+            decode_ms = 1e3 * (time.perf_counter() - t0)
+            result = plan_grasps(call.scene, call.T_target, call.gripper, generator, checker, call.options)
+            t0 = time.perf_counter()
+            result.timings_ms = {"decode": decode_ms, **result.timings_ms}
+            response = convert.encode_propose(
+                result, call, generator.name, checker.name if checker else "", request_id
+            )
+            response.timings.add(stage="encode", milliseconds=1e3 * (time.perf_counter() - t0))
+            return response
+
+        return self._call("ProposeGrasps", context, body)
+
+    def CheckCollision(self, request: pb.CheckCollisionRequest, context: grpc.ServicerContext) -> pb.CheckCollisionResponse:
+        def body(request_id: str) -> pb.CheckCollisionResponse:
+            t0 = time.perf_counter()
+            call = convert.decode_check(request, self.config)
+            checker = self.registry.checker(call.collision_checker, "collision_checker")
+            t1 = time.perf_counter()
+            model = checker.encode(call.points_world, call.camera_position_world)
+            t2 = time.perf_counter()
+            result = model.check(call.T_world_base, call.gripper, call.opening)
+            t3 = time.perf_counter()
+            timings = {"decode": 1e3 * (t1 - t0), "encode_scene": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)}
+            return convert.encode_check(result, checker.name, request_id, timings)
+
+        return self._call("CheckCollision", context, body)
+
+    def GetServerInfo(self, request: pb.GetServerInfoRequest, context: grpc.ServicerContext) -> pb.GetServerInfoResponse:
+        def body(request_id: str) -> pb.GetServerInfoResponse:
+            reg = self.registry
+            return pb.GetServerInfoResponse(
+                version=gacgn.__version__,
+                backends=[
+                    pb.Component(name=n, description=b.description, is_default=n == reg.default_backend)
+                    for n, b in reg.backends.items()
+                ],
+                collision_checkers=[
+                    pb.Component(name=n, description=c.description, is_default=n == reg.default_checker)
+                    for n, c in reg.checkers.items()
+                ],
+                models=[
+                    pb.ModelInfo(name=m.name, version=m.version, sha256=m.sha256)
+                    for component in (*reg.backends.values(), *reg.checkers.values())
+                    for m in getattr(component, "models", ())
+                ],
+                gripper_presets=[convert.encode_gripper(g) for g in PRESETS.values()],
+                limits=pb.Limits(
+                    max_points=self.config.max_points,
+                    max_poses=self.config.max_poses,
+                    max_grasps=self.config.max_grasps,
+                    max_message_bytes=self.config.max_message_bytes,
+                ),
+            )
+
+        return self._call("GetServerInfo", context, body)

@@ -1,0 +1,177 @@
+"""`gacgn-sim-eval`: run the pick-and-place benchmark against a server and write its report.
+
+  gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
+                     [--workers N] [--seed S] [--quick] [--objects DIR [--objects DIR2]] [--object-scale S]
+  gacgn-sim-eval report [--out runs/sim_eval] [--allow-mixed]
+  gacgn-sim-eval compare --before DIR --after DIR --output FILE [--trials 60]
+  gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
+
+Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
+the same --out resumes: finished trials are kept and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import shlex
+import socket
+import subprocess
+import sys
+import time
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from gacgn_sim_eval.methods import METHODS
+from gacgn_sim_eval.report import MixedVersions, write_report
+from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
+
+
+def start_server() -> tuple[subprocess.Popen, str]:
+    """A gacgn-server on a free loopback port, once it reports SERVING."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    exe = pathlib.Path(sys.executable).with_name("gacgn-server")
+    proc = subprocess.Popen([str(exe), "--host", "127.0.0.1", "--port", str(port), "--log-level", "WARNING"])
+    target = f"127.0.0.1:{port}"
+    with grpc.insecure_channel(target) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        for _ in range(600):
+            try:
+                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status == health_pb2.HealthCheckResponse.SERVING:
+                    return proc, target
+            except grpc.RpcError:
+                pass
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("gacgn-server did not become SERVING")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="gacgn-sim-eval", description="PyBullet pick-and-place benchmark")
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run or resume the benchmark")
+    r.add_argument("--server", default="", help="HOST:PORT of a running server (default: start one)")
+    r.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
+    r.add_argument("--trials", type=int, default=BenchmarkConfig().trials, help="trials per cell")
+    r.add_argument("--grippers", default=",".join(GRIPPERS))
+    r.add_argument("--methods", default=",".join(METHODS))
+    r.add_argument("--workers", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
+    r.add_argument("--objects", type=pathlib.Path, action="append", default=[],
+                   help="a folder of .obj / .stl / .ply meshes to draw the scenes' objects from (repeatable)")
+    r.add_argument("--object-scale", type=float, default=1.0, help="metres per mesh unit of --objects (0.001 for millimetres)")
+    r.add_argument("--allow-mixed", action="store_true", help="report records of several versions in one table (the header says so)")
+    r.add_argument("--quiet", action="store_true")
+    rep = sub.add_parser("report", help="write report.md and the charts from trials.jsonl")
+    rep.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"))
+    rep.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
+    rep.add_argument("--allow-mixed", action="store_true", help="report records of several versions in one table (the header says so)")
+    cmp = sub.add_parser("compare", help="two runs on the same scenes side by side (e.g. before and after a change)")
+    cmp.add_argument("--before", type=pathlib.Path, required=True, help="a run folder or its trials.jsonl")
+    cmp.add_argument("--after", type=pathlib.Path, required=True, help="a run folder or its trials.jsonl")
+    cmp.add_argument("--trials", type=int, default=BenchmarkConfig().trials)
+    cmp.add_argument("--output", type=pathlib.Path, required=True, help="the markdown file to write")
+    t = sub.add_parser("trial", help="run one trial in this process, to watch it (--gui) or record it (--gif)")
+    t.add_argument("--server", default="", help="HOST:PORT of a running server (default: start one)")
+    t.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/sim_eval"), help="its cache/ is shared with run")
+    t.add_argument("--index", type=int, default=0, help="trial number (the same scene as in run)")
+    t.add_argument("--gripper", default=GRIPPERS[0], choices=GRIPPERS)
+    t.add_argument("--method", default="gacgn", choices=list(METHODS))
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
+    t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
+    t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")
+    args = parser.parse_args(argv)
+    command = "gacgn-sim-eval " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    if args.command == "report":
+        config = dataclasses.replace(BenchmarkConfig(), trials=args.trials)
+        try:
+            report = write_report(args.out, read_records(args.out / "trials.jsonl"), config, command, allow_mixed=args.allow_mixed)
+        except MixedVersions as e:
+            parser.error(str(e))
+        print(f"wrote {report}")
+        return 0
+    if args.command == "compare":
+        from gacgn_sim_eval.report import write_comparison
+
+        def records(p: pathlib.Path) -> list[dict]:
+            return read_records(p / "trials.jsonl" if p.is_dir() else p)
+
+        print(f"wrote {write_comparison(records(args.before), records(args.after), args.trials, args.output, command)}")
+        return 0
+    if args.command == "trial":
+        return _trial(args, parser)
+    unknown = set(args.methods.split(",")) - set(METHODS)
+    if unknown:
+        parser.error(f"unknown methods {sorted(unknown)}; known: {list(METHODS)}")
+    config = dataclasses.replace(
+        BenchmarkConfig(),
+        trials=2 if args.quick else args.trials,
+        grippers=tuple(args.grippers.split(",")),
+        methods=tuple(args.methods.split(",")),
+        workers=args.workers,
+        seed=args.seed,
+        proposals=20 if args.quick else BenchmarkConfig().proposals,
+        objects=tuple(str(d) for d in args.objects),
+        object_scale=args.object_scale,
+    )
+    for d in args.objects:
+        if not d.is_dir():
+            parser.error(f"--objects {d}: not a folder")
+    if args.object_scale <= 0:
+        parser.error(f"--object-scale must be > 0, got {args.object_scale}")
+    proc = None
+    server = args.server
+    if not server:
+        proc, server = start_server()
+    try:
+        t0 = time.perf_counter()
+        records = run(server, args.out, config, progress=not args.quiet, command=command)
+        try:
+            report = write_report(args.out, records, config, command, allow_mixed=args.allow_mixed)
+        except MixedVersions as e:
+            parser.error(str(e))
+        print(f"{len(records)} records in {args.out / 'trials.jsonl'}; {time.perf_counter() - t0:.0f} s; wrote {report}")
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(30)
+    return 0
+
+
+def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import json
+    import os
+
+    from gacgn_sim_eval.runner import watch_trial
+
+    if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
+        parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")
+    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed)
+    proc = None
+    server = args.server
+    if not server:
+        proc, server = start_server()
+    try:
+        record = watch_trial(server, args.out, config, args.index, args.gripper, args.method, gif=args.gif, gui=args.gui, speed=args.speed)
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(30)
+    grasps = record.get("grasps", [])
+    summary = ("trial", "gripper", "method", "target", "status", "reason", "proposed", "latency_ms", "coverage", "failure", "gif", "gif_frames")
+    print(json.dumps({k: record[k] for k in summary if k in record}))
+    for i, g in enumerate(grasps):
+        twin = ", as its 180 deg twin" if g["flipped"] else ""
+        print(f"grasp {i}: width {g['width']:.3f} m{twin}, " + ("success" if g["success"] else f"failed: {g['failure']} {g['stage']}".rstrip())
+              + (f" ({100 * g['position_error']:.1f} cm, {g['angle_error_deg']:.0f} deg from the goal)" if g["executed"] and g["failure"] in ("", "misplaced") else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Forward and inverse kinematics of the simulated arm's gripper base frame, on pinocchio.
+
+Pinocchio (`pin`) holds the arm's kinematic model, built from the same URDF text the simulator loads
+(gacgn_sim_eval.robot.robot_urdf, the finger joints locked), and gives frame placements, the frame
+Jacobian and the SE(3) log. The solver on top is damped least squares on the 6-D pose error in the
+tip's frame, with each step clamped into the joint limits and a small pull towards the home posture;
+a solve starts from the seed (or home) and restarts from random configurations drawn from the
+caller's generator. Chosen over ikpy (scipy least squares on the same chain) and PyBullet's own IK
+by `python bench/bench_ik.py` (share of poses solved and time per pose, side by side in one run;
+figures in the README).
+
+Frames: T_world_tip is the gripper base frame (gacgn.core.grippers) in the world frame of the simulation
+(z up, table top z = 0); the arm's base stands at `base_position`. Joint angles in radians, (7,).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Tunables of the inverse kinematics."""
+
+    position_tolerance: float = 0.002
+    """Metres between the reached and the asked tip position."""
+    angle_tolerance_deg: float = 1.0
+    """Degrees between the reached and the asked tip orientation."""
+    iterations: int = 80
+    """Damped least-squares steps per start."""
+    restarts: int = 8
+    """Random starts after the seed's, for a pose the seed does not reach."""
+    damping: float = 1e-3
+    """Levenberg-Marquardt damping of J J^T (m^2)."""
+    home_gain: float = 0.02
+    """Weight of the null-space pull towards home per step (0: none)."""
+    max_step: float = 0.4
+    """Largest joint change per step, rad."""
+
+
+class ArmKinematics:
+    """The arm from its URDF text: fk(q) -> T_world_tip, ik(T_world_tip) -> q or None."""
+
+    def __init__(self, urdf_text: str, tip: str, locked_joints: list[str], base_position: np.ndarray, home: np.ndarray,
+                 config: IKConfig = IKConfig()) -> None:
+        full = pin.buildModelFromXML(urdf_text)
+        lock = [full.getJointId(n) for n in locked_joints]
+        self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+        self.data = self.model.createData()
+        self.tip = self.model.getFrameId(tip)
+        if self.tip >= len(self.model.frames):
+            raise ValueError(f"tip frame {tip!r} not in the URDF")
+        self.lower = np.array(self.model.lowerPositionLimit, dtype=np.float64)
+        self.upper = np.array(self.model.upperPositionLimit, dtype=np.float64)
+        self.T_world_root = pin.SE3(np.eye(3), np.asarray(base_position, dtype=np.float64))
+        self.home = np.clip(np.asarray(home, dtype=np.float64), self.lower, self.upper)
+        self.config = config
+
+    @property
+    def dof(self) -> int:
+        return self.model.nq
+
+    def within_limits(self, q: np.ndarray, tol: float = 1e-6) -> bool:
+        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+    def _tip(self, q: np.ndarray) -> pin.SE3:
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.T_world_root * self.data.oMf[self.tip]
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """T_world_tip (4, 4) at joint angles q (dof,) rad."""
+        return np.asarray(self._tip(np.asarray(q, dtype=np.float64)).homogeneous)
+
+    def _descend(self, target: pin.SE3, q: np.ndarray) -> np.ndarray | None:
+        cfg = self.config
+        eye6 = np.eye(6)
+        angle_tol = np.deg2rad(cfg.angle_tolerance_deg)
+        for _ in range(cfg.iterations):
+            tip_target = self._tip(q).actInv(target)  # the target in the tip's frame
+            err = pin.log6(tip_target).vector  # (linear, angular), tip frame
+            if np.linalg.norm(tip_target.translation) < cfg.position_tolerance and np.linalg.norm(err[3:]) < angle_tol:
+                return q
+            J = pin.computeFrameJacobian(self.model, self.data, q, self.tip, pin.ReferenceFrame.LOCAL)
+            J = pin.Jlog6(tip_target.inverse()) @ J
+            JJt = J @ J.T + cfg.damping * eye6
+            dq = J.T @ np.linalg.solve(JJt, err)
+            if cfg.home_gain:
+                null = np.eye(self.dof) - J.T @ np.linalg.solve(JJt, J)
+                dq += cfg.home_gain * null @ (self.home - q)
+            scale = np.abs(dq).max() / cfg.max_step
+            if scale > 1.0:
+                dq /= scale
+            q = np.clip(q + dq, self.lower, self.upper)
+        return None
+
+    def starts(self, seed: np.ndarray | None, rng: np.random.Generator) -> Iterator[np.ndarray]:
+        """The seed (home when None), then `restarts` random configurations within the limits."""
+        yield self.home.copy() if seed is None else np.clip(np.asarray(seed, dtype=np.float64), self.lower, self.upper)
+        for _ in range(self.config.restarts):
+            yield rng.uniform(self.lower, self.upper)
+
+    def ik(self, T_world_tip: np.ndarray, seed: np.ndarray | None = None, rng: np.random.Generator | None = None,
+           restarts: int | None = None) -> np.ndarray | None:
+        """Joint angles (dof,) within the limits that put the tip at T_world_tip (4, 4), or None.
+
+        Starts from `seed` (home when None); where that fails, from up to `restarts` (default
+        config.restarts) random configurations drawn from `rng` (a fixed one when None)."""
+        target = pin.SE3(np.asarray(T_world_tip, dtype=np.float64))
+        rng = rng if rng is not None else np.random.default_rng(0)
+        budget = self.config.restarts if restarts is None else restarts
+        for k, q0 in enumerate(self.starts(seed, rng)):
+            if k > budget:
+                break
+            q = self._descend(target, q0)
+            if q is not None:
+                return q
+        return None
+
+    def straight_line(self, q_from: np.ndarray, T_to: np.ndarray, step: float = 0.01, max_joint_step: float = 0.25,
+                      rng: np.random.Generator | None = None) -> list[np.ndarray] | None:
+        """Joint waypoints moving the tip in a straight line from fk(q_from) to T_to (4, 4), the orientation
+        interpolated on SO(3); every waypoint within `max_joint_step` rad of the one before. A waypoint the
+        previous one does not reach as a seed is retried from a few random starts near it. None if stuck."""
+        rng = rng if rng is not None else np.random.default_rng(0)
+        start = self._tip(np.asarray(q_from, dtype=np.float64))
+        end = pin.SE3(np.asarray(T_to, dtype=np.float64))
+        distance = float(np.linalg.norm(end.translation - start.translation))
+        count = max(2, int(np.ceil(distance / step)) + 1)
+        delta = pin.log6(start.actInv(end))
+        q = np.asarray(q_from, dtype=np.float64)
+        path = [q]
+        for t in np.linspace(0.0, 1.0, count)[1:]:
+            target = start * pin.exp6(delta * t)
+            q_next = self._descend(target, q)
+            tries = 0
+            while (q_next is None or np.abs(q_next - q).max() > max_joint_step) and tries < 4:
+                tries += 1
+                near = np.clip(q + rng.normal(0.0, 0.05 * tries, self.dof), self.lower, self.upper)
+                q_next = self._descend(target, near)
+            if q_next is None or np.abs(q_next - q).max() > max_joint_step:
+                return None
+            q = q_next
+            path.append(q)
+        return path

@@ -1,0 +1,224 @@
+"""Where the benchmark's grasps come from: the rows of its tables, behind one protocol.
+
+A Method proposes grasps for one trial: `propose(client, observation, gripper, rng) -> Proposal`,
+gripper base poses T_world_base (K, 4, 4) with openings (K,) m, best first. Methods register by
+name in METHODS; the trial code never names one. The learned and baseline planners are called
+through the gRPC client, as a robot stack would. The oracle, Labels + CON, takes the dataset's label
+grasps of the target's true mesh (Observation.target_model, ground truth only oracles read) and runs
+the planner's own pipeline on them (gacgn.planning.planner.plan_grasps: the gripper's width and depth
+filters, duplicate suppression, batches checked at start and goal with the learned occupancy
+checker, the insertion fallback) until as many pass as a planner is asked for, or the labels run out.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from gacgn_client import GraspPlannerClient
+from scipy.spatial import cKDTree
+
+from gacgn.core.files import temporary_sibling
+from gacgn.core.grippers import PRESETS, GripperSpec
+from gacgn.core.transforms import approach_directions
+from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
+from gacgn.data.objects import ObjectModel
+from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene, base_poses, grasp_frames, plan_grasps
+from gacgn_sim_eval.trial import Observation
+
+PANDA = PRESETS["panda"]
+
+
+@dataclass
+class Proposal:
+    """Grasps of one method for one trial: base poses (K, 4, 4), openings (K,), widths, depths (K,),
+    contacts (K, 3) world frame, and the planner's latency in ms (NaN when not measured)."""
+
+    T_world_base: np.ndarray
+    openings: np.ndarray
+    widths: np.ndarray
+    depths: np.ndarray
+    contacts: np.ndarray
+    latency_ms: float
+
+    def __len__(self) -> int:
+        return len(self.openings)
+
+    def head(self, n: int) -> Proposal:
+        return self.subset(np.arange(min(n, len(self))))
+
+    def subset(self, keep: np.ndarray) -> Proposal:
+        return Proposal(self.T_world_base[keep], self.openings[keep], self.widths[keep], self.depths[keep], self.contacts[keep], self.latency_ms)
+
+    @staticmethod
+    def empty() -> Proposal:
+        return Proposal(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 3)), float("nan"))
+
+
+class Method(Protocol):
+    """A row of the benchmark."""
+
+    title: str
+    """The row's label in the report."""
+
+    def unavailable(self, info) -> str:
+        """"" when the server (its GetServerInfoResponse `info`) can run this method, else why not."""
+        ...
+
+    def propose(self, client: GraspPlannerClient, observation: Observation, gripper: GripperSpec, rng: np.random.Generator) -> Proposal:
+        """Grasps for the observation's target, best first (at most observation.max_grasps)."""
+        ...
+
+
+def _backends(info) -> set[str]:
+    return {b.name for b in info.backends}
+
+
+@dataclass
+class PlannerMethod:
+    """A server backend through ProposeGrasps, its own collision filtering included. Two methods on one
+    backend share the request (Observation.shared), so their rows see the same grasps."""
+
+    title: str
+    backend: str
+
+    def unavailable(self, info) -> str:
+        return "" if self.backend in _backends(info) else f"no {self.backend} backend (its bundled weights are missing)"
+
+    def propose(self, client: GraspPlannerClient, observation: Observation, gripper: GripperSpec, rng: np.random.Generator) -> Proposal:
+        key = ("planner", self.backend)
+        if key not in observation.shared:
+            t0 = time.perf_counter()
+            grasps = client.propose_grasps(
+                observation.points_world, observation.mask, observation.T_target, gripper.as_dict(),
+                camera_pose=observation.T_world_camera, points_in_world=True, max_grasps=observation.max_grasps,
+                backend=self.backend, seed=observation.seed,
+            )
+            observation.shared[key] = Proposal(grasps.base_poses, grasps.opening_widths, grasps.widths, grasps.finger_depths,
+                                               grasps.contacts, 1e3 * (time.perf_counter() - t0))
+        return observation.shared[key]
+
+
+@dataclass
+class BeyondPandaMethod(PlannerMethod):
+    """The backend's grasps that the Panda hand could not make: wider than its opening or deeper than its fingers."""
+
+    def propose(self, client: GraspPlannerClient, observation: Observation, gripper: GripperSpec, rng: np.random.Generator) -> Proposal:
+        proposal = super().propose(client, observation, gripper, rng)
+        keep = (proposal.widths > PANDA.max_width - 0.005) | (proposal.depths > PANDA.finger_depth)
+        return proposal.subset(np.flatnonzero(keep))
+
+
+def object_labels(model: ObjectModel, cache: pathlib.Path, num_pairs: int = 5000) -> GraspLabels:
+    """The label pairs of an object, computed once and cached (atomically, so workers may share the cache)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"{model.spec.object_id}_{num_pairs}.npz"
+    if path.exists():
+        return GraspLabels.load(path)
+    labels = generate_labels(model.mesh, LabelConfig(num_pairs=num_pairs), seed=0)
+    tmp = temporary_sibling(path, ".npz")
+    labels.save(tmp)
+    tmp.replace(path)
+    return labels
+
+
+def label_grasps(labels: GraspLabels, T_world_object: np.ndarray) -> GraspCandidates:
+    """Every label grasp (contact, approach bin with a finite depth) in the world frame, for any gripper;
+    contact_indices are 0 (callers that pass them to the planner set them)."""
+    contacts, baselines, widths, depths = labels.directed()
+    K = depths.shape[1]
+    rows, bins = np.nonzero(np.isfinite(depths))
+    a_obj = approach_directions(baselines[rows], K)[np.arange(len(rows)), bins]
+    R, t = T_world_object[:3, :3], T_world_object[:3, 3]
+    return GraspCandidates(
+        contact_indices=np.zeros(len(rows), np.int64),
+        contacts=contacts[rows] @ R.T + t,
+        baselines=baselines[rows] @ R.T,
+        approaches=a_obj @ R.T,
+        widths=widths[rows],
+        depths=depths[rows, bins],
+        scores=np.ones(len(rows)),
+        width_verified=np.ones(len(rows), bool),
+    )
+
+
+def label_candidates(labels: GraspLabels, T_world_object: np.ndarray, gripper: GripperSpec, margin: float = 0.005) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every label grasp the gripper can make, world frame: base poses, openings, widths, depths, contacts."""
+    c = label_grasps(labels, T_world_object)
+    c = c.subset((c.widths <= gripper.max_width - margin) & (c.widths >= gripper.min_width) & (c.depths <= gripper.finger_depth))
+    T_base = base_poses(grasp_frames(c), gripper, c.depths)
+    openings = np.minimum(gripper.max_width, c.widths + 2 * margin)
+    return T_base, openings, c.widths, c.depths, c.contacts
+
+
+@dataclass
+class LabelGenerator:
+    """A planner backend (gacgn.planning.planner.GraspGenerator) that proposes an object's label grasps in a random
+    order: the oracle's candidates, each tied to the observed target point nearest its contact."""
+
+    labels: GraspLabels
+    T_world_object: np.ndarray
+    name: str = "labels"
+    description: str = "label grasps of the true mesh (oracle)"
+
+    def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
+        cands = label_grasps(self.labels, self.T_world_object)
+        target = np.flatnonzero(scene.target_mask)
+        if len(cands) == 0 or len(target) == 0:
+            return GraspCandidates.empty()
+        _, nearest = cKDTree(scene.points_world[target]).query(cands.contacts, k=1)
+        cands = dataclasses.replace(cands, contact_indices=target[nearest])
+        return cands.subset(rng.permutation(len(cands)))
+
+
+@dataclass
+class LabelsConMethod:
+    """Labels + CON: the planner's pipeline on the target's label grasps with the learned occupancy checker
+    (the server's CON, loaded here from the same bundled weights)."""
+
+    cache: pathlib.Path
+    title: str = "Labels + CON"
+    _checker: object = None
+
+    def unavailable(self, info) -> str:
+        return "" if "occupancy" in {c.name for c in info.collision_checkers} else "the server has no occupancy checker (CON)"
+
+    def checker(self):
+        if self._checker is None:
+            from gacgn.nets.weights import bundled_weights
+            from gacgn.planning.backends import OCCUPANCY_WEIGHTS
+            from gacgn.planning.occupancy import OccupancyCollisionChecker
+
+            self._checker = OccupancyCollisionChecker(bundled_weights(OCCUPANCY_WEIGHTS))
+        return self._checker
+
+    def propose(self, client: GraspPlannerClient, observation: Observation, gripper: GripperSpec, rng: np.random.Generator) -> Proposal:
+        if observation.target_model is None or observation.T_world_object is None:
+            raise ValueError("Labels + CON needs the target's true model and pose (Observation.target_model)")
+        labels = object_labels(observation.target_model, self.cache / "labels")
+        scene = Scene.create(observation.points_world, observation.mask, observation.T_world_camera[:3, 3])
+        generator = LabelGenerator(labels, observation.T_world_object)
+        t0 = time.perf_counter()
+        result = plan_grasps(scene, observation.T_target, gripper, generator, self.checker(),
+                             PlanOptions(max_grasps=observation.max_grasps, seed=int(rng.integers(1 << 31))))
+        g = result.grasps
+        return Proposal(g.T_world_base, g.openings, g.widths, g.depths, g.contacts, 1e3 * (time.perf_counter() - t0))
+
+
+def registry(cache: pathlib.Path) -> dict[str, Method]:
+    """Every method by name, in the tables' row order; `cache` holds what methods compute once (labels)."""
+    return {
+        "labels_con": LabelsConMethod(cache),
+        "gacgn": PlannerMethod("GACGN", "gacgn"),
+        "gacgn_beyond_panda": BeyondPandaMethod("GACGN (>Panda)", "gacgn"),
+        "panda_only_con": PlannerMethod("Panda-only + CON (CGN + CON stand-in)", "gacgn_panda"),
+        "geometric": PlannerMethod("Geometric (GPD-style)", "geometric"),
+    }
+
+
+METHODS = {name: m.title for name, m in registry(pathlib.Path(".")).items()}
+"""Method name -> row title."""

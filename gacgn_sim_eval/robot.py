@@ -1,0 +1,229 @@
+"""The simulated robot: pybullet_data's Franka Panda arm with a parallel-jaw hand generated from a GripperSpec.
+
+The hand is built in code from gacgn.core.grippers.PRESETS (or any GripperSpec), so the simulated and
+the requested gripper never disagree: a palm box z in [0, palm_height] and two box fingers, their
+inner faces at x = -q and x = +q (q = half the opening, one prismatic joint each), in the
+gripper base frame of gacgn.core.grippers. The base frame sits on the arm's flange (panda_link8),
+turned like the Panda hand (whose fingers close along the flange's y after its -45 degree turn),
+so the Panda preset reproduces the real hand's closing axis.
+
+World frame: z up, the table top at z = 0; the arm's base stands on the table at ROBOT_BASE.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import tempfile
+
+import numpy as np
+import pybullet as p
+from scipy.spatial.transform import Rotation
+
+from gacgn.core.grippers import GripperSpec
+from gacgn.data.objects import PYBULLET_DATA
+from gacgn_sim_eval.kinematics import ArmKinematics
+
+ROBOT_BASE = np.array([-0.45, 0.0, 0.002])
+"""Position of the arm's base, m: on the table, 2 mm up so that it never counts as touching it."""
+HOME = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.8, 0.785])
+"""A joint configuration above the table (rad)."""
+ARM_JOINTS = 7
+FLANGE_TO_BASE_RPY = (0.0, 0.0, math.pi / 4)
+"""Gripper base frame relative to panda_link8: the Panda hand's -45 degrees, plus 90 degrees so +x closes."""
+FINGER_FRICTION = 1.0
+FINGER_FORCE = 70.0
+"""Newtons per finger joint when closing (the Panda hand grips with 70 N continuous force)."""
+
+
+def _box(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float], rgba: str) -> str:
+    s = " ".join(f"{v:.5f}" for v in size)
+    o = " ".join(f"{v:.5f}" for v in xyz)
+    return (
+        f'<visual><origin xyz="{o}"/><geometry><box size="{s}"/></geometry>'
+        f'<material name="{name}"><color rgba="{rgba}"/></material></visual>'
+        f'<collision><origin xyz="{o}"/><geometry><box size="{s}"/></geometry></collision>'
+    )
+
+
+def gripper_links(g: GripperSpec, parent: str, mount_rpy: tuple[float, float, float] = FLANGE_TO_BASE_RPY) -> str:
+    """URDF links and joints of the generated hand, attached to `parent` (the flange) turned by mount_rpy."""
+    rpy = " ".join(f"{v:.9f}" for v in mount_rpy)
+    z_finger = g.palm_height + 0.5 * g.finger_depth
+    finger = (g.finger_thickness, g.finger_width, g.finger_depth)
+    q_lo, q_hi = 0.5 * g.min_width, 0.5 * g.max_width
+    inertia = '<inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/>'
+    contact = f'<contact><lateral_friction value="{FINGER_FRICTION}"/><spinning_friction value="0.1"/><friction_anchor/></contact>'
+    return f"""
+  <joint name="gripper_mount" type="fixed">
+    <parent link="{parent}"/><child link="gripper_base"/><origin rpy="{rpy}" xyz="0 0 0"/>
+  </joint>
+  <link name="gripper_base">
+    <inertial><origin xyz="0 0 {0.5 * g.palm_height:.5f}"/><mass value="0.8"/>{inertia}</inertial>
+    {_box("palm", (g.palm_width, g.palm_depth, g.palm_height), (0.0, 0.0, 0.5 * g.palm_height), "0.8 0.8 0.8 1")}
+  </link>
+  <link name="finger_left">
+    {contact}<inertial><origin xyz="{-0.5 * g.finger_thickness:.5f} 0 {z_finger:.5f}"/><mass value="0.05"/>{inertia}</inertial>
+    {_box("finger", finger, (-0.5 * g.finger_thickness, 0.0, z_finger), "0.3 0.3 0.3 1")}
+  </link>
+  <link name="finger_right">
+    {contact}<inertial><origin xyz="{0.5 * g.finger_thickness:.5f} 0 {z_finger:.5f}"/><mass value="0.05"/>{inertia}</inertial>
+    {_box("finger", finger, (0.5 * g.finger_thickness, 0.0, z_finger), "0.3 0.3 0.3 1")}
+  </link>
+  <joint name="finger_left_joint" type="prismatic">
+    <parent link="gripper_base"/><child link="finger_left"/><origin xyz="0 0 0"/><axis xyz="-1 0 0"/>
+    <limit effort="{FINGER_FORCE}" lower="{q_lo:.5f}" upper="{q_hi:.5f}" velocity="0.2"/>
+  </joint>
+  <joint name="finger_right_joint" type="prismatic">
+    <parent link="gripper_base"/><child link="finger_right"/><origin xyz="0 0 0"/><axis xyz="1 0 0"/>
+    <limit effort="{FINGER_FORCE}" lower="{q_lo:.5f}" upper="{q_hi:.5f}" velocity="0.2"/>
+  </joint>
+"""
+
+
+def robot_urdf(gripper: GripperSpec) -> str:
+    """The Panda arm of pybullet_data (its own hand removed) with the generated hand, as URDF text."""
+    source = (PYBULLET_DATA / "franka_panda" / "panda.urdf").read_text()
+    meshes = (PYBULLET_DATA / "franka_panda" / "meshes").as_posix()
+    source = source.replace("package://meshes", meshes)
+    cut = source.index('<joint name="panda_hand_joint"')
+    arm = source[:cut]
+    return arm + gripper_links(gripper, "panda_link8") + "\n</robot>\n"
+
+
+def gripper_urdf(gripper: GripperSpec) -> str:
+    """The generated hand alone (a floating body whose base is the gripper base frame), for ground-truth checks."""
+    links = gripper_links(gripper, "mount", (0.0, 0.0, 0.0))
+    return '<robot name="gripper"><link name="mount"><inertial><mass value="0.01"/><inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>' + links + "</robot>\n"
+
+
+def load_urdf_text(text: str, client: int, **kwargs) -> int:
+    """Load URDF `text` into PyBullet `client` (through a temporary file, removed after); returns the body id."""
+    with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
+        f.write(text)
+        path = f.name
+    try:
+        return p.loadURDF(path, physicsClientId=client, **kwargs)
+    finally:
+        pathlib.Path(path).unlink(missing_ok=True)
+
+
+def pose_to_pq(T: np.ndarray) -> tuple[list[float], list[float]]:
+    """(position, quaternion xyzw) of a (4, 4) pose."""
+    return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
+
+
+def pq_to_pose(position, quat_xyzw) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
+    T[:3, 3] = position
+    return T
+
+
+class Robot:
+    """The arm with a generated hand in a PyBullet client."""
+
+    def __init__(self, client: int, gripper: GripperSpec) -> None:
+        self.client = client
+        self.gripper = gripper
+        self.body = load_urdf_text(robot_urdf(gripper), client, basePosition=ROBOT_BASE.tolist(), useFixedBase=True)
+        names = {p.getJointInfo(self.body, j, physicsClientId=client)[1].decode(): j for j in range(p.getNumJoints(self.body, physicsClientId=client))}
+        link_names = {p.getJointInfo(self.body, j, physicsClientId=client)[12].decode(): j for j in range(p.getNumJoints(self.body, physicsClientId=client))}
+        self.arm = [names[f"panda_joint{i}"] for i in range(1, 8)]
+        self.fingers = [names["finger_left_joint"], names["finger_right_joint"]]
+        self.base_link = link_names["gripper_base"]
+        info = [p.getJointInfo(self.body, j, physicsClientId=client) for j in self.arm]
+        self.lower = np.array([i[8] for i in info])
+        self.upper = np.array([i[9] for i in info])
+        for j in self.fingers:
+            p.changeDynamics(self.body, j, lateralFriction=FINGER_FRICTION, spinningFriction=0.1, physicsClientId=client)
+        # A gear between the fingers keeps them symmetric about the TCP, as a real parallel gripper's
+        # linkage does: without it two force-limited fingers can push the object sideways (as in
+        # pybullet_robots/panda/panda_sim_grasp.py and VGN).
+        gear = p.createConstraint(
+            self.body, self.fingers[0], self.body, self.fingers[1], jointType=p.JOINT_GEAR, jointAxis=[1, 0, 0],
+            parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0], physicsClientId=client,
+        )
+        p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50, physicsClientId=client)
+        self.kinematics = arm_kinematics(gripper)
+        self.set_arm(HOME)
+        self.set_opening(gripper.max_width)
+
+    def set_arm(self, q: np.ndarray) -> None:
+        """Teleport the arm to joint angles q (7,) rad and hold them there."""
+        for j, v in zip(self.arm, q, strict=True):
+            p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
+        p.setJointMotorControlArray(self.body, self.arm, p.POSITION_CONTROL, targetPositions=list(map(float, q)), forces=[240.0] * 7, physicsClientId=self.client)
+
+    def arm_q(self) -> np.ndarray:
+        return np.array([s[0] for s in p.getJointStates(self.body, self.arm, physicsClientId=self.client)])
+
+    def set_opening(self, opening: float) -> None:
+        """Teleport the fingers to an opening (m) and hold it."""
+        q = 0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width))
+        for j in self.fingers:
+            p.resetJointState(self.body, j, q, physicsClientId=self.client)
+        p.setJointMotorControlArray(self.body, self.fingers, p.POSITION_CONTROL, targetPositions=[q, q], forces=[FINGER_FORCE] * 2, physicsClientId=self.client)
+
+    def opening(self) -> float:
+        return float(sum(s[0] for s in p.getJointStates(self.body, self.fingers, physicsClientId=self.client)))
+
+    def command_fingers(self, opening: float, force: float = FINGER_FORCE) -> None:
+        """Drive the fingers towards an opening (m) under a force limit (N per finger)."""
+        q = 0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width))
+        p.setJointMotorControlArray(self.body, self.fingers, p.POSITION_CONTROL, targetPositions=[q, q], forces=[force] * 2, physicsClientId=self.client)
+
+    def command_arm(self, q: np.ndarray) -> None:
+        p.setJointMotorControlArray(self.body, self.arm, p.POSITION_CONTROL, targetPositions=list(map(float, q)), forces=[240.0] * 7, physicsClientId=self.client)
+
+    def base_pose(self) -> np.ndarray:
+        """T_world_base of the gripper (4, 4)."""
+        state = p.getLinkState(self.body, self.base_link, computeForwardKinematics=True, physicsClientId=self.client)
+        return pq_to_pose(state[4], state[5])
+
+    def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, rng: np.random.Generator | None = None,
+                           restarts: int | None = None) -> np.ndarray | None:
+        """Joint angles (7,) within the limits putting the gripper base at T_world_base (4, 4), or None
+        (gacgn_sim_eval.kinematics: from `seed`, home when None, then random restarts drawn from `rng`)."""
+        return self.kinematics.ik(T_world_base, seed=seed, rng=rng, restarts=restarts)
+
+    def pybullet_ik(self, T_world_base: np.ndarray, rng: np.random.Generator, restarts: int = 8) -> np.ndarray | None:
+        """PyBullet's own IK, for comparison (bench/bench_ik.py): limit, range and rest lists over every
+        movable joint (the 7 arm joints and the 2 fingers, which are pinned at their current opening)."""
+        pos, quat = pose_to_pq(T_world_base)
+        saved = self.arm_q()
+        movable = [j for j in range(p.getNumJoints(self.body, physicsClientId=self.client))
+                   if p.getJointInfo(self.body, j, physicsClientId=self.client)[2] != p.JOINT_FIXED]
+        fingers = [p.getJointState(self.body, j, physicsClientId=self.client)[0] for j in self.fingers]
+        lower = [*self.lower, *fingers]
+        upper = [*self.upper, *(f + 1e-6 for f in fingers)]
+        rest = [*HOME, *fingers]
+        assert len(movable) == len(lower), "the limit lists must cover every movable joint"
+        best = None
+        try:
+            for k, start in enumerate(self.kinematics.starts(None, rng)):
+                if k > restarts:
+                    break
+                for j, v in zip(self.arm, start, strict=True):
+                    p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
+                q = p.calculateInverseKinematics(
+                    self.body, self.base_link, pos, quat, lowerLimits=lower, upperLimits=upper,
+                    jointRanges=[u - lo for lo, u in zip(lower, upper, strict=True)], restPoses=rest,
+                    maxNumIterations=200, residualThreshold=1e-5, physicsClientId=self.client,
+                )[:ARM_JOINTS]
+                q = np.asarray(q)
+                reached = self.kinematics.fk(q)
+                err = np.linalg.norm(reached[:3, 3] - T_world_base[:3, 3])
+                angle = np.arccos(np.clip((np.trace(reached[:3, :3].T @ T_world_base[:3, :3]) - 1) / 2, -1, 1))
+                if err < 0.002 and angle < np.deg2rad(1.0) and self.kinematics.within_limits(q):
+                    best = q
+                    break
+        finally:
+            for j, v in zip(self.arm, saved, strict=True):
+                p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
+        return best
+
+
+def arm_kinematics(gripper: GripperSpec) -> ArmKinematics:
+    """Kinematics of the arm carrying this gripper (tip: the gripper base frame), from the simulated URDF."""
+    return ArmKinematics(robot_urdf(gripper), "gripper_base", ["finger_left_joint", "finger_right_joint"], ROBOT_BASE, HOME)

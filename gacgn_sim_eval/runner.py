@@ -1,0 +1,359 @@
+"""Running the pick-and-place benchmark: trials over methods x grippers in worker processes, records in JSONL.
+
+Trial i uses the same scene (objects of the test split, or of --objects folders, settled), camera and
+T_target for every method and gripper, so the cells compare like with like; they depend only on the
+seed and i. Each cell takes the method's top `grasps_per_trial` grasps, checks them with ground truth,
+checks each feasible one's kinematic chain, and executes every reachable one from the same initial
+state (gacgn_sim_eval.trial). Records are appended to trials.jsonl as they finish (flushed and
+fsynced); a rerun skips the (trial, gripper, method) records already there, retries error records,
+and ignores a torn last line.
+
+`trials` counts valid trials: a scene index whose scene fails (objects still moving after settling,
+no free-standing target, the target hidden or no free goal) is recorded as `scene_failed` and
+replaced by the next index, until each gripper has `trials` indices with a usable scene.
+
+Every record carries `version`, the id of the run's provenance (git commit and whether the tree was
+dirty, the package version, each server model's sha256, the trial protocol), written to versions.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import pathlib
+import subprocess
+from dataclasses import dataclass, field
+from importlib import metadata
+
+import numpy as np
+import pybullet as p
+from gacgn_client import GraspPlannerClient
+from scipy.spatial import cKDTree
+
+from gacgn.core.grippers import PRESETS
+from gacgn.data.objects import ObjectSpec, build_with_mass, library
+from gacgn.data.scenes import Simulator, UnstableScene
+from gacgn_sim_eval.methods import Method, registry
+from gacgn_sim_eval.robot import pq_to_pose
+from gacgn_sim_eval.trial import TrialConfig, TrialWorld
+
+GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
+"""Columns of the tables."""
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    trials: int = 60
+    """Valid trials per cell (the paper had 30): scene indices whose scene failed are replaced."""
+    max_indices: int = 0
+    """Most scene indices tried per gripper while replacing failed scenes (0: 3 x trials)."""
+    grippers: tuple[str, ...] = GRIPPERS
+    methods: tuple[str, ...] = ("labels_con", "gacgn", "gacgn_beyond_panda", "panda_only_con", "geometric")
+    seed: int = 0
+    workers: int = 0
+    """Processes (0: all cores)."""
+    proposals: int = 50
+    """Grasps requested per call (coverage is measured on all of them; the top ones are executed)."""
+    objects: tuple[str, ...] = ()
+    """Folders of meshes to draw the objects from (gacgn.data.user_meshes); empty: the library's test split."""
+    object_scale: float = 1.0
+    """Metres per mesh unit of the --objects meshes."""
+    trial: TrialConfig = field(default_factory=TrialConfig)
+
+
+def test_objects() -> list[ObjectSpec]:
+    """Held-out objects: the test split of the library (procedural and named first, then random_urdfs)."""
+    return [s for s in library() if s.split == "test"]
+
+
+def git_state(root: pathlib.Path | None = None) -> tuple[str, bool]:
+    """(commit, whether tracked files differ from it) of the checkout this package runs from; ("", False) outside git."""
+    root = root or pathlib.Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return "", False
+    return commit, bool(dirty.strip())
+
+
+def provenance(info, config: BenchmarkConfig) -> dict:
+    """What a run's records depend on, and its id (the sha256 of the rest, 12 hex digits)."""
+    commit, dirty = git_state()
+    try:
+        package = metadata.version("gacgn")
+    except metadata.PackageNotFoundError:
+        package = ""
+    prov = {
+        "commit": commit,
+        "dirty": dirty,
+        "package_version": package,
+        "server_version": info.version,
+        "models": {m.name: m.sha256 for m in info.models},
+        "trial": dataclasses.asdict(config.trial),
+        "seed": config.seed,
+        "proposals": config.proposals,
+        "objects": list(config.objects),
+        "object_scale": config.object_scale,
+    }
+    prov["id"] = hashlib.sha256(json.dumps(prov, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return prov
+
+
+class Worker:
+    """One process's benchmark state: its client, simulator and methods, made on the first trial."""
+
+    def __init__(self, server: str, config: BenchmarkConfig, cache: pathlib.Path, version: str = "") -> None:
+        self.server, self.config, self.cache, self.version = server, config, cache, version
+        self.client: GraspPlannerClient | None = None
+        self.sim: Simulator | None = None
+        self.methods: dict[str, Method] = registry(cache)
+        self._specs: list[ObjectSpec] | None = None
+
+    def connect(self, gui: bool = False) -> None:
+        if self.client is None:
+            self.client = GraspPlannerClient(self.server, timeout=600)
+            self.sim = Simulator(self.cache / "objects", self.config.trial.scene, gui=gui)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.sim.close()
+            self.client = self.sim = None
+
+    def specs(self) -> list[ObjectSpec]:
+        if self._specs is None:
+            if self.config.objects:
+                from gacgn.data.user_meshes import folder_objects
+
+                self._specs = folder_objects([pathlib.Path(d) for d in self.config.objects], self.config.object_scale, self.cache)[0]
+            else:
+                self._specs = test_objects()
+        return self._specs
+
+    def build(self, spec: ObjectSpec):
+        if spec.source == "mesh":
+            from gacgn.data.user_meshes import build_object
+
+            return build_object(spec, self.cache)
+        return build_with_mass(spec)
+
+    def run_cell(self, task: tuple[int, str, list[str]]) -> list[dict]:
+        """Trial `index` for `gripper` with each of `method_names`; one record per method. A failure is
+        recorded (status "error" with the message) rather than stopping the benchmark; a rerun retries it."""
+        index, gripper_name, method_names = task
+        try:
+            return self._run_cell(index, gripper_name, method_names)
+        except Exception as e:  # noqa: BLE001 - recorded; the run goes on with the other trials
+            return [{"trial": index, "gripper": gripper_name, "method": m, "status": "error", "version": self.version,
+                     "reason": f"{type(e).__name__}: {e}"} for m in method_names]
+
+    def _run_cell(self, index: int, gripper_name: str, method_names: list[str]) -> list[dict]:
+        config = self.config
+        self.connect()
+        client, sim = self.client, self.sim
+        gripper = PRESETS[gripper_name]
+        specs = self.specs()
+        rng = np.random.default_rng([config.seed, index])
+        n = int(rng.integers(config.trial.scene.min_objects, config.trial.scene.max_objects + 1))
+        models = [self.build(specs[i]) for i in rng.choice(len(specs), min(n, len(specs)), replace=False)]
+        base = {"trial": index, "gripper": gripper_name, "objects": [m.spec.object_id for m in models], "version": self.version}
+        try:
+            world = TrialWorld(sim, models, gripper, rng, config.trial)
+        except UnstableScene as e:
+            return [{**base, "method": m, "status": "scene_failed", "reason": str(e)} for m in method_names]
+        base["object_poses"] = [T.reshape(-1).tolist() for T in world.settled.poses]
+        alone = world.resting_alone()
+        if not alone:
+            return [{**base, "method": m, "status": "scene_failed", "reason": "no free-standing object"} for m in method_names]
+        target = alone[int(rng.integers(len(alone)))]
+        obs = world.observe(target, rng)
+        if obs is None:
+            return [{**base, "method": m, "status": "scene_failed", "reason": "target hidden or no free goal"} for m in method_names]
+        body = world.objects[target]
+        T_obj = pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
+        obs.max_grasps, obs.seed, obs.target_model, obs.T_world_object = config.proposals, index, models[target], T_obj
+        from gacgn_sim_eval.methods import object_labels
+
+        labels = object_labels(models[target], self.cache / "labels")
+        label_contacts = labels.directed()[0] @ T_obj[:3, :3].T + T_obj[:3, 3]
+        base.update(
+            target=models[target].spec.object_id, target_index=int(target), T_world_object=T_obj.reshape(-1).tolist(),
+            T_world_camera=obs.T_world_camera.reshape(-1).tolist(), camera=obs.camera.as_dict(),
+            T_target=obs.T_target.reshape(-1).tolist(), observed_points=int(len(obs.points_world)), target_points=int(obs.mask.sum()),
+        )
+        records = []
+        for name in method_names:
+            record = {**base, "method": name, "status": "ok"}
+            proposal = self.methods[name].propose(client, obs, gripper, np.random.default_rng([config.seed, index, len(name)]))
+            record["proposed"] = len(proposal)
+            record["latency_ms"] = proposal.latency_ms
+            if len(proposal):
+                dist, _ = cKDTree(proposal.contacts).query(label_contacts, k=1)
+                record["coverage"] = float(np.mean(dist < 0.01))
+            else:
+                record["coverage"] = 0.0
+            top = proposal.head(config.trial.grasps_per_trial)
+            outcomes = []
+            for i in range(len(top)):
+                o = world.execute(target, top.T_world_base[i], float(top.openings[i]), obs.T_target,
+                                  rng=np.random.default_rng([config.seed, index, i])).as_dict()
+                o["width"], o["depth"] = float(top.widths[i]), float(top.depths[i])
+                outcomes.append(o)
+            record["grasps"] = outcomes
+            record["failure"] = "no_grasp" if not outcomes else ""
+            records.append(record)
+        return records
+
+
+_worker: Worker | None = None
+
+
+def _init(server: str, config: BenchmarkConfig, cache: str, version: str) -> None:
+    global _worker
+    import torch
+
+    torch.set_num_threads(1)  # the workers share the cores with each other and the server
+    _worker = Worker(server, config, pathlib.Path(cache), version)
+
+
+def _run_task(task: tuple[int, str, list[str]]) -> list[dict]:
+    return _worker.run_cell(task)
+
+
+def read_records(path: pathlib.Path) -> list[dict]:
+    """The records of a trials.jsonl; a torn last line (an interrupted write) is skipped."""
+    if not path.exists():
+        return []
+    out = []
+    lines = path.read_text().splitlines()
+    for k, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            if k != len(lines) - 1:
+                raise
+    return out
+
+
+def _schedule(records: list[dict], config: BenchmarkConfig, methods: list[str]) -> list[tuple[int, str, list[str]]]:
+    """Tasks still to run: per gripper, every method on indices 0, 1, ... until `trials` of them have
+    a usable scene (indices whose scene is not known yet count as usable until they are run)."""
+    from gacgn_sim_eval.metrics import scene_status
+
+    done = {(r["trial"], r["gripper"], r["method"]) for r in records if r["status"] != "error"}
+    usable = scene_status(records)
+    limit = config.max_indices or 3 * config.trials
+    tasks = []
+    for g in config.grippers:
+        valid = 0
+        for i in range(limit):
+            if valid == config.trials:
+                break
+            if not usable.get((g, i), True):
+                continue
+            valid += 1
+            todo = [m for m in methods if (i, g, m) not in done]
+            if todo:
+                tasks.append((i, g, todo))
+    return sorted(tasks)
+
+
+def _write_versions(out: pathlib.Path, prov: dict) -> None:
+    path = out / "versions.json"
+    versions = json.loads(path.read_text()) if path.exists() else {}
+    versions[prov["id"]] = prov
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(versions, indent=2))
+    tmp.replace(path)
+
+
+def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool = True, command: str = "") -> list[dict]:
+    """Run (or resume) the benchmark against `server` until every cell has `config.trials` valid
+    trials (or `max_indices` scene indices were tried); returns every record. Each call appends
+    its command, version id, start time and duration to runs.jsonl."""
+    import time
+
+    from tqdm import tqdm
+
+    started, t0 = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), time.perf_counter()
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "trials.jsonl"
+    records = read_records(path)
+    records_at_start = list(records)
+    with GraspPlannerClient(server, timeout=60) as client:
+        client.wait_until_ready(120)
+        info = client.server_info()
+    methods_by_name = registry(out / "cache")
+    unknown = [m for m in config.methods if m not in methods_by_name]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; known: {list(methods_by_name)}")
+    availability = {m: methods_by_name[m].unavailable(info) for m in config.methods}
+    availability["_checker"] = next((c.name for c in info.collision_checkers if c.is_default), "")
+    prov = provenance(info, config)
+    _write_versions(out, prov)
+    if config.objects:  # prepare (decompose, cache) the meshes once, before the workers share the cache
+        from gacgn.data.user_meshes import folder_objects
+
+        _, skipped = folder_objects([pathlib.Path(d) for d in config.objects], config.object_scale, out / "cache")
+        (out / "skipped_objects.json").write_text(json.dumps(skipped, indent=2))
+    methods = [m for m in config.methods if not availability.get(m)]
+    workers = config.workers or os.cpu_count() or 1
+    # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
+    ctx = mp.get_context("spawn")
+    if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+        with path.open("ab") as f:  # end a torn last line, so that new records start on a line of their own
+            f.write(b"\n")
+    with ctx.Pool(workers, initializer=_init, initargs=(server, config, str(out / "cache"), prov["id"])) as pool, path.open("a") as f:
+        # Rounds: a failed scene found in one round is replaced by a further index in the next.
+        records = [r for r in records if r["status"] != "error"]
+        while tasks := _schedule(records, config, methods):
+            finished = 0
+            for new in tqdm(pool.imap_unordered(_run_task, tasks), total=len(tasks), desc="trials", disable=not progress):
+                for r in new:
+                    f.write(json.dumps(r) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+                kept = [r for r in new if r["status"] != "error"]
+                records += kept
+                finished += len(kept)
+            if not finished:  # every task of the round failed: a rerun retries them
+                break
+    (out / "availability.json").write_text(json.dumps(availability, indent=2))
+    entry = {"command": command, "version": prov["id"], "started": started, "seconds": round(time.perf_counter() - t0, 1),
+             "workers": workers, "new_records": len(read_records(path)) - len(records_at_start)}
+    with (out / "runs.jsonl").open("a") as f:
+        f.write(json.dumps(entry) + "\n")
+    return read_records(path)
+
+
+def watch_trial(server: str, out: pathlib.Path, config: BenchmarkConfig, index: int, gripper: str, method: str,
+                gif: pathlib.Path | None = None, gui: bool = False, speed: float = 1.0) -> dict:
+    """Run trial `index` for one gripper and method in this process, in the PyBullet GUI and/or recorded
+    as a GIF of every executed grasp (gacgn_sim_eval.recording); returns its record."""
+    from gacgn_sim_eval.recording import GifRecorder, RealTime, add_hook
+
+    worker = Worker(server, config, out / "cache")
+    worker.connect(gui=gui)
+    client_id = worker.sim.client
+    recorder = GifRecorder(client_id) if gif is not None else None
+    if recorder is not None:
+        add_hook(client_id, recorder)
+    if gui:
+        add_hook(client_id, RealTime(speed))
+    try:
+        (record,) = worker.run_cell((index, gripper, [method]))
+        if recorder is not None and recorder.frames:
+            record["gif"] = str(recorder.save(gif))
+            record["gif_frames"] = len(recorder.frames)
+        elif recorder is not None:
+            record["gif"] = ""  # nothing moved: no grasp was feasible, or the trial failed before it
+        return record
+    finally:
+        worker.close()
