@@ -15,9 +15,9 @@ import sys
 
 import numpy as np
 
-from gacgn.data.dataset import DatasetConfig, generate, load_sample, sample_paths
 from gacgn.core.grippers import PRESETS
 from gacgn.core.transforms import approach_directions
+from gacgn.data.dataset import DatasetConfig, generate, load_sample, sample_paths
 from gacgn.data.labels import GraspLabels, LabelConfig
 from gacgn.data.objects import SPLITS
 from gacgn.data.scenes import CameraConfig
