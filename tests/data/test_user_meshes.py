@@ -56,6 +56,7 @@ def test_bad_scale_is_refused(mesh_folder, tmp_path):
         folder_objects([mesh_folder], -1.0, tmp_path)
 
 
+@pytest.mark.slow
 def test_benchmark_runs_on_a_mesh_folder(mesh_folder, tmp_path, eval_server):
     out = tmp_path / "run"
     cli = [sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--server", f"127.0.0.1:{eval_server.port}", "--out", str(out),

@@ -99,7 +99,7 @@ def test_check_collision_agrees_with_geometry(client, table_scene):
 def test_body_mesh_collides_where_the_boxes_do_not(client, table_scene):
     """A wrist camera beside the palm (a closed mesh sent with the gripper): a pose whose fingers and palm
     clear an object but whose camera goes through it collides with both checkers, only with the mesh."""
-    from tests.test_grippers import wrist_camera
+    from tests.core.test_grippers import wrist_camera
 
     g = PRESETS["panda"]
     camera = wrist_camera(g)

@@ -1,0 +1,137 @@
+"""Running the benchmark (gacgn_sim_eval.runner and the CLI): the README's --quick command, scheduling, GIFs."""
+
+import pytest
+
+
+def _readme_command(prefix: str) -> str:
+    """The README's command line that starts with `prefix`, as a user copies it (without its comment)."""
+    import pathlib
+
+    readme = (pathlib.Path(__file__).resolve().parents[2] / "README.md").read_text()
+    (line,) = [ln for ln in readme.splitlines() if ln.startswith(prefix)]
+    return line.split("#")[0].strip()
+
+
+@pytest.mark.slow
+def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
+    """The README's `gacgn-sim-eval run --quick ...`, exactly as written (every gripper and method, a server of its
+    own), in a fresh folder: records, resume, the report and the charts."""
+    import json
+    import os
+    import pathlib
+    import shlex
+    import subprocess
+    import sys
+
+    from gacgn_sim_eval.metrics import wilson
+    from gacgn_sim_eval.report import write_report
+    from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
+    from gacgn_sim_eval.trial import FAILURES
+
+    command = _readme_command("gacgn-sim-eval run --quick")
+    env = {**os.environ, "PATH": f"{pathlib.Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    done = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=1500, cwd=tmp_path, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = tmp_path / shlex.split(command)[shlex.split(command).index("--out") + 1]
+    records = read_records(out / "trials.jsonl")
+    config = BenchmarkConfig(trials=2, workers=1, proposals=20)
+    methods = config.methods
+    # Scene 1 of seed 0 fails (no free-standing target), so index 2 replaces it: two valid trials per cell.
+    assert {(r["trial"], r["gripper"], r["method"]) for r in records} == {(i, g, m) for i in (0, 1, 2) for g in GRIPPERS for m in methods}
+    assert {r["trial"] for r in records if r["status"] == "scene_failed"} == {1}
+    assert all(r["status"] != "error" for r in records), [r.get("reason") for r in records]
+    assert len({r["version"] for r in records}) == 1
+    versions = json.loads((out / "versions.json").read_text())
+    (prov,) = versions.values()
+    assert len(prov["commit"]) in (0, 40) and set(prov["models"]) >= {"gacgn_occupancy"}
+    (logged,) = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert "--quick" in logged["command"] and logged["version"] == prov["id"] and logged["new_records"] == len(records)
+    for r in records:
+        if r["status"] == "ok":
+            assert len(r["grasps"]) <= config.trial.grasps_per_trial and 0.0 <= r["coverage"] <= 1.0
+            assert len(r["T_target"]) == 16 and len(r["T_world_camera"]) == 16 and r["camera"]["fx"] > 0
+            assert len(r["object_poses"]) == len(r["objects"]) and r["target"] in r["objects"]
+            for g in r["grasps"]:
+                assert g["failure"] in ("", *FAILURES) and len(g["T_world_base"]) == 16
+                assert g["success"] == (g["failure"] == "") and (not g["success_strict"] or g["success"])
+                assert not g["executed"] or (g["reachable"] and len(g["joint_targets"]) == 5)
+                assert g["reachable"] or not g["executed"]
+                if g["failure"] == "unreachable":
+                    assert g["stage"] and not g["executed"] and g["start_feasible"] and g["goal_feasible"]
+    assert any(g["executed"] for r in records if r["status"] == "ok" for g in r["grasps"])
+    assert (out / "report.md").exists() and (out / "success.png").stat().st_size > 5000
+    again = run(f"127.0.0.1:{eval_server.port}", out, config, progress=False)
+    assert len(again) == len(records), "a rerun keeps finished trials and adds none"
+    report = write_report(out, read_records(out / "trials.jsonl"), config, "test")
+    text = report.read_text()
+    assert "- run `gacgn-sim-eval run --quick" in text
+    assert "paper Fig. 4" in text and "strict criterion" in text and "Labels + CON" in text and "Geometric" in text
+    assert "By object source" in text and "Where feasible grasps are unreachable" in text
+    cell = json.loads((out / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
+    assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, 1, 0)
+    assert cell["reachable"] <= cell["feasible"] <= cell["proposed"]
+    assert sum(b[3] for b in cell["success_by_width"]) == cell["reachable"], "every executed grasp lands in one width bin"
+    assert "by grasp width" in text and ">= 8 cm" in text
+    assert "panda_large: scene indices 0-2, 2 valid, 1 failed scenes replaced" in text
+    rate, lo, hi = wilson(3, 10)
+    assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
+    assert wilson(0, 7)[1] == 0.0 and wilson(7, 7)[2] == 1.0
+    rep = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(out)], capture_output=True, text=True)
+    assert rep.returncode == 0, rep.stderr
+    # Records of another version are refused in one table, unless --allow-mixed, which the header then states.
+    other = dict(next(r for r in records if r["status"] == "ok"), version="0123456789ab")
+    with (out / "trials.jsonl").open("a") as f:
+        f.write(json.dumps(other) + "\n")
+    rep = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(out)], capture_output=True, text=True)
+    assert rep.returncode == 2 and "versions" in rep.stderr and "--allow-mixed" in rep.stderr
+    rep = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "report", "--out", str(out), "--allow-mixed"], capture_output=True, text=True)
+    assert rep.returncode == 0 and "Mixed versions" in (out / "report.md").read_text()
+
+
+def test_failed_scenes_are_replaced_by_further_indices():
+    """--trials N means N valid trials per gripper: scheduling and the report's selection skip failed scenes."""
+    from gacgn_sim_eval.metrics import select_trials
+    from gacgn_sim_eval.runner import BenchmarkConfig, _schedule
+
+    config = BenchmarkConfig(trials=3, grippers=("panda", "robotiq_2f_140"), methods=("geometric", "gacgn"))
+    methods = list(config.methods)
+    assert [(i, g) for i, g, _ in _schedule([], config, methods)] == [(i, g) for i in range(3) for g in config.grippers]
+
+    def rec(i, g, m, status="ok"):
+        return {"trial": i, "gripper": g, "method": m, "status": status}
+
+    records = [rec(i, "panda", m, "scene_failed" if i == 1 else "ok") for i in range(3) for m in methods]
+    records += [rec(0, "robotiq_2f_140", "geometric")]
+    tasks = _schedule(records, config, methods)
+    assert tasks == [(0, "robotiq_2f_140", ["gacgn"]), (1, "robotiq_2f_140", methods), (2, "robotiq_2f_140", methods), (3, "panda", methods)]
+    records += [rec(i, g, m) for i, g, todo in tasks for m in todo] + [rec(4, "panda", m) for m in methods]
+    assert _schedule(records, config, methods) == []
+    kept = select_trials(records, 3)
+    assert {r["trial"] for r in kept if r["gripper"] == "panda"} == {0, 1, 2, 3}  # index 4 is beyond three valid trials
+    assert {r["trial"] for r in kept if r["gripper"] == "robotiq_2f_140"} == {0, 1, 2}
+    never = BenchmarkConfig(trials=2, grippers=("panda",), methods=("geometric",), max_indices=3)
+    failing = [rec(i, "panda", "geometric", "scene_failed") for i in range(3)]
+    assert _schedule(failing, never, ["geometric"]) == [], "gives up after max_indices scene indices"
+
+
+@pytest.mark.slow
+def test_watch_trial_records_a_gif(eval_server, tmp_path):
+    """`gacgn-sim-eval trial --gif`: one trial in-process, every executed grasp in an animated GIF."""
+    from PIL import Image
+
+    from gacgn_sim_eval.runner import BenchmarkConfig, watch_trial
+
+    config = BenchmarkConfig(proposals=6)
+    record = watch_trial(f"127.0.0.1:{eval_server.port}", tmp_path, config, 2, "panda", "labels_con", gif=tmp_path / "t.gif")
+    assert record["status"] == "ok" and any(g["executed"] for g in record["grasps"]), record
+    with Image.open(record["gif"]) as im:
+        assert 10 < im.n_frames <= record["gif_frames"] and im.size == (320, 240)  # identical frames merge
+
+
+def test_gui_without_a_display_fails_clearly():
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in __import__("os").environ.items() if k != "DISPLAY"}
+    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "trial", "--gui"], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 2 and "--gui needs a display" in out.stderr

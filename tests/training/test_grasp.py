@@ -1,0 +1,143 @@
+"""Training the grasp network (gacgn.training.grasp) on a tiny dataset made on the fly: steps, resume, the CLI,
+and the learned backend serving the resulting weights."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gacgn.core.grippers import PRESETS
+from gacgn.data import synthetic
+from gacgn.nets.grasp_network import (
+    GACGN,
+    NetworkConfig,
+    width_quantile,
+)
+from gacgn.planning.collision import PointCloudCollisionChecker
+from gacgn.planning.learned import LearnedGraspGenerator
+from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
+from gacgn.training.grasp import initialise_from, restrict_to_gripper, train
+from tests.training.conftest import SMALL
+
+
+def test_training_writes_its_artifacts(trained):
+    _, out, _, summary = trained
+    assert summary["steps"] == 3
+    for name in ("checkpoint.pt", "weights.pt", "metrics.jsonl", "loss.png", "validation.json"):
+        assert (out / name).exists(), name
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3] and np.isfinite([r["total"] for r in rows]).all()
+    assert "val" in rows[1]
+    metrics = summary["test"] or summary["val"]
+    assert {"contact_ap", "top50_precision", "width_mae_m", "depth_mae_m", "approach_top1_accuracy"} <= set(metrics)
+    assert {"panda_fit_precision", "panda_fit_recall"} <= set(metrics)
+
+
+def test_training_resumes(trained):
+    root, out, config, _ = trained
+    summary = train(root, out, SMALL, dataclasses.replace(config, max_steps=5), progress=False)
+    assert summary["steps"] == 5
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5]
+
+
+def test_weights_load_with_weights_only(trained):
+    _, out, _, _ = trained
+    blob = torch.load(out / "weights.pt", weights_only=True)
+    assert NetworkConfig.from_dict(blob["config"]) == SMALL
+
+
+def test_learning_rate_anneals_over_a_step_budget(trained):
+    _, out, config, _ = trained
+    lr = [json.loads(line)["lr"] for line in (out / "metrics.jsonl").read_text().splitlines()][:3]
+    assert lr[0] == pytest.approx(config.learning_rate)
+    assert lr[2] == pytest.approx(0.25 * config.learning_rate, rel=0.02)  # 2 of 3 steps done: cos(2 pi / 3)
+
+
+def test_train_cli_takes_the_architecture_of_saved_weights(trained, tmp_path):
+    from gacgn.training.cli import _network_of
+
+    _, out, _, _ = trained
+    assert _network_of(out / "weights.pt") == SMALL
+    with pytest.raises(SystemExit, match="--network-like: no weights file"):
+        _network_of(tmp_path / "missing.pt")
+
+
+def test_learned_backend_plans_on_the_target(trained):
+    _, out, _, _ = trained
+    generator = LearnedGraspGenerator(out / "weights.pt")
+    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
+    scene = Scene.create(sc.points_world, sc.mask(0), sc.T_world_camera[:3, 3])
+    cands = generator.generate(scene, PRESETS["panda"], np.random.default_rng(0))
+    assert len(cands) > 0 and scene.target_mask[cands.contact_indices].all()
+    np.testing.assert_allclose(np.einsum("kj,kj->k", cands.baselines, cands.approaches), 0.0, atol=1e-6)
+    result = plan_grasps(scene, np.eye(4), PRESETS["panda_large"], generator, PointCloudCollisionChecker(), PlanOptions())
+    assert result.rejected["candidates"] == len(cands)
+    g = result.grasps
+    assert np.all(g.openings >= g.widths - 1e-9) and np.all(g.openings <= PRESETS["panda_large"].max_width + 1e-9)
+    assert generator.models[0].sha256
+
+
+def test_a_run_starts_from_weights_with_another_width_head(trained, tmp_path):
+    _, out, _, _ = trained
+    regressed = dataclasses.replace(SMALL, width_edges=())
+    model = GACGN(regressed)
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    left = initialise_from(out / "weights.pt", model)
+    assert left == ["stage_two.1.bias", "stage_two.1.weight"]  # the head whose outputs differ
+    source = torch.load(out / "weights.pt", weights_only=True)["state_dict"]
+    torch.testing.assert_close(model.state_dict()["sa.0.mlp.layers.0.weight"], source["sa.0.mlp.layers.0.weight"])
+    torch.testing.assert_close(model.state_dict()["stage_two.1.weight"], fresh["stage_two.1.weight"])
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        initialise_from(tmp_path / "missing.pt", model)
+
+
+def test_train_cli_regressed_width_run_started_from_another(trained, tmp_path):
+    """gacgn-train grasp --no-width-bins --init-from: the two-stage recipe of the bundled model's card."""
+    from gacgn.training.cli import _started_from, main
+
+    root, out, _, _ = trained
+    args = ["grasp", "--data", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1", "--quiet"]
+    assert main([*args, "--no-width-bins", "--init-from", str(out / "weights.pt")]) == 0
+    blob = torch.load(tmp_path / "run" / "weights.pt", weights_only=True)
+    assert NetworkConfig.from_dict(blob["config"]).width_edges == ()
+    summary = json.loads((tmp_path / "run" / "validation.json").read_text())
+    assert summary["train_config"]["init_from"] == str(out / "weights.pt")
+    (line,) = _started_from(str(out / "weights.pt"))
+    steps = json.loads((out / "validation.json").read_text())["steps"]
+    assert str(out / "weights.pt") in line and f"a run of {steps} steps" in line
+    assert _started_from("") == []
+
+
+def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
+    _, out, _, _ = trained
+    generator = LearnedGraspGenerator(out / "weights.pt")
+    edges = generator.config.width_edges
+    logits = np.full((1, 2, len(edges) - 1), -30.0)
+    logits[0, 0, 3], logits[0, 0, 12] = np.log(0.6), np.log(0.4)  # 3-4 cm (60 %) or 13-15 cm
+    logits[0, 1, 12] = 0.0  # 13-15 cm
+    prob = torch.softmax(torch.from_numpy(logits), dim=-1).numpy()
+    heads = {"width_logit": torch.from_numpy(logits), "width": torch.from_numpy(width_quantile(prob, edges, 0.5))}
+    w, fit, _ = generator.widths_for(heads, PRESETS["panda"])
+    np.testing.assert_allclose(fit, [0.6, 0.0], atol=1e-6)
+    assert w[0] == pytest.approx(0.035) and w[1] == pytest.approx(0.14)  # the narrow mode; the unrestricted median
+    generator.fit_threshold = 0.7
+    w, fit, _ = generator.widths_for(heads, PRESETS["panda"])
+    assert w[0] == pytest.approx(0.03 + 0.01 * 0.5 / 0.6)  # not likely enough: the unrestricted median
+    w, fit, _ = generator.widths_for(heads, PRESETS["panda_large"])
+    assert fit[1] == pytest.approx(1.0) and w[1] == pytest.approx(0.14)
+    # The fingers approach opened to the 90 % quantile within the range, plus the margin on each side.
+    generator.fit_threshold = 0.5
+    w, fit, opening = generator.widths_for(heads, PRESETS["panda"])
+    assert opening[0] == pytest.approx(0.039 + 2 * generator.width_margin) and np.isnan(opening[1])  # too wide: the planner's rule
+    w, fit, opening = generator.widths_for(heads, PRESETS["panda_large"])
+    assert opening[1] == pytest.approx(min(0.13 + 0.9 * 0.02 + 2 * generator.width_margin, 0.16))
+
+
+def test_panda_label_filter():
+    widths = np.array([0.05, 0.1])
+    depths = np.array([[0.01, 0.06], [0.01, 0.02]])
+    out = restrict_to_gripper(widths, depths, 0.075, 0.046)
+    assert np.isfinite(out[0]).tolist() == [True, False] and np.isnan(out[1]).all()
