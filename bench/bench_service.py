@@ -18,48 +18,26 @@ import json
 import os
 import pathlib
 import platform
-import socket
 import subprocess
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import grpc
 import numpy as np
 from gacgn_client import GraspPlannerClient
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from gacgn.core.grippers import PRESETS
 from gacgn.data import synthetic
 from gacgn.planning.backends import default_registry
 from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from gacgn_server.launch import serve_until_ready
 
 
 def start_server(backend: str) -> tuple[subprocess.Popen, int]:
     """`gacgn-server` on a free loopback port with `backend` as its default; returns it once SERVING."""
-    port = free_port()
-    exe = pathlib.Path(sys.executable).with_name("gacgn-server")
-    proc = subprocess.Popen(
-        [str(exe), "--host", "127.0.0.1", "--port", str(port), "--backend", backend, "--workers", "4", "--log-level", "WARNING"]
-    )
-    end = time.monotonic() + 120
-    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
-        stub = health_pb2_grpc.HealthStub(channel)
-        while time.monotonic() < end:
-            try:
-                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status == health_pb2.HealthCheckResponse.SERVING:
-                    return proc, port
-            except grpc.RpcError:
-                time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("server did not become SERVING")
+    proc, target = serve_until_ready("--backend", backend, "--workers", "4", timeout=120)
+    return proc, int(target.rsplit(":", 1)[1])
 
 
 def rss_mb(pid: int) -> float:

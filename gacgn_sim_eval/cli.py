@@ -16,14 +16,11 @@ import argparse
 import dataclasses
 import pathlib
 import shlex
-import socket
 import subprocess
 import sys
 import time
 
-import grpc
-from grpc_health.v1 import health_pb2, health_pb2_grpc
-
+from gacgn_server.launch import serve_until_ready
 from gacgn_sim_eval.methods import METHODS
 from gacgn_sim_eval.report import MixedVersions, write_report
 from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
@@ -31,23 +28,7 @@ from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
 
 def start_server() -> tuple[subprocess.Popen, str]:
     """A gacgn-server on a free loopback port, once it reports SERVING."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    exe = pathlib.Path(sys.executable).with_name("gacgn-server")
-    proc = subprocess.Popen([str(exe), "--host", "127.0.0.1", "--port", str(port), "--log-level", "WARNING"])
-    target = f"127.0.0.1:{port}"
-    with grpc.insecure_channel(target) as channel:
-        stub = health_pb2_grpc.HealthStub(channel)
-        for _ in range(600):
-            try:
-                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status == health_pb2.HealthCheckResponse.SERVING:
-                    return proc, target
-            except grpc.RpcError:
-                pass
-            time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("gacgn-server did not become SERVING")
+    return serve_until_ready(timeout=120)
 
 
 def main(argv: list[str] | None = None) -> int:

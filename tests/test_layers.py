@@ -17,7 +17,7 @@ ALLOWED = {
     "gacgn.training": {"gacgn.core", "gacgn.nets", "gacgn.planning", "gacgn.data", "gacgn.training"},
     "gacgn_client": {"gacgn_client"},
     "gacgn_server": {"gacgn_client", "gacgn_server", "gacgn", "gacgn.core", "gacgn.nets", "gacgn.planning"},
-    "gacgn_sim_eval": {"gacgn_client", "gacgn_sim_eval", "gacgn", "gacgn.core", "gacgn.nets", "gacgn.planning", "gacgn.data"},
+    "gacgn_sim_eval": {"gacgn_client", "gacgn_sim_eval", "gacgn", "gacgn.core", "gacgn.nets", "gacgn.planning", "gacgn.data", "gacgn_server"},
 }
 """Package (layer) -> the layers its modules may import. `gacgn` itself is the re-exported planning API."""
 OURS = ("gacgn", "gacgn_client", "gacgn_server", "gacgn_sim_eval")
@@ -72,6 +72,9 @@ def test_imports_point_down(name, path):
     allowed = ALLOWED[layer]
     bad = []
     for module, names, line in _imports(path):
+        if layer == "gacgn_sim_eval" and module.startswith("gacgn_server") and module != "gacgn_server.launch":
+            bad.append(f"line {line}: {module} (the benchmark starts the server as a process: gacgn_server.launch only)")
+            continue
         if module.split(".")[0] not in OURS:
             continue
         target = _layer(module)

@@ -95,3 +95,23 @@ def test_invalid_body_meshes_name_the_field():
         with pytest.raises(InvalidInput) as e:
             BodyMesh.create(vertices, faces)
         assert (e.value.field, e.value.reason) == (field, reason)
+
+
+def test_gripper_fields_agree_across_proto_codec_and_presets():
+    """The proto's GripperSpec, the codec's GRIPPER_FIELDS and the GripperSpec dataclass name the same fields,
+    in the proto's order, and every preset round-trips through the proto message."""
+    from gacgn_client import codec
+    from gacgn_client.pb import grasp_planner_pb2 as pb
+
+    from gacgn.core.grippers import GripperSpec
+    from gacgn_server.convert import decode_gripper, encode_gripper
+
+    proto = [f.name for f in pb.GripperSpec.DESCRIPTOR.fields]
+    dataclass_fields = [f.name for f in dataclasses.fields(GripperSpec)]
+    assert set(proto) == set(dataclass_fields), (proto, dataclass_fields)
+    geometric = [n for n in proto if n not in ("name", "body_mesh")]
+    assert list(codec.GRIPPER_FIELDS) == geometric
+    for name, spec in PRESETS.items():
+        message = encode_gripper(spec)
+        back = decode_gripper(pb.Gripper(spec=message))
+        assert {f: getattr(back, f) for f in geometric} == pytest.approx({f: getattr(spec, f) for f in geometric}), name

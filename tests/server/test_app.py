@@ -7,18 +7,16 @@ import os
 import pathlib
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 
-import grpc
 import pytest
 from gacgn_client import GraspPlannerClient
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from gacgn.data import synthetic
+from gacgn_server.launch import free_port, wait_serving
 
 SERVER = pathlib.Path(sys.executable).with_name("gacgn-server")
 
@@ -26,26 +24,6 @@ SERVER = pathlib.Path(sys.executable).with_name("gacgn-server")
 def started_calls(log_path: pathlib.Path) -> int:
     """ProposeGrasps calls the server has logged as started (DEBUG)."""
     return sum(1 for line in log_path.read_text().splitlines() if "ProposeGrasps request_id=" in line and " started " in line)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_serving(port: int, timeout: float = 60.0) -> None:
-    end = time.monotonic() + timeout
-    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
-        stub = health_pb2_grpc.HealthStub(channel)
-        while time.monotonic() < end:
-            try:
-                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status == health_pb2.HealthCheckResponse.SERVING:
-                    return
-            except grpc.RpcError:
-                pass
-            time.sleep(0.2)
-    raise TimeoutError(f"server on port {port} never reported SERVING")
 
 
 @pytest.mark.slow
@@ -56,7 +34,7 @@ def test_server_process_serves_logs_and_drains(tmp_path):
     with open(log_path, "w") as log:
         proc = subprocess.Popen([str(SERVER), "--host", "127.0.0.1", "--port", str(port), "--log-level", "DEBUG"], stdout=log, stderr=log, env=env)
     try:
-        wait_serving(port)
+        wait_serving(f"127.0.0.1:{port}", 60)
         scene = synthetic.table_scene(seed=1, resolution=(400, 300))  # ~84k points: a call of about a second
         # A client in yet another process, as a robot stack would call it.
         script = (
