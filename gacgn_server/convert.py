@@ -203,8 +203,8 @@ def encode_propose(result: PlanResult, call: ProposeCall, backend: str, checker:
             score=float(g.scores[i]),
             start_collision=_collision(result.start_checked, g.start_score[i]),
             goal_collision=_collision(result.goal_checked, g.goal_score[i]),
-            goal_grasp_pose=codec.encode_transform(g.T_goal_tcp[i]),
-            goal_base_pose=codec.encode_transform(g.T_goal_base[i]),
+            goal_grasp_pose=codec.encode_transform(g.T_world_tcp_goal[i]),
+            goal_base_pose=codec.encode_transform(g.T_world_base_goal[i]),
             opening_width=float(g.openings[i]),
             width_verified=bool(g.width_verified[i]),
         )

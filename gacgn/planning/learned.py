@@ -52,6 +52,35 @@ from gacgn.nets.weights import ModelInfo, load_network, sha256_of
 from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene
 
 
+@dataclass(frozen=True)
+class NetworkInput:
+    """What the network sees of a scene. R_world_view (3, 3) the viewing frame; keep (P,) indices into the scene's
+    points of the P = num_points input points; xyz (P, 3) float32 those points in the viewing frame (origin at the
+    camera); tree their KD-tree; grouping the set-abstraction groupings; point (C,) the prediction points (indices
+    into xyz); on_target (T,) which of them lie on the target (indices into point)."""
+
+    R_world_view: np.ndarray
+    keep: np.ndarray
+    xyz: np.ndarray
+    tree: object
+    grouping: object
+    point: np.ndarray
+    on_target: np.ndarray
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The network's outputs for the T prediction points on the target: confidence (T,) in [0, 1]; baselines_view
+    (T, 3) unit, viewing frame; approach_probability (T, K) per approach bin; depths (T, K) m per bin; heads the
+    raw width heads (for widths_for)."""
+
+    confidence: np.ndarray
+    baselines_view: np.ndarray
+    approach_probability: np.ndarray
+    depths: np.ndarray
+    heads: dict
+
+
 @dataclass
 class LearnedGraspGenerator:
     """GACGN network backend. Thresholds are on sigmoid outputs in [0, 1]."""
@@ -99,12 +128,19 @@ class LearnedGraspGenerator:
         return self._model.config
 
     def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
+        """Candidates on the scene: prepare the network's input, predict, decode for this gripper."""
+        net_input = self.prepare(scene, rng)
+        return self.decode(scene, net_input, self.predict(net_input), gripper)
+
+    def prepare(self, scene: Scene, rng: np.random.Generator) -> NetworkInput:
+        """The network's input for the scene: num_points points (every target point up to half of them, the rest
+        from the scene) in the viewing frame, the prediction points (target_contacts farthest-point samples of the
+        target, then of the whole cloud) and their groupings."""
         cfg = self.config
         cam = scene.camera_position_world
         R = viewing_frame(scene.points_world, cam)
         target = np.flatnonzero(scene.target_mask)
         n = len(scene.points_world)
-        # Keep every target point (up to half the budget) and fill with others.
         keep_target = target if len(target) <= cfg.num_points // 2 else rng.choice(target, cfg.num_points // 2, replace=False)
         kept = np.zeros(n, dtype=bool)
         kept[keep_target] = True
@@ -127,32 +163,46 @@ class LearnedGraspGenerator:
         )
         tree = kdtree(xyz)  # the input points' tree serves the first ball query and the surface pooling
         centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts, tree=tree)
-        grouping = collate_groupings([(centres, groups)])
-        model = self._model
         point = centres[0]
-        sel = np.flatnonzero(on_target[point])  # stage two runs for the contacts on the target only
+        return NetworkInput(R, keep, xyz, tree, collate_groupings([(centres, groups)]), point, np.flatnonzero(on_target[point]))
+
+    def predict(self, net_input: NetworkInput) -> Prediction:
+        """The network's outputs for the prediction points on the target (stage two runs for those only)."""
+        model, sel = self._model, net_input.on_target
         with torch.inference_mode():
-            x = torch.from_numpy(xyz)[None].to(self.device)
-            contacts_t, feat = model.encode(x, grouping.to(self.device))
+            x = torch.from_numpy(net_input.xyz)[None].to(self.device)
+            contacts_t, feat = model.encode(x, net_input.grouping.to(self.device))
             one = model.stage_one(feat)
             select = torch.from_numpy(sel)[None].to(self.device)
             baseline_t = F.normalize(one[0, sel, 1:4], dim=1)[None]
-            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select, trees=[tree])
-        conf = torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64)
-        b = baseline_t[0].cpu().numpy().astype(np.float64)
-        w, fit, opening = self.widths_for(heads, gripper)
-        p_app = torch.sigmoid(heads["approach_logit"][0]).cpu().numpy()
-        depth = heads["depth"][0].cpu().numpy().astype(np.float64)
-        K = cfg.num_approach_bins
+            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select, trees=[net_input.tree])
+        return Prediction(
+            confidence=torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64),
+            baselines_view=baseline_t[0].cpu().numpy().astype(np.float64),
+            approach_probability=torch.sigmoid(heads["approach_logit"][0]).cpu().numpy(),
+            depths=heads["depth"][0].cpu().numpy().astype(np.float64),
+            heads=heads,
+        )
+
+    def decode(self, scene: Scene, net_input: NetworkInput, pred: Prediction, gripper: GripperSpec) -> GraspCandidates:
+        """Candidates for `gripper` from the prediction: the best approach bins of each point (those above
+        approach_threshold, and always its best), widths for the gripper's range, baselines snapped to the
+        surface, scores = confidence x approach probability x p_fit x view factor; world frame."""
+        cam = scene.camera_position_world
+        sel = net_input.on_target
+        w, fit, opening = self.widths_for(pred.heads, gripper)
+        p_app, K = pred.approach_probability, self.config.num_approach_bins
         order = np.argsort(-p_app, axis=1)[:, : self.max_approaches]
         rows = np.repeat(np.arange(len(sel)), order.shape[1])
         bins = order.ravel()
         prob = p_app[rows, bins]
         take = (prob >= self.approach_threshold) | (np.tile(np.arange(order.shape[1]), len(sel)) == 0)
         rows, bins, prob = rows[take], bins[take], prob[take]
+        b = pred.baselines_view
         b_view = b[rows] / np.linalg.norm(b[rows], axis=1, keepdims=True)
         a_view = camera_approaches(b_view, K)[np.arange(len(rows)), bins]
-        original = keep[point[sel[rows]]]
+        original = net_input.keep[net_input.point[sel[rows]]]
+        R = net_input.R_world_view
         baselines, approaches = self.snap_to_surface(scene, original, b_view @ R.T, a_view @ R.T)
         contacts = scene.points_world[original].astype(np.float64)
         return GraspCandidates(
@@ -161,8 +211,8 @@ class LearnedGraspGenerator:
             baselines=baselines,
             approaches=approaches,
             widths=w[rows],
-            depths=depth[rows, bins],
-            scores=conf[rows] * prob * fit[rows] * self.view_factor(contacts, approaches, cam),
+            depths=pred.depths[rows, bins],
+            scores=pred.confidence[rows] * prob * fit[rows] * self.view_factor(contacts, approaches, cam),
             width_verified=np.ones(len(rows), dtype=bool),
             openings=opening[rows],
         )

@@ -3,13 +3,15 @@
 A backend (a `GraspGenerator`) proposes gripper-agnostic candidates: a contact
 point on the cloud, the baseline b (closing axis, from the contact towards the
 opposite contact), the approach a (orthogonal to b), the width w and finger
-depth d the grasp needs, and a score. `plan_grasps` then, in order: keeps
-contacts on the target mask, filters by the gripper (min_width <= w <=
-max_width - width_margin, d <= finger_depth), drops low scores, ranks, and
-walks the ranking in batches, suppressing near-duplicates and collision-checking
-the start pose (gripper at T_world_base) and the goal pose (gripper at
-T_target @ T_world_base against the scene without the target) until
-max_grasps are found. When the target itself, moved by T_target, would hit the
+depth d the grasp needs, and a score. `plan_grasps` then composes pure stages, each
+taking and returning values: `filter_candidates` (contacts on the target mask,
+min_width <= w <= max_width - width_margin, d <= finger_depth, the score
+threshold), `rank` (best score first), `pose_grasps` (grasp and base poses at
+start and goal, openings) and `select_free`, which walks the ranking in batches,
+suppressing near-duplicates and checking each batch with `first_free_insertion`
+at the start pose (gripper at T_world_base) and the goal pose (gripper at
+T_world_base_goal = T_target @ T_world_base, against the scene without the
+target) until max_grasps are found. When the target itself, moved by T_target, would hit the
 rest of the scene, every candidate fails the goal check. With T_target the
 identity (a grasp, no move) the start check decides the goal as well: the goal
 scene is the start's without the target, so the second encoding is skipped.
@@ -157,7 +159,7 @@ class PlanOptions:
 class PlannedGrasps:
     """K grasps for one gripper, best first, world frame.
 
-    T_world_tcp, T_world_base, T_goal_tcp, T_goal_base: (K, 4, 4) (goal = T_target @ start).
+    T_world_tcp, T_world_base, T_world_tcp_goal, T_world_base_goal: (K, 4, 4) (goal = T_target @ start).
     contacts: (K, 3) m. widths, depths, openings: (K,) m. scores: (K,). width_verified: (K,) bool.
     start_score, goal_score: (K,) collision scores (0 where not checked; with T_target the identity, the
     start check decides the goal and goal_score is start_score).
@@ -165,8 +167,8 @@ class PlannedGrasps:
 
     T_world_tcp: np.ndarray
     T_world_base: np.ndarray
-    T_goal_tcp: np.ndarray
-    T_goal_base: np.ndarray
+    T_world_tcp_goal: np.ndarray
+    T_world_base_goal: np.ndarray
     contacts: np.ndarray
     widths: np.ndarray
     depths: np.ndarray
@@ -242,37 +244,158 @@ def _encode_goal(scene: Scene, T_target: np.ndarray, checker: CollisionChecker, 
     return model, _target_collides_at_goal(scene, T_target, model, options)
 
 
-def _first_free_insertion(
-    idx, T_tcp, T_base, T_goal_base, T_target, openings, depths, gripper, start_model, goal_model, start_score, goal_score, rejected
-) -> np.ndarray:
-    """Collision-check candidates idx at each insertion of CONTACT_FRACTIONS in turn; a candidate keeps the
-    first one free at start and goal (T_base, T_goal_base and the scores are updated in place).
-    Returns (len(idx),) bool free; counts the rest by the check that failed at their last insertion."""
-    pending = np.ones(len(idx), dtype=bool)
-    cause = np.zeros(len(idx), dtype=np.int8)  # 1: start collision, 2: goal collision
-    for fraction in CONTACT_FRACTIONS if len(idx) else ():
+@dataclass(frozen=True)
+class SceneModels:
+    """The encoded start scene and goal scene (the start's without the target) a selection checks against;
+    None where that check is off."""
+
+    start: SceneCollisionModel | None
+    goal: SceneCollisionModel | None
+
+
+@dataclass(frozen=True)
+class PosedGrasps:
+    """Poses of K ranked candidates, world frame: T_world_tcp, T_world_base, T_world_base_goal = T_target @
+    T_world_base (K, 4, 4); openings (K,) m, the fingers' opening on the approach."""
+
+    T_world_tcp: np.ndarray
+    T_world_base: np.ndarray
+    T_world_base_goal: np.ndarray
+    openings: np.ndarray
+
+
+@dataclass(frozen=True)
+class Insertion:
+    """The outcome of first_free_insertion for M candidates: free (M,) bool; the base poses of the insertion each
+    one keeps, T_world_base and T_world_base_goal (M, 4, 4); start_score, goal_score (M,) of its last check;
+    start_collisions / goal_collisions: how many stay blocked by each check at their last insertion."""
+
+    free: np.ndarray
+    T_world_base: np.ndarray
+    T_world_base_goal: np.ndarray
+    start_score: np.ndarray
+    goal_score: np.ndarray
+    start_collisions: int
+    goal_collisions: int
+
+
+@dataclass(frozen=True)
+class Selection:
+    """What select_free kept: indices (k,) into the ranked candidates, best first; the final base poses and
+    scores of every candidate (K, ...; zeros where never checked); rejection counts by stage."""
+
+    kept: np.ndarray
+    T_world_base: np.ndarray
+    T_world_base_goal: np.ndarray
+    start_score: np.ndarray
+    goal_score: np.ndarray
+    rejected: dict[str, int]
+
+
+def filter_candidates(cands: GraspCandidates, scene: Scene, gripper: GripperSpec, options: PlanOptions) -> tuple[GraspCandidates, dict[str, int]]:
+    """The candidates on the target whose width and depth the gripper can make and whose score passes, and how
+    many each filter dropped (not_on_target, width, depth, score), in that order."""
+    rejected = {}
+    for stage, keep in (
+        ("not_on_target", lambda c: scene.target_mask[c.contact_indices]),
+        ("width", lambda c: (c.widths >= gripper.min_width) & (c.widths <= gripper.max_width - options.width_margin)),
+        ("depth", lambda c: c.depths <= gripper.finger_depth),
+        ("score", lambda c: c.scores >= options.score_threshold),
+    ):
+        mask = keep(cands)
+        rejected[stage] = int((~mask).sum())
+        cands = cands.subset(mask)
+    return cands, rejected
+
+
+def rank(cands: GraspCandidates) -> GraspCandidates:
+    """The candidates best score first (ties keep the backend's order)."""
+    return cands.subset(np.argsort(-cands.scores, kind="stable"))
+
+
+def pose_grasps(cands: GraspCandidates, gripper: GripperSpec, T_target: np.ndarray, options: PlanOptions) -> PosedGrasps:
+    """Grasp and base poses of the candidates at the default insertion, at the start and at the goal, and the
+    opening each approaches with: w + 2 x width_margin (max_width where w is unverified), or the backend's
+    suggestion kept within [w, max_width]."""
+    T_world_tcp = grasp_frames(cands)
+    T_world_base = base_poses(T_world_tcp, gripper, cands.depths)
+    openings = np.where(
+        cands.width_verified, np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin), gripper.max_width
+    )
+    if cands.openings is not None:
+        suggested = np.clip(cands.openings, cands.widths, gripper.max_width)
+        openings = np.where(np.isfinite(suggested), suggested, openings)
+    return PosedGrasps(T_world_tcp, T_world_base, T_target @ T_world_base, openings)
+
+
+def first_free_insertion(
+    T_world_tcp: np.ndarray, depths: np.ndarray, openings: np.ndarray, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels
+) -> Insertion:
+    """Check M candidates (grasp poses T_world_tcp (M, 4, 4), depths and openings (M,) m) at each insertion of
+    CONTACT_FRACTIONS in turn; each keeps the first one free at start and goal."""
+    M = len(T_world_tcp)
+    T_world_base = base_poses(T_world_tcp, gripper, depths)
+    T_world_base_goal = T_target @ T_world_base
+    start_score = np.zeros(M, np.float32)
+    goal_score = np.zeros(M, np.float32)
+    pending = np.ones(M, dtype=bool)
+    cause = np.zeros(M, dtype=np.int8)  # 1: start collision, 2: goal collision
+    for fraction in CONTACT_FRACTIONS if M else ():
         rows = np.flatnonzero(pending)
-        sub = idx[rows]
         if fraction != CONTACT_FRACTIONS[0]:
-            T_base[sub] = base_poses(T_tcp[sub], gripper, depths[sub], fraction)
-            T_goal_base[sub] = T_target @ T_base[sub]
-        ok = np.ones(len(sub), dtype=bool)
-        if start_model is not None:
-            res = start_model.check(T_base[sub], gripper, openings[sub])
-            start_score[sub] = res.score
+            T_world_base[rows] = base_poses(T_world_tcp[rows], gripper, depths[rows], fraction)
+            T_world_base_goal[rows] = T_target @ T_world_base[rows]
+        ok = np.ones(len(rows), dtype=bool)
+        if models.start is not None:
+            res = models.start.check(T_world_base[rows], gripper, openings[rows])
+            start_score[rows] = res.score
             cause[rows[res.in_collision]] = 1
             ok &= ~res.in_collision
-        if goal_model is not None and ok.any():
-            res = goal_model.check(T_goal_base[sub[ok]], gripper, openings[sub[ok]])
-            goal_score[sub[ok]] = res.score
+        if models.goal is not None and ok.any():
+            res = models.goal.check(T_world_base_goal[rows[ok]], gripper, openings[rows[ok]])
+            goal_score[rows[ok]] = res.score
             cause[rows[ok][res.in_collision]] = 2
             ok[np.flatnonzero(ok)[res.in_collision]] = False
         pending[rows[ok]] = False
         if not pending.any():
             break
-    rejected["start_collision"] += int((pending & (cause == 1)).sum())
-    rejected["goal_collision"] += int((pending & (cause == 2)).sum())
-    return ~pending
+    return Insertion(~pending, T_world_base, T_world_base_goal, start_score, goal_score,
+                     int((pending & (cause == 1)).sum()), int((pending & (cause == 2)).sum()))
+
+
+def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels,
+                options: PlanOptions) -> Selection:
+    """Walk the ranked candidates in batches (collision_batch, doubling), dropping near-duplicates of those kept and
+    checking the rest (first_free_insertion), until max_grasps are kept or the candidates run out."""
+    T_world_base, T_world_base_goal = posed.T_world_base.copy(), posed.T_world_base_goal.copy()
+    start_score = np.zeros(len(cands), np.float32)
+    goal_score = np.zeros(len(cands), np.float32)
+    rejected = dict.fromkeys(("duplicate", "start_collision", "goal_collision", "truncated"), 0)
+    kept: list[int] = []
+    kept_t: list[np.ndarray] = []
+    kept_a: list[np.ndarray] = []
+    position, batch_size = 0, max(1, options.collision_batch)
+    while position < len(cands) and len(kept) < options.max_grasps:
+        batch = np.arange(position, min(position + batch_size, len(cands)))
+        position, batch_size = batch[-1] + 1, 2 * batch_size
+        idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
+        rejected["duplicate"] += len(batch) - len(idx)
+        checked = first_free_insertion(posed.T_world_tcp[idx], cands.depths[idx], posed.openings[idx], T_target, gripper, models)
+        T_world_base[idx], T_world_base_goal[idx] = checked.T_world_base, checked.T_world_base_goal
+        start_score[idx], goal_score[idx] = checked.start_score, checked.goal_score
+        rejected["start_collision"] += checked.start_collisions
+        rejected["goal_collision"] += checked.goal_collisions
+        for i in idx[checked.free]:
+            if len(kept) >= options.max_grasps:
+                rejected["truncated"] += 1
+            elif _not_near_kept(posed.T_world_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
+                kept.append(int(i))
+                kept_t.append(posed.T_world_tcp[i, :3, 3])
+                kept_a.append(cands.approaches[i])
+            else:
+                rejected["duplicate"] += 1
+    rejected["truncated"] += int(len(cands) - position)
+    return Selection(np.asarray(kept, dtype=np.int64), T_world_base, T_world_base_goal, start_score, goal_score, rejected)
 
 
 def plan_grasps(
@@ -317,71 +440,35 @@ def plan_grasps(
     rejected["candidates"] = len(cands)
 
     t0 = time.perf_counter()
-    for stage, keep in (
-        ("not_on_target", lambda c: scene.target_mask[c.contact_indices]),
-        ("width", lambda c: (c.widths >= gripper.min_width) & (c.widths <= gripper.max_width - options.width_margin)),
-        ("depth", lambda c: c.depths <= gripper.finger_depth),
-        ("score", lambda c: c.scores >= options.score_threshold),
-    ):
-        mask = keep(cands)
-        rejected[stage] = int((~mask).sum())
-        cands = cands.subset(mask)
-    cands = cands.subset(np.argsort(-cands.scores, kind="stable"))
-    T_tcp = grasp_frames(cands)
-    T_base = base_poses(T_tcp, gripper, cands.depths)
-    T_goal_base = T_target @ T_base
-    openings = np.where(
-        cands.width_verified, np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin), gripper.max_width
-    )
-    if cands.openings is not None:
-        suggested = np.clip(cands.openings, cands.widths, gripper.max_width)
-        openings = np.where(np.isfinite(suggested), suggested, openings)
-    timings["filter"] = 1e3 * (time.perf_counter() - t0)
-
-    t0 = time.perf_counter()
+    cands, dropped = filter_candidates(cands, scene, gripper, options)
+    rejected.update(dropped)
+    cands = rank(cands)
     if target_hits_goal and len(cands):
         # The object itself would hit the scene at its goal: no grasp can make this move.
         rejected["goal_collision"] += len(cands)
         cands = cands.subset(np.zeros(0, dtype=np.int64))
-        T_tcp, T_base, T_goal_base, openings = T_tcp[:0], T_base[:0], T_goal_base[:0], openings[:0]
-    kept: list[int] = []
-    kept_t: list[np.ndarray] = []
-    kept_a: list[np.ndarray] = []
-    start_score = np.zeros(len(cands), np.float32)
-    goal_score = np.zeros(len(cands), np.float32)
-    position, batch_size = 0, max(1, options.collision_batch)
-    while position < len(cands) and len(kept) < options.max_grasps:
-        batch = np.arange(position, min(position + batch_size, len(cands)))
-        position, batch_size = batch[-1] + 1, 2 * batch_size
-        idx = batch[_not_near_kept(T_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
-        rejected["duplicate"] += len(batch) - len(idx)
-        free = _first_free_insertion(idx, T_tcp, T_base, T_goal_base, T_target, openings, cands.depths, gripper,
-                                     start_model, goal_model, start_score, goal_score, rejected)
-        for i in idx[free]:
-            if len(kept) >= options.max_grasps:
-                rejected["truncated"] += 1
-            elif _not_near_kept(T_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
-                kept.append(int(i))
-                kept_t.append(T_tcp[i, :3, 3])
-                kept_a.append(cands.approaches[i])
-            else:
-                rejected["duplicate"] += 1
-    rejected["truncated"] += int(len(cands) - position)
+    posed = pose_grasps(cands, gripper, T_target, options)
+    timings["filter"] = 1e3 * (time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    selection = select_free(cands, posed, T_target, gripper, SceneModels(start_model, goal_model), options)
+    for stage, count in selection.rejected.items():
+        rejected[stage] += count
     timings["collision"] = 1e3 * (time.perf_counter() - t0)
 
-    k = np.asarray(kept, dtype=np.int64)
+    k = selection.kept
     grasps = PlannedGrasps(
-        T_world_tcp=T_tcp[k],
-        T_world_base=T_base[k],
-        T_goal_tcp=T_target @ T_tcp[k],
-        T_goal_base=T_goal_base[k],
+        T_world_tcp=posed.T_world_tcp[k],
+        T_world_base=selection.T_world_base[k],
+        T_world_tcp_goal=T_target @ posed.T_world_tcp[k],
+        T_world_base_goal=selection.T_world_base_goal[k],
         contacts=cands.contacts[k],
         widths=cands.widths[k],
         depths=cands.depths[k],
-        openings=openings[k],
+        openings=posed.openings[k],
         scores=cands.scores[k],
         width_verified=cands.width_verified[k],
-        start_score=start_score[k],
-        goal_score=start_score[k] if check_goal and goal_is_start else goal_score[k],
+        start_score=selection.start_score[k],
+        goal_score=selection.start_score[k] if check_goal and goal_is_start else selection.goal_score[k],
     )
     return PlanResult(grasps, check_start, check_goal, rejected, timings)

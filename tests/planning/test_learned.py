@@ -78,3 +78,24 @@ def test_learned_scores_favour_approaches_from_the_cameras_side():
     np.testing.assert_allclose(generator.view_factor(contacts, approaches, camera), [1.0, 1.0 - w, 1.0 - w, 1.0 - w + w * np.sqrt(0.5)])
     off = dataclasses.replace(generator, view_weight=0.0)
     np.testing.assert_allclose(off.view_factor(contacts, approaches, camera), 1.0)
+
+
+def test_prepare_predict_decode_compose_generate(wide_scene):
+    """generate = decode(prepare, predict): one prediction decodes for any gripper as generate would."""
+    backend = default_registry().backend("gacgn")
+    scene = Scene.create(wide_scene.points_world, wide_scene.mask(0), wide_scene.T_world_camera[:3, 3])
+    net_input = backend.prepare(scene, np.random.default_rng(3))
+    cfg = backend.config
+    assert net_input.xyz.shape == (cfg.num_points, 3) and len(net_input.keep) == cfg.num_points
+    assert set(np.flatnonzero(scene.target_mask)) <= set(net_input.keep.tolist()), "every target point is kept (few of them)"
+    np.testing.assert_allclose(net_input.R_world_view.T @ net_input.R_world_view, np.eye(3), atol=1e-9)
+    pred = backend.predict(net_input)
+    T = len(net_input.on_target)
+    assert pred.confidence.shape == (T,) and pred.approach_probability.shape == (T, cfg.num_approach_bins)
+    for name in ("panda", "robotiq_2f_140"):
+        decoded = backend.decode(scene, net_input, pred, PRESETS[name])
+        direct = backend.generate(scene, PRESETS[name], np.random.default_rng(3))
+        np.testing.assert_array_equal(decoded.contact_indices, direct.contact_indices)
+        np.testing.assert_allclose(decoded.scores, direct.scores)
+        np.testing.assert_allclose(decoded.widths, direct.widths)
+        assert scene.target_mask[decoded.contact_indices].all()

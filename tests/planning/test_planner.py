@@ -105,3 +105,114 @@ def test_goal_check_rejects_grasps_that_hit_an_obstacle_at_the_goal():
     T_target[:3, 3] = (0.0, 0.25, 0.0)
     result = plan_grasps(scene, T_target, *args)
     assert len(result.grasps) == 0 and result.rejected["goal_collision"] > 0
+
+
+# ---------------------------------------------------------------- the pipeline's stages, one by one
+
+from gacgn.core.grippers import CONTACT_FRACTIONS  # noqa: E402
+from gacgn.planning.collision import CollisionResult  # noqa: E402
+from gacgn.planning.planner import (  # noqa: E402
+    GraspCandidates,
+    SceneModels,
+    filter_candidates,
+    first_free_insertion,
+    pose_grasps,
+    rank,
+    select_free,
+)
+
+
+def _candidates(n: int, widths=None, depths=None, scores=None, on_target=None, spacing: float = 0.05) -> tuple[GraspCandidates, Scene]:
+    """n top-down candidates along x, spacing m apart, on a scene of n points (the contacts)."""
+    contacts = np.column_stack([np.arange(n) * spacing, np.zeros(n), np.full(n, 0.05)])
+    cands = GraspCandidates(
+        contact_indices=np.arange(n), contacts=contacts, baselines=np.tile([1.0, 0.0, 0.0], (n, 1)),
+        approaches=np.tile([0.0, 0.0, -1.0], (n, 1)),
+        widths=np.full(n, 0.03) if widths is None else np.asarray(widths, float),
+        depths=np.full(n, 0.02) if depths is None else np.asarray(depths, float),
+        scores=np.linspace(0.9, 0.5, n) if scores is None else np.asarray(scores, float),
+        width_verified=np.ones(n, bool),
+    )
+    mask = np.ones(n, bool) if on_target is None else np.asarray(on_target, bool)
+    return cands, Scene.create(contacts.astype(np.float32), mask, np.array([0.0, 0.0, 1.0]))
+
+
+class _Fake:
+    """A SceneCollisionModel whose poses collide where `hits(T_world_base (K, 4, 4))` says so."""
+
+    def __init__(self, hits) -> None:
+        self.hits, self.calls = hits, 0
+
+    def check(self, T_world_base, gripper, opening):
+        self.calls += 1
+        hit = np.asarray(self.hits(T_world_base), bool)
+        return CollisionResult(hit, hit.astype(np.float32))
+
+    def points_in_collision(self, points_world):
+        return False, 0.0
+
+
+def test_filter_counts_each_filter_in_order():
+    g = PRESETS["panda"]
+    cands, scene = _candidates(5, widths=[0.03, 0.2, 0.03, 0.03, 0.03], depths=[0.02, 0.02, 0.5, 0.02, 0.02],
+                               scores=[0.9, 0.9, 0.9, 0.01, 0.9], on_target=[1, 1, 1, 1, 0])
+    kept, dropped = filter_candidates(cands, scene, g, PlanOptions(score_threshold=0.1))
+    assert dropped == {"not_on_target": 1, "width": 1, "depth": 1, "score": 1}
+    assert kept.contact_indices.tolist() == [0]
+
+
+def test_rank_is_best_first_and_stable():
+    cands, _ = _candidates(4, scores=[0.2, 0.8, 0.2, 0.8])
+    assert rank(cands).contact_indices.tolist() == [1, 3, 0, 2]
+
+
+def test_pose_grasps_openings_and_goal():
+    g = PRESETS["panda"]
+    cands, _ = _candidates(3, widths=[0.02, 0.03, 0.075])
+    cands = GraspCandidates(**{**cands.__dict__, "width_verified": np.array([True, False, True]),
+                               "openings": np.array([np.nan, np.nan, 0.2])})
+    T_target = np.eye(4)
+    T_target[0, 3] = 0.1
+    posed = pose_grasps(cands, g, T_target, PlanOptions(width_margin=0.005))
+    np.testing.assert_allclose(posed.openings, [0.03, g.max_width, g.max_width])  # w + 2 margin; unverified: open; suggestion clipped
+    np.testing.assert_allclose(posed.T_world_base_goal, T_target @ posed.T_world_base)
+    np.testing.assert_allclose(posed.T_world_tcp[:, :3, 3], cands.contacts + 0.5 * cands.widths[:, None] * cands.baselines)
+
+
+def test_first_free_insertion_retries_deeper_and_names_the_check():
+    g = PRESETS["panda"]
+    cands, _ = _candidates(3)
+    posed = pose_grasps(cands, g, np.eye(4), PlanOptions())
+    shallow_z = posed.T_world_base[0, 2, 3]
+    x = posed.T_world_base[:, 0, 3]
+    # Start: candidate 0 collides only at the default (shallower) insertion, candidate 1 at every insertion;
+    # goal: candidate 2 collides everywhere.
+    start = _Fake(lambda T: (np.isclose(T[:, 0, 3], x[0]) & np.isclose(T[:, 2, 3], shallow_z)) | np.isclose(T[:, 0, 3], x[1]))
+    goal = _Fake(lambda T: np.isclose(T[:, 0, 3], x[2]))
+    out = first_free_insertion(posed.T_world_tcp, cands.depths, posed.openings, np.eye(4), g, SceneModels(start, goal))
+    assert out.free.tolist() == [True, False, False]
+    assert (out.start_collisions, out.goal_collisions) == (1, 1)
+    deeper = base_poses_at(posed.T_world_tcp[:1], g, cands.depths[:1], CONTACT_FRACTIONS[1])
+    np.testing.assert_allclose(out.T_world_base[0], deeper[0])  # candidate 0 keeps the second insertion
+    assert out.T_world_base[0, 2, 3] > shallow_z  # contacts nearer the fingertips: the palm backs off
+    np.testing.assert_allclose(posed.T_world_base[0, 2, 3], shallow_z)  # the inputs are not changed
+
+
+def base_poses_at(T_world_tcp, gripper, depths, fraction):
+    from gacgn.planning.planner import base_poses
+
+    return base_poses(T_world_tcp, gripper, depths, fraction)
+
+
+def test_select_free_suppresses_duplicates_and_stops_at_max_grasps():
+    g = PRESETS["panda"]
+    cands, _ = _candidates(6, spacing=0.004)  # 4 mm apart: neighbours are duplicates at nms_distance 1 cm
+    posed = pose_grasps(cands, g, np.eye(4), PlanOptions())
+    free = _Fake(lambda T: np.zeros(len(T), bool))
+    sel = select_free(cands, posed, np.eye(4), g, SceneModels(free, None), PlanOptions(max_grasps=2, collision_batch=2))
+    assert sel.kept.tolist() == [0, 3]  # 0.000 and 0.012 m: every other neighbour within 1 cm of a kept one
+    assert (sel.rejected["duplicate"], sel.rejected["truncated"]) == (2, 2)  # 1 and 2 near 0; 4 and 5 past max_grasps
+    assert sum(sel.rejected.values()) + len(sel.kept) == len(cands)
+    blocked = _Fake(lambda T: np.ones(len(T), bool))
+    none = select_free(cands, posed, np.eye(4), g, SceneModels(blocked, None), PlanOptions(max_grasps=2, nms_distance=0.001))
+    assert len(none.kept) == 0 and none.rejected["start_collision"] == 6
