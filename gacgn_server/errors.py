@@ -11,25 +11,39 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import grpc
-from gacgn_client.errors import FIELD_KEY, REASON_KEY, REQUEST_ID_KEY
+from gacgn_client.errors import FIELD_KEY, REASON_KEY, REQUEST_ID_KEY, FieldError
 from google.protobuf import any_pb2
 from google.rpc import code_pb2, error_details_pb2, status_pb2
 
 DOMAIN = "gacgn.v1"
 
 
-class LimitExceeded(Exception):
+class LimitExceeded(FieldError):
     """A request beyond a server limit (RESOURCE_EXHAUSTED)."""
 
-    def __init__(self, field: str, message: str, reason: str = "LIMIT_EXCEEDED") -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.reason = reason
-        self.description = message
+    default_reason = "LIMIT_EXCEEDED"
 
 
 class NotReady(Exception):
     """The server is still loading or warming up (UNAVAILABLE)."""
+
+
+STATUS_CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
+    (LimitExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (FieldError, grpc.StatusCode.INVALID_ARGUMENT),  # the codec's CodecError and the library's InvalidInput
+    (NotReady, grpc.StatusCode.UNAVAILABLE),
+)
+"""Error class -> status code, the first match wins (subclasses first); anything else is INTERNAL."""
+
+
+def status_for(error: Exception, request_id: str) -> grpc.Status | None:
+    """The status a failed call answers with, or None for an error not in STATUS_CODES (a bug: INTERNAL)."""
+    for cls, code in STATUS_CODES:
+        if isinstance(error, cls):
+            if isinstance(error, FieldError):
+                return build_status(code, str(error), error.reason, request_id, error.field)
+            return build_status(code, str(error), "NOT_READY", request_id)
+    return None
 
 
 @dataclass(frozen=True)

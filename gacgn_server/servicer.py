@@ -10,18 +10,16 @@ from collections.abc import Callable
 from typing import TypeVar
 
 import grpc
-from gacgn_client.codec import CodecError
 from gacgn_client.pb import grasp_planner_pb2 as pb
 from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 
 import gacgn
-from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import PRESETS
 from gacgn.planning.backends import Registry
 from gacgn.planning.planner import plan_grasps
 from gacgn_server import convert
 from gacgn_server.config import ServerConfig
-from gacgn_server.errors import LimitExceeded, NotReady, build_status
+from gacgn_server.errors import NotReady, build_status, status_for
 
 log = logging.getLogger("gacgn.server")
 Response = TypeVar("Response")
@@ -45,16 +43,12 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
             if not self.ready.is_set():
                 raise NotReady("the server is loading its models; retry shortly")
             response = body(request_id)
-        except (InvalidInput, CodecError) as e:
-            status = build_status(grpc.StatusCode.INVALID_ARGUMENT, str(e), e.reason, request_id, e.field)
-        except LimitExceeded as e:
-            status = build_status(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e), e.reason, request_id, e.field)
-        except NotReady as e:
-            status = build_status(grpc.StatusCode.UNAVAILABLE, str(e), "NOT_READY", request_id)
-        except Exception as e:  # noqa: BLE001 - any bug becomes INTERNAL, never UNKNOWN
-            log.exception("%s request_id=%s failed", method, request_id)
-            message = f"internal error ({type(e).__name__}); request_id={request_id}"
-            status = build_status(grpc.StatusCode.INTERNAL, message, "INTERNAL", request_id)
+        except Exception as e:  # noqa: BLE001 - errors map by STATUS_CODES; any bug becomes INTERNAL, never UNKNOWN
+            status = status_for(e, request_id)
+            if status is None:
+                log.exception("%s request_id=%s failed", method, request_id)
+                message = f"internal error ({type(e).__name__}); request_id={request_id}"
+                status = build_status(grpc.StatusCode.INTERNAL, message, "INTERNAL", request_id)
         latency = 1e3 * (time.perf_counter() - start)
         if status is None:
             log.info("%s request_id=%s code=OK latency_ms=%.1f peer=%s", method, request_id, latency, context.peer())

@@ -75,7 +75,7 @@ def test_imports_point_down(name, path):
         if layer == "gacgn_sim_eval" and module.startswith("gacgn_server") and module != "gacgn_server.launch":
             bad.append(f"line {line}: {module} (the benchmark starts the server as a process: gacgn_server.launch only)")
             continue
-        if module.split(".")[0] not in OURS:
+        if module.split(".")[0] not in OURS or module == "gacgn_client.errors":  # FieldError: the one base of field errors
             continue
         target = _layer(module)
         if target == "gacgn" and names:  # `from gacgn import x`: the re-exported API, or a layer package

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from gacgn_client.errors import FieldError
 from gacgn_client.pb import grasp_planner_pb2 as pb
 
 _TO_NUMPY: dict[int, np.dtype] = {
@@ -30,14 +31,10 @@ _FROM_NUMPY: dict[str, int] = {
 }
 
 
-class CodecError(ValueError):
+class CodecError(FieldError, ValueError):
     """A message field that cannot be decoded. `field` is its dotted proto path."""
 
-    def __init__(self, field: str, message: str, reason: str = "MALFORMED_TENSOR") -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.reason = reason
-        self.description = message
+    default_reason = "MALFORMED_TENSOR"
 
 
 def encode_tensor(array: np.ndarray) -> pb.Tensor:

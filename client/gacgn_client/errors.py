@@ -1,4 +1,6 @@
-"""The client's one exception type, built from a failed gRPC call."""
+"""The errors of the contract: FieldError, the one base of every error that names a request field (the codec's,
+the library's input validation and the server's limits), and GraspPlannerError, the client's one exception type,
+built from a failed gRPC call."""
 
 from __future__ import annotations
 
@@ -10,6 +12,20 @@ import grpc
 REASON_KEY = "gacgn-error-reason"
 FIELD_KEY = "gacgn-error-field"
 REQUEST_ID_KEY = "gacgn-request-id"
+
+
+class FieldError(Exception):
+    """A request field at fault. field: its dotted proto path (e.g. "points", "gripper.spec.min_width");
+    reason: an UPPER_SNAKE code (e.g. "NON_FINITE"); description: what is wrong, with the offending value.
+    The server maps each subclass to one status code (gacgn_server.errors.STATUS_CODES)."""
+
+    default_reason = "INVALID_VALUE"
+
+    def __init__(self, field: str, message: str, reason: str = "") -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.reason = reason or self.default_reason
+        self.description = message
 
 
 class GraspPlannerError(Exception):

@@ -296,3 +296,29 @@ def test_client_error_pickles():
     e = GraspPlannerError(grpc.StatusCode.INVALID_ARGUMENT, "points: bad", reason="NON_FINITE", field="points", request_id="r1")
     back = pickle.loads(pickle.dumps(e))
     assert (back.code, back.details, back.reason, back.field, back.request_id) == (e.code, e.details, "NON_FINITE", "points", "r1")
+
+
+def test_one_table_maps_every_field_error_to_its_status():
+    """CodecError, InvalidInput and LimitExceeded share FieldError; STATUS_CODES gives each its code."""
+    import grpc as _grpc
+    from gacgn_client.codec import CodecError
+    from gacgn_client.errors import FieldError
+
+    from gacgn.core.errors import InvalidInput
+    from gacgn_server.errors import LimitExceeded, NotReady, status_for
+
+    cases = {
+        CodecError("points", "bad dtype"): (_grpc.StatusCode.INVALID_ARGUMENT, "MALFORMED_TENSOR"),
+        InvalidInput("target_mask", "wrong length", "BAD_SHAPE"): (_grpc.StatusCode.INVALID_ARGUMENT, "BAD_SHAPE"),
+        LimitExceeded("points", "too many"): (_grpc.StatusCode.RESOURCE_EXHAUSTED, "LIMIT_EXCEEDED"),
+        NotReady("loading"): (_grpc.StatusCode.UNAVAILABLE, "NOT_READY"),
+    }
+    for error, (code, reason) in cases.items():
+        status = status_for(error, "rid")
+        assert status.code == code, error
+        metadata = dict(status.trailing_metadata)
+        assert metadata["gacgn-error-reason"] == reason
+        if isinstance(error, FieldError):
+            assert metadata["gacgn-error-field"] == error.field and isinstance(error, FieldError)
+    assert isinstance(InvalidInput("a", "b"), ValueError) and isinstance(CodecError("a", "b"), ValueError)
+    assert status_for(KeyError("bug"), "rid") is None  # a bug: the servicer answers INTERNAL
