@@ -27,6 +27,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from gacgn_client import GraspPlannerClient
 
+from gacgn.core.files import write_text_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.data import synthetic
 from gacgn.planning.backends import default_registry
@@ -206,9 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     for backend, r in results.items():
         print(f"{backend:12s}  " + "  ".join(f"{k} {v}" for k, v in r["rejected_last"].items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(args.out)
+    write_text_atomic(args.out, json.dumps(result, indent=2))
     print(f"wrote {args.out}")
     return 0
 

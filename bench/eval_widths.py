@@ -53,7 +53,7 @@ def synthetic_targets(scenes: int):
 
 def dataset_targets(data: pathlib.Path, split: str, samples: int):
     """(index, Scene, mesh) for every visible object of the first `samples` views of a dataset split."""
-    from gacgn.data.dataset import load_sample
+    from gacgn.data.samples import load_sample
 
     paths = sorted((data / "samples" / split).glob("*.npz"))[:samples]
     if not paths:

@@ -22,7 +22,7 @@ import numpy as np
 from gacgn_client import GraspPlannerClient
 from scipy.spatial import cKDTree
 
-from gacgn.core.files import temporary_sibling
+from gacgn.core.files import atomic_path
 from gacgn.core.grippers import PRESETS, GripperSpec
 from gacgn.core.transforms import approach_directions
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
@@ -120,9 +120,8 @@ def object_labels(model: ObjectModel, cache: pathlib.Path, num_pairs: int = 5000
     if path.exists():
         return GraspLabels.load(path)
     labels = generate_labels(model.mesh, LabelConfig(num_pairs=num_pairs), seed=0)
-    tmp = temporary_sibling(path, ".npz")
-    labels.save(tmp)
-    tmp.replace(path)
+    with atomic_path(path, ".npz") as tmp:
+        labels.save(tmp)
     return labels
 
 

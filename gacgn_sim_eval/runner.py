@@ -33,6 +33,7 @@ import pybullet as p
 from gacgn_client import GraspPlannerClient
 from scipy.spatial import cKDTree
 
+from gacgn.core.files import write_text_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
 from gacgn.data.scenes import Simulator, UnstableScene
@@ -268,9 +269,7 @@ def _write_versions(out: pathlib.Path, prov: dict) -> None:
     path = out / "versions.json"
     versions = json.loads(path.read_text()) if path.exists() else {}
     versions[prov["id"]] = prov
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(versions, indent=2))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(versions, indent=2))
 
 
 def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool = True, command: str = "") -> list[dict]:

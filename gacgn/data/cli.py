@@ -17,9 +17,10 @@ import numpy as np
 
 from gacgn.core.grippers import PRESETS
 from gacgn.core.transforms import approach_directions
-from gacgn.data.dataset import DatasetConfig, generate, load_sample, sample_paths
+from gacgn.data.dataset import DatasetConfig, generate
 from gacgn.data.labels import GraspLabels, LabelConfig
 from gacgn.data.objects import SPLITS
+from gacgn.data.samples import load_sample, sample_paths
 from gacgn.data.scenes import CameraConfig
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import pybullet_data
 import trimesh
 
-from gacgn.core.files import temporary_sibling
+from gacgn.core.files import write_text_atomic
 
 PYBULLET_DATA = pathlib.Path(pybullet_data.getDataPath())
 SPLITS = ("train", "val", "test")
@@ -328,6 +328,4 @@ def write_collision_obj(model: ObjectModel, path: pathlib.Path) -> None:
         lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in piece.vertices]
         lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in piece.faces]
         offset += len(piece.vertices)
-    tmp = temporary_sibling(path)  # workers may build the same object at once
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
+    write_text_atomic(path, "\n".join(lines) + "\n")  # workers may build the same object at once

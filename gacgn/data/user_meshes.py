@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from gacgn.core.files import temporary_sibling
+from gacgn.core.files import atomic_path, write_text_atomic
 from gacgn.data.objects import ObjectModel, ObjectSpec, object_mass
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply")
@@ -100,9 +100,8 @@ def convex_pieces(mesh: trimesh.Trimesh, cache: pathlib.Path, cfg: Decomposition
     arrays = {"count": np.array(len(pieces))}
     for k, piece in enumerate(pieces):
         arrays[f"v{k}"], arrays[f"f{k}"] = piece.vertices, piece.faces
-    tmp = temporary_sibling(path, ".npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
+    with atomic_path(path, ".npz") as tmp:
+        np.savez(tmp, **arrays)
     return pieces
 
 
@@ -130,15 +129,14 @@ def folder_objects(folders: list[pathlib.Path], scale: float, cache: pathlib.Pat
         stored = cache / "meshes" / f"{digest}.npz"
         stored.parent.mkdir(parents=True, exist_ok=True)
         if not stored.exists():
-            tmp = temporary_sibling(stored, ".npz")
-            np.savez(tmp, vertices=mesh.vertices, faces=mesh.faces)
-            tmp.replace(stored)
+            with atomic_path(stored, ".npz") as tmp:
+                np.savez(tmp, vertices=mesh.vertices, faces=mesh.faces)
         convex_pieces(mesh, cache / "pieces", cfg)
         object_id = f"mesh_{f.stem}" if stems[f.stem] == 1 else f"mesh_{f.stem}_{digest[:8]}"
         specs.append(ObjectSpec(object_id, "mesh", "mesh", {"path": str(f), "scale": scale, "hash": digest},
                                 object_mass("mesh", float(mesh.volume)), "test"))
     (cache / "meshes").mkdir(parents=True, exist_ok=True)
-    (cache / "meshes" / "skipped.json").write_text(json.dumps(skipped, indent=2))
+    write_text_atomic(cache / "meshes" / "skipped.json", json.dumps(skipped, indent=2))
     return specs, skipped
 
 

@@ -16,11 +16,11 @@ import dataclasses
 import json
 import pathlib
 import shlex
-import shutil
 import sys
 
 import torch
 
+from gacgn.core.files import copy_atomic
 from gacgn.nets.grasp_network import NetworkConfig, parameter_count
 from gacgn.nets.occupancy_network import OccupancyConfig
 from gacgn.nets.weights import WEIGHTS_DIR, sha256_of
@@ -102,7 +102,7 @@ def _bundle(args: argparse.Namespace, argv: list[str] | None) -> tuple[pathlib.P
     """Copy OUT/weights.pt to gacgn/weights/NAME.pt; returns it and the exact command line."""
     WEIGHTS_DIR.mkdir(exist_ok=True)
     target = WEIGHTS_DIR / f"{args.bundle}.pt"
-    shutil.copyfile(args.out / "weights.pt", target)
+    copy_atomic(args.out / "weights.pt", target)
     return target, "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import pathlib
 import time
 from dataclasses import dataclass
@@ -28,10 +27,11 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from gacgn.core.files import write_text_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.core.transforms import approach_directions
-from gacgn.data.dataset import load_sample, sample_paths
 from gacgn.data.labels import rebin_approaches
+from gacgn.data.samples import load_sample, sample_paths
 from gacgn.nets.grasp_network import (
     FIT_THRESHOLD,
     GACGN,
@@ -43,6 +43,7 @@ from gacgn.nets.grasp_network import (
     widths_for_range,
 )
 from gacgn.planning.planner import PlanOptions
+from gacgn.training.loop import LoopConfig, run, training_device
 
 
 @dataclass(frozen=True)
@@ -256,14 +257,8 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
     }
 
 
-def training_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkConfig(), config: TrainConfig = TrainConfig(), progress: bool = True) -> dict:
     """Train (or resume from out/checkpoint.pt) and write out/metrics.jsonl, out/loss.png, out/weights.pt, out/validation.json."""
-    from tqdm import tqdm
-
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     device = training_device()
@@ -272,46 +267,26 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
     if not train_paths:
         raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
     model = GACGN(net).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    ckpt_path = out / "checkpoint.pt"
-    step, elapsed = resume(ckpt_path, model, optimizer, device)
-    if step == 0 and config.init_from:
-        initialise_from(pathlib.Path(config.init_from), model)
-    rng = np.random.default_rng([config.seed, step])
-    budget = config.minutes * 60.0
-    metrics_path = out / "metrics.jsonl"
-    bar = tqdm(total=config.max_steps, initial=step, desc="train grasp", disable=not progress)
-    t_start = time.perf_counter() - elapsed
-    while step < config.max_steps and (time.perf_counter() - t_start) < budget:
-        lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
+
+    def step_losses(model: GACGN, rng: np.random.Generator, device: torch.device) -> dict[str, torch.Tensor]:
         picks = rng.choice(len(train_paths), config.batch_size)
         batch = collate([prepare_sample(train_paths[i], net, config, rng, augment=True) for i in picks])
         # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
         teacher = (batch.baseline.to(device), batch.positive.to(device))
         result = model(batch.xyz.to(device), batch.grouping.to(device), teacher=teacher)
-        parts = losses(result, _to(batch, device), config.topk_negatives, net.width_edges)
-        optimizer.zero_grad()
-        parts["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        optimizer.step()
-        step += 1
-        bar.update(1)
-        bar.set_postfix(loss=f"{parts['total'].item():.3f}")
-        record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, **{k: float(v.detach()) for k, v in parts.items()}}
-        if step % config.validate_every == 0 and val_paths:
-            record["val"] = validate(model, val_paths, net, config, device)
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        if step % config.checkpoint_every == 0:
-            save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
-    bar.close()
-    save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+        return losses(result, _to(batch, device), config.topk_negatives, net.width_edges)
+
+    loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
+                      config.seed, clip_norm=10.0, desc="train grasp")
+    init = (lambda m: initialise_from(pathlib.Path(config.init_from), m)) if config.init_from else None
+    step, t_start = run(model, out, loop, step_losses, (lambda m, d: validate(m, val_paths, net, config, d)) if val_paths else None,
+                        device, start_fresh=init, progress=progress)
     torch.save({"config": net.as_dict(), "state_dict": model.state_dict()}, out / "weights.pt")
     val = validate(model, sample_paths(data, "val"), net, config, device) if sample_paths(data, "val") else {}
     test = validate(model, sample_paths(data, "test"), net, config, device) if sample_paths(data, "test") else {}
     summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
-    (out / "validation.json").write_text(json.dumps(summary, indent=2))
-    plot_losses(metrics_path, out / "loss.png")
+    write_text_atomic(out / "validation.json", json.dumps(summary, indent=2))
+    plot_losses(out / "metrics.jsonl", out / "loss.png")
     return summary
 
 
@@ -335,31 +310,6 @@ def initialise_from(path: pathlib.Path, model: torch.nn.Module) -> list[str]:
     matched = {k: v for k, v in source.items() if k in own and own[k].shape == v.shape}
     model.load_state_dict(matched, strict=False)
     return sorted(set(own) - set(matched))
-
-
-def resume(path: pathlib.Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, device: torch.device) -> tuple[int, float]:
-    """Load model and optimizer state from a checkpoint when there is one; returns (step, elapsed seconds)."""
-    if not path.exists():
-        return 0, 0.0
-    ckpt = torch.load(path, map_location=device, weights_only=True)
-    model.load_state_dict(ckpt["model"])
-    optimizer.load_state_dict(ckpt["optimizer"])
-    return int(ckpt["step"]), float(ckpt["elapsed"])
-
-
-def set_cosine_lr(optimizer: torch.optim.Optimizer, base: float, progress: float) -> float:
-    """Cosine decay over the budget (progress in [0, 1]: the larger of the time and step fractions used),
-    floored at 2 % of base; returns the rate."""
-    lr = max(base * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))), 0.02 * base)
-    for group in optimizer.param_groups:
-        group["lr"] = lr
-    return lr
-
-
-def save_checkpoint(path: pathlib.Path, model, optimizer, step: int, elapsed: float) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "elapsed": elapsed}, tmp)
-    tmp.replace(path)
 
 
 GRASP_LOSSES = ("total", "confidence", "baseline", "width", "approach", "depth")

@@ -20,10 +20,12 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from gacgn.core.files import write_text_atomic
 from gacgn.core.pointcloud import FreeSpaceIndex, viewing_frame
-from gacgn.data.dataset import load_sample, sample_paths
+from gacgn.data.samples import load_sample, sample_paths
 from gacgn.nets.occupancy_network import ConvOccupancyNetwork, OccupancyConfig
-from gacgn.training.grasp import plot_losses, resume, save_checkpoint, set_cosine_lr, training_device
+from gacgn.training.grasp import plot_losses
+from gacgn.training.loop import LoopConfig, run, training_device
 
 THRESHOLDS = np.round(np.arange(0.1, 0.95, 0.05), 2)
 
@@ -107,8 +109,6 @@ def validate(model: ConvOccupancyNetwork, paths: list[pathlib.Path], config: Occ
 
 def train(data: pathlib.Path, out: pathlib.Path, model_config: OccupancyConfig = OccupancyConfig(), config: OccupancyTrainConfig = OccupancyTrainConfig(), progress: bool = True) -> dict:
     """Train (or resume) and write metrics.jsonl, loss.png, weights.pt (with the threshold), validation.json."""
-    from tqdm import tqdm
-
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     device = training_device()
@@ -116,40 +116,23 @@ def train(data: pathlib.Path, out: pathlib.Path, model_config: OccupancyConfig =
     if not train_paths:
         raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
     model = ConvOccupancyNetwork(model_config).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    ckpt_path = out / "checkpoint.pt"
-    step, elapsed = resume(ckpt_path, model, optimizer, device)
-    rng = np.random.default_rng([config.seed, step])
-    budget = config.minutes * 60.0
-    t_start = time.perf_counter() - elapsed
-    bar = tqdm(total=config.max_steps, initial=step, desc="train occupancy", disable=not progress)
-    metrics_path = out / "metrics.jsonl"
-    while step < config.max_steps and time.perf_counter() - t_start < budget:
-        lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
+
+    def step_losses(model: ConvOccupancyNetwork, rng: np.random.Generator, device: torch.device) -> dict[str, torch.Tensor]:
         items = [prepare(train_paths[i], config, model_config, rng, augment=True) for i in rng.choice(len(train_paths), config.batch_size)]
         pts = torch.from_numpy(np.stack([it["points"] for it in items])).to(device)
         q = torch.from_numpy(np.stack([it["queries"] for it in items])).to(device)
         y = torch.from_numpy(np.stack([it["occupancy"] for it in items])).to(device)
-        loss = F.binary_cross_entropy_with_logits(model(pts, q), y)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        step += 1
-        bar.update(1)
-        record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, "total": float(loss.detach())}
-        if step % config.validate_every == 0 and val_paths:
-            record["val"] = validate(model, val_paths[: config.val_samples], config, device)
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        if step % config.checkpoint_every == 0:
-            save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
-    bar.close()
-    save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+        return {"total": F.binary_cross_entropy_with_logits(model(pts, q), y)}
+
+    loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
+                      config.seed, desc="train occupancy")
+    periodic = (lambda m, d: validate(m, val_paths[: config.val_samples], config, d)) if val_paths else None
+    step, t_start = run(model, out, loop, step_losses, periodic, device, progress=progress)
     val = validate(model, val_paths, config, device) if val_paths else {"threshold": 0.5}
     test_paths = sample_paths(data, "test")
     test = validate(model, test_paths, config, device, threshold=val["threshold"]) if test_paths else {}
     torch.save({"config": model_config.as_dict(), "state_dict": model.state_dict(), "threshold": val["threshold"]}, out / "weights.pt")
     summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
-    (out / "validation.json").write_text(json.dumps(summary, indent=2))
-    plot_losses(metrics_path, out / "loss.png", ("total",), ("iou", "iou_occluded", "accuracy"))
+    write_text_atomic(out / "validation.json", json.dumps(summary, indent=2))
+    plot_losses(out / "metrics.jsonl", out / "loss.png", ("total",), ("iou", "iou_occluded", "accuracy"))
     return summary

@@ -8,8 +8,9 @@ import pytest
 
 from gacgn.core.grippers import PRESETS
 from gacgn.data import cli as datagen_cli
-from gacgn.data.dataset import DatasetConfig, generate, load_sample, sample_paths
+from gacgn.data.dataset import DatasetConfig, generate
 from gacgn.data.labels import LabelConfig
+from gacgn.data.samples import load_sample, sample_paths
 from gacgn.data.scenes import CameraConfig
 
 TINY = DatasetConfig(
@@ -121,3 +122,14 @@ def test_generation_is_reproducible(tiny, tmp_path):
         np.testing.assert_array_equal(x.points, y.points)
         np.testing.assert_array_equal(x.grasp_index, y.grasp_index)
         np.testing.assert_array_equal(x.occupancy, y.occupancy)
+
+
+def test_samples_read_without_the_simulator():
+    """Training reads samples through gacgn.data.samples, which needs no pybullet."""
+    import subprocess
+    import sys
+
+    code = "import sys, gacgn.data.samples, gacgn.training.grasp; print('pybullet' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
