@@ -15,7 +15,8 @@ import numpy as np
 import pybullet as p
 
 from gacgn.core.grippers import GripperSpec
-from gacgn_sim_eval.robot import gripper_urdf, load_urdf_text, pose_to_pq, pq_to_pose
+from gacgn.core.transforms import pose_from_pq, pq_from_pose
+from gacgn_sim_eval.robot import gripper_urdf, load_urdf_text
 
 PARKED = [0.0, 0.0, -5.0]
 """Where the floating hand waits when not in use (under the table, touching nothing)."""
@@ -42,7 +43,7 @@ class GroundTruthChecker:
         self.fingers = [1, 2]  # finger_left_joint, finger_right_joint (joint 0 is the fixed mount)
 
     def _place(self, T_world_base: np.ndarray, opening: float) -> None:
-        pos, quat = pose_to_pq(T_world_base)
+        pos, quat = pq_from_pose(T_world_base)
         p.resetBasePositionAndOrientation(self.hand, pos, quat, physicsClientId=self.client)
         q = 0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width))
         for j in self.fingers:
@@ -63,8 +64,8 @@ class GroundTruthChecker:
         self._place(T_world_base, opening)
         start_hits = self._hits(self.hand, obstacles, self.tolerance)
         pos, quat = p.getBasePositionAndOrientation(target, physicsClientId=self.client)
-        T_obj = pq_to_pose(pos, quat)
-        gpos, gquat = pose_to_pq(T_target @ T_obj)
+        T_obj = pose_from_pq(pos, quat)
+        gpos, gquat = pq_from_pose(T_target @ T_obj)
         p.resetBasePositionAndOrientation(target, gpos, gquat, physicsClientId=self.client)
         self._place(T_target @ T_world_base, opening)
         others = [o for o in obstacles if o != target]

@@ -14,8 +14,9 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
+from gacgn.core.transforms import pose_from_pq, pq_from_pose
 from gacgn_sim_eval.recording import step
-from gacgn_sim_eval.robot import Robot, pose_to_pq, pq_to_pose
+from gacgn_sim_eval.robot import Robot
 
 ou.setLogLevel(ou.LOG_ERROR)
 
@@ -28,7 +29,7 @@ class CollisionWorld:
         self.T_base_held = None
         if held is not None:
             pos, quat = p.getBasePositionAndOrientation(held, physicsClientId=robot.client)
-            self.T_base_held = np.linalg.inv(robot.base_pose()) @ pq_to_pose(pos, quat)
+            self.T_base_held = np.linalg.inv(robot.base_pose()) @ pose_from_pq(pos, quat)
 
     def free(self, q: np.ndarray) -> bool:
         c, r = self.robot.client, self.robot
@@ -36,7 +37,7 @@ class CollisionWorld:
             p.resetJointState(r.body, j, float(v), physicsClientId=c)
         bodies = [r.body]
         if self.held is not None:
-            pos, quat = pose_to_pq(r.base_pose() @ self.T_base_held)
+            pos, quat = pq_from_pose(r.base_pose() @ self.T_base_held)
             p.resetBasePositionAndOrientation(self.held, pos, quat, physicsClientId=c)
             bodies.append(self.held)
         for body in bodies:

@@ -18,9 +18,9 @@ import tempfile
 
 import numpy as np
 import pybullet as p
-from scipy.spatial.transform import Rotation
 
 from gacgn.core.grippers import GripperSpec
+from gacgn.core.transforms import pose_from_pq, pq_from_pose
 from gacgn.data.objects import PYBULLET_DATA
 from gacgn_sim_eval.kinematics import ArmKinematics
 
@@ -108,18 +108,6 @@ def load_urdf_text(text: str, client: int, **kwargs) -> int:
         pathlib.Path(path).unlink(missing_ok=True)
 
 
-def pose_to_pq(T: np.ndarray) -> tuple[list[float], list[float]]:
-    """(position, quaternion xyzw) of a (4, 4) pose."""
-    return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
-
-
-def pq_to_pose(position, quat_xyzw) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
-    T[:3, 3] = position
-    return T
-
-
 class Robot:
     """The arm with a generated hand in a PyBullet client."""
 
@@ -179,7 +167,7 @@ class Robot:
     def base_pose(self) -> np.ndarray:
         """T_world_base of the gripper (4, 4)."""
         state = p.getLinkState(self.body, self.base_link, computeForwardKinematics=True, physicsClientId=self.client)
-        return pq_to_pose(state[4], state[5])
+        return pose_from_pq(state[4], state[5])
 
     def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, rng: np.random.Generator | None = None,
                            restarts: int | None = None) -> np.ndarray | None:
@@ -190,7 +178,7 @@ class Robot:
     def pybullet_ik(self, T_world_base: np.ndarray, rng: np.random.Generator, restarts: int = 8) -> np.ndarray | None:
         """PyBullet's own IK, for comparison (bench/bench_ik.py): limit, range and rest lists over every
         movable joint (the 7 arm joints and the 2 fingers, which are pinned at their current opening)."""
-        pos, quat = pose_to_pq(T_world_base)
+        pos, quat = pq_from_pose(T_world_base)
         saved = self.arm_q()
         movable = [j for j in range(p.getNumJoints(self.body, physicsClientId=self.client))
                    if p.getJointInfo(self.body, j, physicsClientId=self.client)[2] != p.JOINT_FIXED]

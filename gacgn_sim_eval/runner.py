@@ -35,10 +35,10 @@ from scipy.spatial import cKDTree
 
 from gacgn.core.files import write_text_atomic
 from gacgn.core.grippers import PRESETS
+from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
 from gacgn.data.scenes import Simulator, UnstableScene
 from gacgn_sim_eval.methods import Method, registry
-from gacgn_sim_eval.robot import pq_to_pose
 from gacgn_sim_eval.trial import TrialConfig, TrialWorld
 
 GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
@@ -175,7 +175,7 @@ class Worker:
         if obs is None:
             return [{**base, "method": m, "status": "scene_failed", "reason": "target hidden or no free goal"} for m in method_names]
         body = world.objects[target]
-        T_obj = pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
+        T_obj = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
         obs.max_grasps, obs.seed, obs.target_model, obs.T_world_object = config.proposals, index, models[target], T_obj
         from gacgn_sim_eval.methods import object_labels
 

@@ -21,13 +21,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pybullet as p
 
+from gacgn.core.transforms import pose_from_pq, pq_from_pose
 from gacgn.data.objects import ObjectModel
 from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, render, sample_camera
 from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from gacgn_sim_eval.motion import CollisionWorld, follow, plan_joint_path
 from gacgn_sim_eval.reach import Chain, ReachConfig, plan_chain
 from gacgn_sim_eval.recording import step
-from gacgn_sim_eval.robot import HOME, Robot, pose_to_pq, pq_to_pose
+from gacgn_sim_eval.robot import HOME, Robot
 
 FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "no_path", "slipped", "dropped", "misplaced")
 """Failure causes, in protocol order (unreachable: no kinematic chain, never executed; no_path: OMPL found no
@@ -144,7 +145,7 @@ class TrialWorld:
         """A planar move plus a yaw to a spot where the object touches nothing but the table."""
         body = self.objects[target_index]
         pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
-        T_obj = pq_to_pose(pos, quat)
+        T_obj = pose_from_pq(pos, quat)
         others = [o for o in self.objects if o != body]
         r = self.config.move_range
         for _ in range(attempts):
@@ -154,7 +155,7 @@ class TrialWorld:
             goal_xy = rng.uniform(-r, r, 2)
             T[:2, 3] = goal_xy - T[:2, :2] @ T_obj[:2, 3]  # rotate about the world z axis, then move
             goal = T @ T_obj
-            gp, gq = pose_to_pq(goal)
+            gp, gq = pq_from_pose(goal)
             p.resetBasePositionAndOrientation(body, gp, gq, physicsClientId=self.client)
             clear = not any(p.getClosestPoints(body, o, distance=0.02, physicsClientId=self.client) for o in others)
             p.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=self.client)
@@ -200,7 +201,7 @@ class TrialWorld:
         cfg, robot, c = self.config, self.robot, self.client
         outcome.executed = True
         pos0, quat0 = p.getBasePositionAndOrientation(body, physicsClientId=c)
-        T_obj0 = pq_to_pose(pos0, quat0)
+        T_obj0 = pose_from_pq(pos0, quat0)
         robot.set_arm(HOME)
         robot.set_opening(opening)
         path = plan_joint_path(CollisionWorld(robot, self.obstacles), HOME, chain.q_pre)
@@ -221,9 +222,9 @@ class TrialWorld:
         if carry is None:
             outcome.failure, outcome.stage = "no_path", "carry_plan"
             return
-        T_hold = np.linalg.inv(robot.base_pose()) @ pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_hold = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         follow(robot, carry, steps_per_waypoint=16)
-        T_now = np.linalg.inv(robot.base_pose()) @ pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_now = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         if np.linalg.norm(T_now[:3, 3] - T_hold[:3, 3]) > 0.03:
             outcome.failure = "dropped"
             return
@@ -236,7 +237,7 @@ class TrialWorld:
         if away is not None:
             follow(robot, away, steps_per_waypoint=8)
         step(c, 120)
-        T_final = pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_final = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         T_goal_obj = T_target @ T_obj0
         outcome.position_error = float(np.linalg.norm(T_final[:3, 3] - T_goal_obj[:3, 3]))
         cos = (np.trace(T_final[:3, :3].T @ T_goal_obj[:3, :3]) - 1) / 2

@@ -118,3 +118,20 @@ def approach_directions(baselines: np.ndarray, num_bins: int, helper: np.ndarray
         v = np.cross(baselines, u)
     theta = 2.0 * np.pi * np.arange(num_bins) / num_bins
     return np.cos(theta)[None, :, None] * u[:, None, :] + np.sin(theta)[None, :, None] * v[:, None, :]
+
+
+def pose_from_pq(position, quat_xyzw) -> np.ndarray:
+    """(4, 4) pose from a position (3,) m and a unit quaternion (4,) in x, y, z, w order (PyBullet's)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
+    T[:3, 3] = position
+    return T
+
+
+def pq_from_pose(T: np.ndarray) -> tuple[list[float], list[float]]:
+    """(position (3,) m, quaternion x, y, z, w) of a (4, 4) pose, as PyBullet takes them."""
+    from scipy.spatial.transform import Rotation
+
+    return np.asarray(T)[:3, 3].tolist(), Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat().tolist()

@@ -16,6 +16,7 @@ import pybullet as p
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectModel, write_collision_obj
 
 TABLE_HALF_SIZE = 0.5
@@ -160,9 +161,7 @@ class Simulator:
         poses = np.zeros((len(bodies), 4, 4))
         for i, body in enumerate(bodies):
             pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
-            poses[i] = np.eye(4)
-            poses[i, :3, :3] = Rotation.from_quat(quat).as_matrix()
-            poses[i, :3, 3] = pos
+            poses[i] = pose_from_pq(pos, quat)
             if abs(pos[0]) > TABLE_HALF_SIZE or abs(pos[1]) > TABLE_HALF_SIZE or pos[2] < 0.0:
                 raise UnstableScene(f"{models[i].spec.object_id} fell off the table")
         self.table, self.bodies = table, bodies

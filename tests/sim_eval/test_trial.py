@@ -20,9 +20,9 @@ def test_label_grasp_executes_in_simulation(world, tmp_path):
     assert tw.resting_alone() == [0]
     body = tw.objects[0]
     pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=sim.client)
-    from gacgn_sim_eval.robot import pq_to_pose
+    from gacgn.core.transforms import pose_from_pq
 
-    T_obj = pq_to_pose(pos, quat)
+    T_obj = pose_from_pq(pos, quat)
     labels = methods.object_labels(model, tmp_path, num_pairs=2000)
     T_base, openings, widths, depths, _ = methods.label_candidates(labels, T_obj, g)
     assert len(T_base) > 0 and (widths <= g.max_width).all() and (depths <= g.finger_depth).all()
