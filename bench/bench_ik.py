@@ -1,9 +1,13 @@
 """Inverse kinematics of the benchmark's Panda, solvers side by side: share of poses solved and time per pose.
 
 Solvers (each honours the joint limits and gets the same seed and restart budget):
-  pinocchio   gacgn_sim_eval.kinematics.ArmKinematics: damped least squares on pinocchio's model
+  pinocchio   gacgn_sim_eval.kinematics.ArmKinematics: damped least squares on pinocchio's model (the benchmark's)
+  trac_ik     TRAC-IK (pytracik) on the same URDF text, 5 ms per start (ArmKinematics with IKConfig(solver="trac_ik"))
   ikpy        ikpy's Chain (scipy least squares with bounds) on the same URDF text
   pybullet    p.calculateInverseKinematics with limit lists covering every movable joint (9 of them)
+
+Each pose is solved twice with the same seed: "repeats" is the share of poses whose two answers agree
+(both None, or within 1e-9 rad), which a benchmark that must rerun identically needs.
 
 Pose sets (world frame of the benchmark, gripper base frame as the tip):
   benchmark   pre-grasp poses (8 cm back along the approach) and goal pre-place poses (T_target @ grasp,
@@ -86,6 +90,20 @@ class PinocchioSolver:
         return self.kin.ik(T, rng=rng, restarts=RESTARTS)
 
 
+class TracIkSolver(PinocchioSolver):
+    """TRAC-IK through ArmKinematics.ik (same starts and restarts as pinocchio's)."""
+
+    def __init__(self, gripper) -> None:
+        import dataclasses
+
+        from gacgn_sim_eval.kinematics import ArmKinematics, IKConfig
+        from gacgn_sim_eval.robot import HOME, ROBOT_BASE, robot_urdf
+
+        kin = ArmKinematics(robot_urdf(gripper), "gripper_base", ["finger_left_joint", "finger_right_joint"], ROBOT_BASE, HOME,
+                            dataclasses.replace(IKConfig(), solver="trac_ik"))
+        super().__init__(kin)
+
+
 class IkpySolver:
     """ikpy's chain from panda_link0 to gripper_base (the finger joint after it inactive)."""
 
@@ -149,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=1000)
     parser.add_argument("--reachable", type=int, default=300)
-    parser.add_argument("--solvers", default="pinocchio,ikpy,pybullet")
+    parser.add_argument("--solvers", default="pinocchio,trac_ik,ikpy,pybullet")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/ik.json"))
     args = parser.parse_args(argv)
@@ -157,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     kin = arm_kinematics(gripper)
     rng = np.random.default_rng(args.seed)
     sets = {"benchmark": benchmark_poses(args.poses, rng), "reachable": reachable_poses(kin, args.reachable, rng)}
-    makers = {"pinocchio": lambda: PinocchioSolver(kin), "ikpy": lambda: IkpySolver(robot_urdf(gripper), kin),
+    makers = {"pinocchio": lambda: PinocchioSolver(kin), "trac_ik": lambda: TracIkSolver(gripper), "ikpy": lambda: IkpySolver(robot_urdf(gripper), kin),
               "pybullet": lambda: PybulletSolver(gripper)}
     from gacgn_sim_eval.metrics import wilson
     from gacgn_sim_eval.runner import git_state
@@ -165,20 +183,26 @@ def main(argv: list[str] | None = None) -> int:
     commit, dirty = git_state()
     results: dict = {"command": "python bench/bench_ik.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                      "commit": commit, "dirty": dirty, "restarts": RESTARTS, "seed": args.seed, "poses": {k: len(v) for k, v in sets.items()}, "solvers": {}}
-    print(f"{'solver':<10} {'set':<10} {'solved [Wilson 95 %]':>22} {'ms/pose':>8}")
+    print(f"{'solver':<10} {'set':<10} {'solved [Wilson 95 %]':>22} {'ms/pose':>8} {'repeats':>8}")
     for name in args.solvers.split(","):
         solver = makers[name]()
         results["solvers"][name] = {}
         for set_name, poses in sets.items():
-            solved, t0 = 0, time.perf_counter()
+            solved, t0, answers = 0, time.perf_counter(), []
             for i, T in enumerate(poses):
                 q = solver.solve(T, np.random.default_rng([args.seed, i]))
+                answers.append(q)
                 solved += q is not None and _reached(kin, q, T)
             elapsed = time.perf_counter() - t0
+            again = [solver.solve(T, np.random.default_rng([args.seed, i])) for i, T in enumerate(poses)]
+            repeats = sum((a is None and b is None) or (a is not None and b is not None and np.allclose(a, b, atol=1e-9, rtol=0))
+                          for a, b in zip(answers, again, strict=True))
             _, lo, hi = wilson(solved, len(poses))
-            row = {"solved": solved, "share": solved / len(poses), "wilson95": [lo, hi], "ms_per_pose": 1e3 * elapsed / len(poses)}
+            row = {"solved": solved, "share": solved / len(poses), "wilson95": [lo, hi], "ms_per_pose": 1e3 * elapsed / len(poses),
+                   "repeats": repeats / len(poses)}
             results["solvers"][name][set_name] = row
-            print(f"{name:<10} {set_name:<10} {100 * row['share']:>7.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] {row['ms_per_pose']:>8.1f}", flush=True)
+            print(f"{name:<10} {set_name:<10} {100 * row['share']:>7.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] {row['ms_per_pose']:>8.1f}"
+                  f" {100 * row['repeats']:>7.1f}%", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")

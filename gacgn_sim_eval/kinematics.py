@@ -5,9 +5,10 @@ Pinocchio (`pin`) holds the arm's kinematic model, built from the same URDF text
 Jacobian and the SE(3) log. The solver on top is damped least squares on the 6-D pose error in the
 tip's frame, with each step clamped into the joint limits and a small pull towards the home posture;
 a solve starts from the seed (or home) and restarts from random configurations drawn from the
-caller's generator. Chosen over ikpy (scipy least squares on the same chain) and PyBullet's own IK
-by `python bench/bench_ik.py` (share of poses solved and time per pose, side by side in one run;
-figures in the README).
+caller's generator, so the same call always gives the same answer and a benchmark run repeats.
+TRAC-IK (`pytracik`, IKConfig.solver = "trac_ik") solves more poses in less time but its answers
+depend on timing (a search within a timeout, with random restarts of its own); `python
+bench/bench_ik.py` measures both, with ikpy and PyBullet's IK, side by side (figures in the README).
 
 Frames: T_world_tip is the gripper base frame (gacgn.core.grippers) in the world frame of the simulation
 (z up, table top z = 0); the arm's base stands at `base_position`. Joint angles in radians, (7,).
@@ -40,6 +41,11 @@ class IKConfig:
     """Weight of the null-space pull towards home per step (0: none)."""
     max_step: float = 0.4
     """Largest joint change per step, rad."""
+    solver: str = "dls"
+    """ik()'s solver: "dls" (the damped least squares of straight_line) or "trac_ik" (TRAC-IK: more poses solved,
+    faster, but its answers depend on timing, so a benchmark run would not repeat; see bench/bench_ik.py)."""
+    trac_ik_timeout: float = 0.005
+    """Seconds TRAC-IK may search from one start."""
 
 
 class ArmKinematics:
@@ -59,6 +65,24 @@ class ArmKinematics:
         self.T_world_root = pin.SE3(np.eye(3), np.asarray(base_position, dtype=np.float64))
         self.home = np.clip(np.asarray(home, dtype=np.float64), self.lower, self.upper)
         self.config = config
+        self._trac_ik = None
+        if config.solver == "trac_ik":
+            import pytracik
+
+            self._trac_ik = pytracik.TRAC_IK(self._root_link(urdf_text), tip, urdf_text, config.trac_ik_timeout, 1e-5, pytracik.SolveType.Speed)
+            pytracik.set_joint_limits(self._trac_ik, self.lower.tolist(), self.upper.tolist())
+
+    @staticmethod
+    def _root_link(urdf_text: str) -> str:
+        """The URDF's root link: the one no joint has as its child."""
+        import xml.etree.ElementTree as ET
+
+        robot = ET.fromstring(urdf_text)
+        children = {j.find("child").get("link") for j in robot.iter("joint")}
+        roots = [link.get("name") for link in robot.iter("link") if link.get("name") not in children]
+        if len(roots) != 1:
+            raise ValueError(f"the URDF must have one root link, found {roots}")
+        return roots[0]
 
     @property
     def dof(self) -> int:
@@ -115,10 +139,27 @@ class ArmKinematics:
         for k, q0 in enumerate(self.starts(seed, rng)):
             if k > budget:
                 break
-            q = self._descend(target, q0)
+            q = self._trac(target, q0) if self._trac_ik is not None else self._descend(target, q0)
             if q is not None:
                 return q
         return None
+
+    def _trac(self, target: pin.SE3, q0: np.ndarray) -> np.ndarray | None:
+        """TRAC-IK from q0, its answer accepted within the tolerances and the limits."""
+        import pytracik
+
+        local = self.T_world_root.actInv(target)  # the target in the URDF's root frame
+        quat = pin.Quaternion(local.rotation)
+        out = pytracik.ik(self._trac_ik, q0, *local.translation, quat.x, quat.y, quat.z, quat.w)
+        if out[0] < 0:
+            return None
+        q = np.clip(np.asarray(out[1:], dtype=np.float64), self.lower, self.upper)
+        reached = self._tip(q).actInv(target)
+        if np.linalg.norm(reached.translation) > self.config.position_tolerance:
+            return None
+        if np.linalg.norm(pin.log3(reached.rotation)) > np.deg2rad(self.config.angle_tolerance_deg):
+            return None
+        return q
 
     def straight_line(self, q_from: np.ndarray, T_to: np.ndarray, step: float = 0.01, max_joint_step: float = 0.25,
                       rng: np.random.Generator | None = None) -> list[np.ndarray] | None:

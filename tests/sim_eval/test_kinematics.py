@@ -71,3 +71,20 @@ def test_straight_line_is_straight_and_continuous(kin):
         tip = kin.fk(q)
         assert abs(tip[0, 3] - T0[0, 3]) < 0.003 and abs(tip[1, 3] - T0[1, 3]) < 0.003  # stays on the vertical line
     np.testing.assert_allclose(kin.fk(path[-1])[:3, 3], T1[:3, 3], atol=0.003)
+
+
+def test_trac_ik_option_solves_within_the_limits(kin):
+    """IKConfig(solver="trac_ik"): TRAC-IK's answers pass the same tolerance and limit checks."""
+    import dataclasses
+
+    from gacgn_sim_eval.kinematics import ArmKinematics, IKConfig
+    from gacgn_sim_eval.robot import ROBOT_BASE, robot_urdf
+
+    trac = ArmKinematics(robot_urdf(PRESETS["panda"]), "gripper_base", ["finger_left_joint", "finger_right_joint"], ROBOT_BASE, HOME,
+                         dataclasses.replace(IKConfig(), solver="trac_ik"))
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        T = kin.fk(rng.uniform(kin.lower, kin.upper))
+        q = trac.ik(T, rng=rng)
+        assert q is not None and trac.within_limits(q)
+        assert np.linalg.norm(kin.fk(q)[:3, 3] - T[:3, 3]) < trac.config.position_tolerance
