@@ -16,13 +16,11 @@ width filter then drops unless it fits anyway. A network with one regressed widt
 Baselines. A predicted baseline within snap_angle (30 deg) of the observed inward surface normal at
 its contact takes that normal, the approach made orthogonal again (snap_to_surface): the network's
 baselines scatter about their labels' (median 19 deg on the test set), and an antipodal grasp closes
-along the normal up to its friction cone. In the pick-and-place benchmark this lifted the Panda's
-success per collision-free grasp from 45 to 55 % (docs/reports/sim_eval).
+along the normal up to its friction cone (docs/decisions.md has what it did in the benchmark).
 
 Scores. The network's confidence times the approach bin's probability times p_fit, times
 view_factor: approaches from the camera's side (through observed space) rank up to twice as high
-as those facing away from it, as the geometric backend ranks its grasps; in the benchmark this cut
-the large hands' unreachable pre-grasp poses by half and lifted their success per grasp to 54 / 52 %.
+as those facing away from it, as the geometric backend ranks its grasps (docs/decisions.md).
 """
 
 from __future__ import annotations
