@@ -181,7 +181,8 @@ class LabelsConMethod:
 
     cache: pathlib.Path
     title: str = "Labels + CON"
-    _checker: object = None
+    _checker: object = dataclasses.field(default=None, repr=False)
+    """The occupancy checker, loaded on the first proposal (in the worker process that uses it)."""
 
     def unavailable(self, info) -> str:
         return "" if "occupancy" in {c.name for c in info.collision_checkers} else "the server has no occupancy checker (CON)"

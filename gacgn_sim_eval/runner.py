@@ -38,7 +38,7 @@ from gacgn.core.grippers import PRESETS
 from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
 from gacgn.data.scenes import Simulator, UnstableScene
-from gacgn_sim_eval.methods import Method, registry
+from gacgn_sim_eval.methods import Method, object_labels, registry
 from gacgn_sim_eval.trial import TrialConfig, TrialWorld
 
 GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
@@ -177,8 +177,6 @@ class Worker:
         body = world.objects[target]
         T_obj = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
         obs.max_grasps, obs.seed, obs.target_model, obs.T_world_object = config.proposals, index, models[target], T_obj
-        from gacgn_sim_eval.methods import object_labels
-
         labels = object_labels(models[target], self.cache / "labels")
         label_contacts = labels.directed()[0] @ T_obj[:3, :3].T + T_obj[:3, 3]
         base.update(
