@@ -15,11 +15,15 @@ Pose sets (world frame of the benchmark, gripper base frame as the tip):
               benchmark's oracle draws them; not all are reachable by any posture
   reachable   tips of random joint configurations within the limits, above the table: all reachable,
               so the share solved is the solver's own completeness
+  recorded    with --records TRIALS_JSONL: the pre-grasp and goal pre-place poses of the ground-truth
+              feasible grasps a benchmark run recorded (every gripper; the arm and mount are the same),
+              the first --poses of them in record order: the poses the benchmark's IK is asked
 
 A solution counts when it lies within the limits and its forward kinematics (pinocchio, checked
 against PyBullet's for the same joints) is within 2 mm and 1 deg of the pose.
 
-Usage: python bench/bench_ik.py [--poses 1000] [--reachable 300] [--solvers pinocchio,ikpy,pybullet] [--out runs/bench/ik.json]
+Usage: python bench/bench_ik.py [--poses 1000] [--reachable 300] [--records docs/reports/sim_eval/trials.jsonl]
+                                [--solvers pinocchio,trac_ik,ikpy,pybullet] [--out runs/bench/ik.json]
 """
 
 from __future__ import annotations
@@ -71,6 +75,28 @@ def benchmark_poses(count: int, rng: np.random.Generator) -> np.ndarray:
         lifted[:, 2, 3] += 0.12
         goal += list(lifted)
     return np.array(pre[: count // 2] + goal[: count - count // 2])
+
+
+def recorded_poses(path: pathlib.Path, count: int, pre_grasp: float = 0.08, lift: float = 0.12) -> np.ndarray:
+    """(count, 4, 4): alternately the pre-grasp (pre_grasp m back along the approach) and the goal pre-place pose
+    (T_target @ grasp, lift m up) of each ground-truth feasible grasp in a benchmark's trials.jsonl, in record order."""
+    back = np.eye(4)
+    back[2, 3] = -pre_grasp
+    out = []
+    for line in pathlib.Path(path).read_text().splitlines():
+        r = json.loads(line)
+        if r.get("status") != "ok":
+            continue
+        T_target = np.asarray(r["T_target"], dtype=float).reshape(4, 4)
+        for g in r["grasps"]:
+            if g["start_feasible"] and g["goal_feasible"] and len(g.get("T_world_base", ())) == 16:
+                T = np.asarray(g["T_world_base"], dtype=float).reshape(4, 4)
+                goal = T_target @ T
+                goal[2, 3] += lift
+                out += [T @ back, goal]
+        if len(out) >= count:
+            break
+    return np.array(out[:count])
 
 
 def reachable_poses(kin, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -166,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=1000)
+    parser.add_argument("--records", type=pathlib.Path, default=None, help="a benchmark's trials.jsonl: add its recorded poses")
     parser.add_argument("--reachable", type=int, default=300)
     parser.add_argument("--solvers", default="pinocchio,trac_ik,ikpy,pybullet")
     parser.add_argument("--seed", type=int, default=0)
@@ -175,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     kin = arm_kinematics(gripper)
     rng = np.random.default_rng(args.seed)
     sets = {"benchmark": benchmark_poses(args.poses, rng), "reachable": reachable_poses(kin, args.reachable, rng)}
+    if args.records is not None:
+        sets["recorded"] = recorded_poses(args.records, args.poses)
     makers = {"pinocchio": lambda: PinocchioSolver(kin), "trac_ik": lambda: TracIkSolver(gripper), "ikpy": lambda: IkpySolver(robot_urdf(gripper), kin),
               "pybullet": lambda: PybulletSolver(gripper)}
     from gacgn_sim_eval.metrics import wilson
@@ -183,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     commit, dirty = git_state()
     results: dict = {"command": "python bench/bench_ik.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                      "commit": commit, "dirty": dirty, "restarts": RESTARTS, "seed": args.seed, "poses": {k: len(v) for k, v in sets.items()}, "solvers": {}}
+    results["records"] = str(args.records) if args.records is not None else ""
     print(f"{'solver':<10} {'set':<10} {'solved [Wilson 95 %]':>22} {'ms/pose':>8} {'repeats':>8}")
     for name in args.solvers.split(","):
         solver = makers[name]()
