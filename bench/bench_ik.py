@@ -158,7 +158,7 @@ class IkpySolver:
                 warnings.simplefilter("ignore")
                 sol = self.chain.inverse_kinematics(T_root[:3, 3], T_root[:3, :3], orientation_mode="all", initial_position=full)
             q = np.asarray(sol)[self.active]
-            if _reached(self.kin, q, T):
+            if self.kin.reaches(q, T):
                 return q
         return None
 
@@ -177,14 +177,6 @@ class PybulletSolver:
 
     def solve(self, T: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
         return self.robot.pybullet_ik(T, rng, restarts=RESTARTS)
-
-
-def _reached(kin, q: np.ndarray, T: np.ndarray) -> bool:
-    if not kin.within_limits(q):
-        return False
-    R = kin.fk(q)
-    angle = np.degrees(np.arccos(np.clip((np.trace(R[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
-    return bool(np.linalg.norm(R[:3, 3] - T[:3, 3]) < 0.002 and angle < 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -222,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             for i, T in enumerate(poses):
                 q = solver.solve(T, np.random.default_rng([args.seed, i]))
                 answers.append(q)
-                solved += q is not None and _reached(kin, q, T)
+                solved += q is not None and kin.reaches(q, T)  # within the limits and IKConfig's 2 mm / 1 deg
             elapsed = time.perf_counter() - t0
             again = [solver.solve(T, np.random.default_rng([args.seed, i])) for i, T in enumerate(poses)]
             repeats = sum((a is None and b is None) or (a is not None and b is not None and np.allclose(a, b, atol=1e-9, rtol=0))

@@ -16,7 +16,6 @@ import argparse
 import dataclasses
 import pathlib
 import shlex
-import subprocess
 import sys
 import time
 
@@ -24,11 +23,6 @@ from gacgn_server.launch import serve_until_ready
 from gacgn_sim_eval.methods import METHODS
 from gacgn_sim_eval.report import MixedVersions, write_report
 from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
-
-
-def start_server() -> tuple[subprocess.Popen, str]:
-    """A gacgn-server on a free loopback port, once it reports SERVING."""
-    return serve_until_ready(timeout=120)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     proc = None
     server = args.server
     if not server:
-        proc, server = start_server()
+        proc, server = serve_until_ready(timeout=120)
     try:
         t0 = time.perf_counter()
         records = run(server, args.out, config, progress=not args.quiet, command=command)
@@ -137,7 +131,7 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     proc = None
     server = args.server
     if not server:
-        proc, server = start_server()
+        proc, server = serve_until_ready(timeout=120)
     try:
         record = watch_trial(server, args.out, config, args.index, args.gripper, args.method, gif=args.gif, gui=args.gui, speed=args.speed)
     finally:

@@ -91,6 +91,19 @@ class ArmKinematics:
     def within_limits(self, q: np.ndarray, tol: float = 1e-6) -> bool:
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
+    def _close(self, distance: float, angle: float) -> bool:
+        """Whether a tip `distance` m and `angle` rad from its target counts as there (IKConfig tolerances)."""
+        return distance < self.config.position_tolerance and angle < np.deg2rad(self.config.angle_tolerance_deg)
+
+    def reaches(self, q: np.ndarray, T_world_tip: np.ndarray) -> bool:
+        """Whether joint angles q (dof,) lie within the limits and put the tip at T_world_tip (4, 4) within the
+        tolerances: the test every solver's answer passes (ik, and the comparisons of bench/bench_ik.py)."""
+        q = np.asarray(q, dtype=np.float64)
+        if not self.within_limits(q):
+            return False
+        off = self._tip(q).actInv(pin.SE3(np.asarray(T_world_tip, dtype=np.float64)))
+        return self._close(float(np.linalg.norm(off.translation)), float(np.linalg.norm(pin.log3(off.rotation))))
+
     def _tip(self, q: np.ndarray) -> pin.SE3:
         pin.framesForwardKinematics(self.model, self.data, q)
         return self.T_world_root * self.data.oMf[self.tip]
@@ -102,11 +115,10 @@ class ArmKinematics:
     def _descend(self, target: pin.SE3, q: np.ndarray) -> np.ndarray | None:
         cfg = self.config
         eye6 = np.eye(6)
-        angle_tol = np.deg2rad(cfg.angle_tolerance_deg)
         for _ in range(cfg.iterations):
             tip_target = self._tip(q).actInv(target)  # the target in the tip's frame
             err = pin.log6(tip_target).vector  # (linear, angular), tip frame
-            if np.linalg.norm(tip_target.translation) < cfg.position_tolerance and np.linalg.norm(err[3:]) < angle_tol:
+            if self._close(np.linalg.norm(tip_target.translation), np.linalg.norm(err[3:])):
                 return q
             J = pin.computeFrameJacobian(self.model, self.data, q, self.tip, pin.ReferenceFrame.LOCAL)
             J = pin.Jlog6(tip_target.inverse()) @ J
@@ -154,12 +166,7 @@ class ArmKinematics:
         if out[0] < 0:
             return None
         q = np.clip(np.asarray(out[1:], dtype=np.float64), self.lower, self.upper)
-        reached = self._tip(q).actInv(target)
-        if np.linalg.norm(reached.translation) > self.config.position_tolerance:
-            return None
-        if np.linalg.norm(pin.log3(reached.rotation)) > np.deg2rad(self.config.angle_tolerance_deg):
-            return None
-        return q
+        return q if self.reaches(q, target.homogeneous) else None
 
     def straight_line(self, q_from: np.ndarray, T_to: np.ndarray, step: float = 0.01, max_joint_step: float = 0.25,
                       rng: np.random.Generator | None = None) -> list[np.ndarray] | None:

@@ -20,6 +20,9 @@ import math
 
 import numpy as np
 
+from gacgn_sim_eval.reach import why_unreachable
+from gacgn_sim_eval.robot import ROBOT_BASE
+
 CRITERIA = {"paper": (0.05, 30.0), "strict": (0.02, 15.0)}
 """Criterion -> (position tolerance m, angle tolerance deg) of the object's resting pose at its goal."""
 WIDTH_BINS = (0.0, 0.02, 0.04, 0.06, 0.08, math.inf)
@@ -122,9 +125,6 @@ def unreachable_reason(record: dict, g: dict) -> str:
     stages), "" for any other grasp or a record without the poses."""
     if g["failure"] != "unreachable" or not feasible(g) or len(g.get("T_world_base", ())) != 16 or "T_target" not in record:
         return ""
-    from gacgn_sim_eval.reach import why_unreachable
-    from gacgn_sim_eval.robot import ROBOT_BASE
-
     T = np.asarray(g["T_world_base"], dtype=float).reshape(4, 4)
     if g.get("stage") in ("goal_ik", "place"):
         T = np.asarray(record["T_target"], dtype=float).reshape(4, 4) @ T

@@ -14,6 +14,7 @@ import numpy as np
 
 from gacgn_sim_eval import metrics as M
 from gacgn_sim_eval.methods import METHODS
+from gacgn_sim_eval.reach import REASONS, STAGES
 from gacgn_sim_eval.runner import GRIPPERS as GRIPPERS_ORDER
 from gacgn_sim_eval.runner import BenchmarkConfig
 from gacgn_sim_eval.trial import FAILURES
@@ -116,15 +117,11 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(str(cell["failures"].get(f, 0)) for f in FAILURES) + " |")
-    from gacgn_sim_eval.reach import STAGES
-
     lines += ["", "## Where feasible grasps are unreachable (kinematic chain stage)", "",
               "| method | gripper | " + " | ".join(STAGES) + " |", "|---|---|" + "---|" * len(STAGES)]
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(str(cell["unreachable_stages"].get(s, 0)) for s in STAGES) + " |")
-    from gacgn_sim_eval.reach import REASONS
-
     keys = [f"{st}/{why}" for st in STAGES for why in REASONS]
     totals = {k: sum(c["unreachable_reasons"].get(k, 0) for m in methods for c in summary.get(m, {}).values()) for k in keys}
     keys = [k for k in keys if totals[k]]

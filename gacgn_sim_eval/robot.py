@@ -169,12 +169,6 @@ class Robot:
         state = p.getLinkState(self.body, self.base_link, computeForwardKinematics=True, physicsClientId=self.client)
         return pose_from_pq(state[4], state[5])
 
-    def inverse_kinematics(self, T_world_base: np.ndarray, seed: np.ndarray | None = None, rng: np.random.Generator | None = None,
-                           restarts: int | None = None) -> np.ndarray | None:
-        """Joint angles (7,) within the limits putting the gripper base at T_world_base (4, 4), or None
-        (gacgn_sim_eval.kinematics: from `seed`, home when None, then random restarts drawn from `rng`)."""
-        return self.kinematics.ik(T_world_base, seed=seed, rng=rng, restarts=restarts)
-
     def pybullet_ik(self, T_world_base: np.ndarray, rng: np.random.Generator, restarts: int = 8) -> np.ndarray | None:
         """PyBullet's own IK, for comparison (bench/bench_ik.py): limit, range and rest lists over every
         movable joint (the 7 arm joints and the 2 fingers, which are pinned at their current opening)."""
@@ -200,10 +194,7 @@ class Robot:
                     maxNumIterations=200, residualThreshold=1e-5, physicsClientId=self.client,
                 )[:ARM_JOINTS]
                 q = np.asarray(q)
-                reached = self.kinematics.fk(q)
-                err = np.linalg.norm(reached[:3, 3] - T_world_base[:3, 3])
-                angle = np.arccos(np.clip((np.trace(reached[:3, :3].T @ T_world_base[:3, :3]) - 1) / 2, -1, 1))
-                if err < 0.002 and angle < np.deg2rad(1.0) and self.kinematics.within_limits(q):
+                if self.kinematics.reaches(q, T_world_base):
                     best = q
                     break
         finally:

@@ -39,6 +39,7 @@ from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
 from gacgn.data.scenes import Simulator, UnstableScene
 from gacgn_sim_eval.methods import Method, object_labels, registry
+from gacgn_sim_eval.metrics import scene_status
 from gacgn_sim_eval.trial import TrialConfig, TrialWorld
 
 GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
@@ -107,12 +108,15 @@ def provenance(info, config: BenchmarkConfig) -> dict:
 class Worker:
     """One process's benchmark state: its client, simulator and methods, made on the first trial."""
 
-    def __init__(self, server: str, config: BenchmarkConfig, cache: pathlib.Path, version: str = "") -> None:
+    def __init__(self, server: str, config: BenchmarkConfig, cache: pathlib.Path, version: str = "",
+                 specs: list[ObjectSpec] | None = None) -> None:
+        """specs: the objects to draw from, when the caller has them (run() prepares --objects once); else
+        found on the first trial."""
         self.server, self.config, self.cache, self.version = server, config, cache, version
         self.client: GraspPlannerClient | None = None
         self.sim: Simulator | None = None
         self.methods: dict[str, Method] = registry(cache)
-        self._specs: list[ObjectSpec] | None = None
+        self._specs = specs
 
     def connect(self, gui: bool = False) -> None:
         if self.client is None:
@@ -211,12 +215,12 @@ class Worker:
 _worker: Worker | None = None
 
 
-def _init(server: str, config: BenchmarkConfig, cache: str, version: str) -> None:
+def _init(server: str, config: BenchmarkConfig, cache: str, version: str, specs: list[ObjectSpec] | None) -> None:
     global _worker
     import torch
 
     torch.set_num_threads(1)  # the workers share the cores with each other and the server
-    _worker = Worker(server, config, pathlib.Path(cache), version)
+    _worker = Worker(server, config, pathlib.Path(cache), version, specs)
 
 
 def _run_task(task: tuple[int, str, list[str]]) -> list[dict]:
@@ -243,8 +247,6 @@ def read_records(path: pathlib.Path) -> list[dict]:
 def _schedule(records: list[dict], config: BenchmarkConfig, methods: list[str]) -> list[tuple[int, str, list[str]]]:
     """Tasks still to run: per gripper, every method on indices 0, 1, ... until `trials` of them have
     a usable scene (indices whose scene is not known yet count as usable until they are run)."""
-    from gacgn_sim_eval.metrics import scene_status
-
     done = {(r["trial"], r["gripper"], r["method"]) for r in records if r["status"] != "error"}
     usable = scene_status(records)
     limit = config.max_indices or 3 * config.trials
@@ -283,7 +285,7 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "trials.jsonl"
     records = read_records(path)
-    records_at_start = list(records)
+    written: list[dict] = []
     with GraspPlannerClient(server, timeout=60) as client:
         client.wait_until_ready(120)
         info = client.server_info()
@@ -295,19 +297,19 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
     availability["_checker"] = next((c.name for c in info.collision_checkers if c.is_default), "")
     prov = provenance(info, config)
     _write_versions(out, prov)
-    if config.objects:  # prepare (decompose, cache) the meshes once, before the workers share the cache
+    specs = None
+    if config.objects:  # prepare (decompose, cache) the meshes once; the workers get the specs
         from gacgn.data.user_meshes import folder_objects
 
-        _, skipped = folder_objects([pathlib.Path(d) for d in config.objects], config.object_scale, out / "cache")
-        (out / "skipped_objects.json").write_text(json.dumps(skipped, indent=2))
+        specs, skipped = folder_objects([pathlib.Path(d) for d in config.objects], config.object_scale, out / "cache")
+        write_text_atomic(out / "skipped_objects.json", json.dumps(skipped, indent=2))
     methods = [m for m in config.methods if not availability.get(m)]
     workers = config.workers or os.cpu_count() or 1
     # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
     ctx = mp.get_context("spawn")
-    if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
-        with path.open("ab") as f:  # end a torn last line, so that new records start on a line of their own
-            f.write(b"\n")
-    with ctx.Pool(workers, initializer=_init, initargs=(server, config, str(out / "cache"), prov["id"])) as pool, path.open("a") as f:
+    _end_torn_line(path)
+    initargs = (server, config, str(out / "cache"), prov["id"], specs)
+    with ctx.Pool(workers, initializer=_init, initargs=initargs) as pool, path.open("a") as f:
         # Rounds: a failed scene found in one round is replaced by a further index in the next.
         records = [r for r in records if r["status"] != "error"]
         while tasks := _schedule(records, config, methods):
@@ -317,6 +319,7 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
                     f.write(json.dumps(r) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
+                written += new
                 kept = [r for r in new if r["status"] != "error"]
                 records += kept
                 finished += len(kept)
@@ -324,10 +327,20 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
                 break
     (out / "availability.json").write_text(json.dumps(availability, indent=2))
     entry = {"command": command, "version": prov["id"], "started": started, "seconds": round(time.perf_counter() - t0, 1),
-             "workers": workers, "new_records": len(read_records(path)) - len(records_at_start)}
+             "workers": workers, "new_records": len(written)}
     with (out / "runs.jsonl").open("a") as f:
         f.write(json.dumps(entry) + "\n")
     return read_records(path)
+
+
+def _end_torn_line(path: pathlib.Path) -> None:
+    """End a torn last line (an interrupted write) so that new records start on a line of their own."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with path.open("rb+") as f:
+        f.seek(-1, os.SEEK_END)
+        if f.read(1) != b"\n":
+            f.write(b"\n")
 
 
 def watch_trial(server: str, out: pathlib.Path, config: BenchmarkConfig, index: int, gripper: str, method: str,

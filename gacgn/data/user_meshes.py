@@ -14,14 +14,13 @@ every such object is held out (split "test"): no model was trained on it.
 from __future__ import annotations
 
 import hashlib
-import json
 import pathlib
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 
-from gacgn.core.files import atomic_path, write_text_atomic
+from gacgn.core.files import atomic_path
 from gacgn.data.objects import ObjectModel, ObjectSpec, object_mass
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply")
@@ -135,8 +134,6 @@ def folder_objects(folders: list[pathlib.Path], scale: float, cache: pathlib.Pat
         object_id = f"mesh_{f.stem}" if stems[f.stem] == 1 else f"mesh_{f.stem}_{digest[:8]}"
         specs.append(ObjectSpec(object_id, "mesh", "mesh", {"path": str(f), "scale": scale, "hash": digest},
                                 object_mass("mesh", float(mesh.volume)), "test"))
-    (cache / "meshes").mkdir(parents=True, exist_ok=True)
-    write_text_atomic(cache / "meshes" / "skipped.json", json.dumps(skipped, indent=2))
     return specs, skipped
 
 

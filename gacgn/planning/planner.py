@@ -329,13 +329,14 @@ def pose_grasps(cands: GraspCandidates, gripper: GripperSpec, T_target: np.ndarr
 
 
 def first_free_insertion(
-    T_world_tcp: np.ndarray, depths: np.ndarray, openings: np.ndarray, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels
+    T_world_tcp: np.ndarray, T_world_base: np.ndarray, T_world_base_goal: np.ndarray, depths: np.ndarray, openings: np.ndarray,
+    T_target: np.ndarray, gripper: GripperSpec, models: SceneModels,
 ) -> Insertion:
-    """Check M candidates (grasp poses T_world_tcp (M, 4, 4), depths and openings (M,) m) at each insertion of
-    CONTACT_FRACTIONS in turn; each keeps the first one free at start and goal."""
+    """Check M candidates (grasp poses T_world_tcp, their base poses at the first insertion at start and goal
+    (M, 4, 4) as pose_grasps gives them; depths and openings (M,) m) at each insertion of CONTACT_FRACTIONS in
+    turn; each keeps the first one free at start and goal. The inputs are not changed."""
     M = len(T_world_tcp)
-    T_world_base = base_poses(T_world_tcp, gripper, depths)
-    T_world_base_goal = T_target @ T_world_base
+    T_world_base, T_world_base_goal = T_world_base.copy(), T_world_base_goal.copy()
     start_score = np.zeros(M, np.float32)
     goal_score = np.zeros(M, np.float32)
     pending = np.ones(M, dtype=bool)
@@ -367,7 +368,7 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
                 options: PlanOptions) -> Selection:
     """Walk the ranked candidates in batches (collision_batch, doubling), dropping near-duplicates of those kept and
     checking the rest (first_free_insertion), until max_grasps are kept or the candidates run out."""
-    T_world_base, T_world_base_goal = posed.T_world_base.copy(), posed.T_world_base_goal.copy()
+    T_world_base, T_world_base_goal = posed.T_world_base.copy(), posed.T_world_base_goal.copy()  # final insertions
     start_score = np.zeros(len(cands), np.float32)
     goal_score = np.zeros(len(cands), np.float32)
     rejected = dict.fromkeys(("duplicate", "start_collision", "goal_collision", "truncated"), 0)
@@ -380,7 +381,8 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
         position, batch_size = batch[-1] + 1, 2 * batch_size
         idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(idx)
-        checked = first_free_insertion(posed.T_world_tcp[idx], cands.depths[idx], posed.openings[idx], T_target, gripper, models)
+        checked = first_free_insertion(posed.T_world_tcp[idx], posed.T_world_base[idx], posed.T_world_base_goal[idx],
+                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models)
         T_world_base[idx], T_world_base_goal[idx] = checked.T_world_base, checked.T_world_base_goal
         start_score[idx], goal_score[idx] = checked.start_score, checked.goal_score
         rejected["start_collision"] += checked.start_collisions

@@ -189,7 +189,8 @@ def test_first_free_insertion_retries_deeper_and_names_the_check():
     # goal: candidate 2 collides everywhere.
     start = _Fake(lambda T: (np.isclose(T[:, 0, 3], x[0]) & np.isclose(T[:, 2, 3], shallow_z)) | np.isclose(T[:, 0, 3], x[1]))
     goal = _Fake(lambda T: np.isclose(T[:, 0, 3], x[2]))
-    out = first_free_insertion(posed.T_world_tcp, cands.depths, posed.openings, np.eye(4), g, SceneModels(start, goal))
+    out = first_free_insertion(posed.T_world_tcp, posed.T_world_base, posed.T_world_base_goal, cands.depths, posed.openings,
+                               np.eye(4), g, SceneModels(start, goal))
     assert out.free.tolist() == [True, False, False]
     assert (out.start_collisions, out.goal_collisions) == (1, 1)
     deeper = base_poses_at(posed.T_world_tcp[:1], g, cands.depths[:1], CONTACT_FRACTIONS[1])

@@ -27,7 +27,7 @@ def test_generated_hand_matches_its_spec(world, name):
         target = np.eye(4)
         target[:3, :3] = np.diag([1.0, -1.0, -1.0])
         target[:3, 3] = (0.05, 0.05, 0.35)
-        q = robot.inverse_kinematics(target)
+        q = robot.kinematics.ik(target)
         assert q is not None
         robot.set_arm(q)
         np.testing.assert_allclose(robot.base_pose()[:3, 3], target[:3, 3], atol=0.005)
