@@ -93,7 +93,7 @@ class ArmKinematics:
 
     def _close(self, distance: float, angle: float) -> bool:
         """Whether a tip `distance` m and `angle` rad from its target counts as there (IKConfig tolerances)."""
-        return distance < self.config.position_tolerance and angle < np.deg2rad(self.config.angle_tolerance_deg)
+        return bool(distance < self.config.position_tolerance and angle < np.deg2rad(self.config.angle_tolerance_deg))
 
     def reaches(self, q: np.ndarray, T_world_tip: np.ndarray) -> bool:
         """Whether joint angles q (dof,) lie within the limits and put the tip at T_world_tip (4, 4) within the

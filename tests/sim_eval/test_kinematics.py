@@ -88,3 +88,15 @@ def test_trac_ik_option_solves_within_the_limits(kin):
         q = trac.ik(T, rng=rng)
         assert q is not None and trac.within_limits(q)
         assert np.linalg.norm(kin.fk(q)[:3, 3] - T[:3, 3]) < trac.config.position_tolerance
+
+
+def test_reaches_is_a_plain_bool(kin):
+    """ArmKinematics.reaches answers bool (bench_ik sums and writes its answers as JSON)."""
+    import json
+
+    T = kin.fk(HOME)
+    assert type(kin.reaches(HOME, T)) is bool and kin.reaches(HOME, T)
+    far = T.copy()
+    far[0, 3] += 0.01
+    assert kin.reaches(HOME, far) is False
+    json.dumps({"solved": sum([kin.reaches(HOME, T), kin.reaches(HOME, far)])})
