@@ -25,6 +25,16 @@ from gacgn.data.scenes import CameraConfig
 
 
 def _generate(args: argparse.Namespace) -> int:
+    for d in args.objects:
+        if not d.is_dir():
+            print(f"gacgn-data generate: --objects {d}: not a folder", file=sys.stderr)
+            return 2
+    if args.object_scale <= 0:
+        print(f"gacgn-data generate: --object-scale {args.object_scale}: must be a positive number of metres per unit", file=sys.stderr)
+        return 2
+    if args.no_library and not args.objects:
+        print("gacgn-data generate: --no-library needs at least one --objects folder", file=sys.stderr)
+        return 2
     base = DatasetConfig()
     config = dataclasses.replace(
         base,
@@ -34,10 +44,17 @@ def _generate(args: argparse.Namespace) -> int:
         num_points=args.points,
         random_objects=args.random_objects,
         object_limit=args.object_limit,
+        objects=tuple(str(d) for d in args.objects),
+        object_scale=args.object_scale,
+        library_objects=not args.no_library,
         labels=dataclasses.replace(LabelConfig(), num_pairs=args.pairs, friction_coefficient=args.mu),
         camera=dataclasses.replace(CameraConfig(), depth_noise=args.depth_noise),
     )
-    manifest = generate(args.out, config, workers=args.workers, progress=not args.quiet)
+    try:
+        manifest = generate(args.out, config, workers=args.workers, progress=not args.quiet)
+    except ValueError as e:
+        print(f"gacgn-data generate: {e}", file=sys.stderr)
+        return 2
     s = manifest["samples"]
     print(
         f"{args.out}: {sum(s.values())} samples (train {s['train']}, val {s['val']}, test {s['test']}) from "
@@ -182,6 +199,10 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--random-objects", type=int, default=base.random_objects, help="random_urdfs in the pool")
     g.add_argument("--object-limit", type=int, default=0, help="use only this many objects (quick runs)")
     g.add_argument("--depth-noise", action="store_true", help="add a structured-light depth noise model")
+    g.add_argument("--objects", type=pathlib.Path, action="append", default=[],
+                   help="a folder of your own .obj / .stl / .ply meshes to add to the objects (repeatable)")
+    g.add_argument("--object-scale", type=float, default=1.0, help="metres per mesh unit of --objects (0.001 for millimetres)")
+    g.add_argument("--no-library", action="store_true", help="draw the scenes from the --objects meshes alone")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     g.set_defaults(func=_generate)
     s = sub.add_parser("stats", help="label counts and width / depth histograms")

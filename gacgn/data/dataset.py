@@ -8,6 +8,8 @@ Layout of a dataset folder:
   samples/<split>/sNNNNN_vVV.npz   one rendered view with its labels (see Sample)
   scenes/sNNNNN.json         a finished scene: its status and views (lets a rerun resume)
   failures.jsonl             every skipped object, scene or view with its reason
+  failures_meshes.json       with --objects: each unusable mesh file and why
+  mesh_cache/                with --objects: the prepared meshes and their CoACD pieces
 
 Every file is written to a temporary name and renamed, so an interrupted run leaves only whole
 files, and a rerun with the same arguments continues where it stopped.
@@ -29,7 +31,8 @@ import numpy as np
 
 from gacgn.core.files import atomic_path, write_text_atomic
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
-from gacgn.data.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library
+from gacgn.data.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library, split_of
+from gacgn.data.user_meshes import build_object, folder_objects
 from gacgn.data.samples import Sample, save_sample
 from gacgn.data.scene_labels import SceneLabelConfig, assign_point_labels, occupancy_queries, scene_grasp_labels
 from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, UnstableScene, render, sample_camera
@@ -56,6 +59,13 @@ class DatasetConfig:
     """Use only this many objects of the pool (0: all), drawn evenly from each split; for quick runs."""
     scene_attempts: int = 4
     """Draws of objects for a scene before it is skipped as unstable."""
+    objects: tuple[str, ...] = ()
+    """Folders of the user's .obj / .stl / .ply meshes (gacgn.data.user_meshes) joining the pool; each mesh
+    goes to the split of its object id, as the library's objects do."""
+    object_scale: float = 1.0
+    """Metres per mesh unit of the `objects` meshes."""
+    library_objects: bool = True
+    """Draw from the library (procedural, named, random_urdfs) too; False: the `objects` meshes alone."""
     labels: LabelConfig = field(default_factory=LabelConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -71,14 +81,31 @@ def scene_split(index: int, total: int) -> str:
     return SPLITS[int(np.searchsorted(edges, index, side="right"))]
 
 
-def object_pool(config: DatasetConfig) -> list[ObjectSpec]:
-    """The objects this dataset draws from: every procedural and named object plus some random_urdfs."""
-    specs = library(seed=0)
-    fixed = [s for s in specs if s.source != "random"]
-    randoms = [s for s in specs if s.source == "random"]
+def mesh_cache(root: pathlib.Path) -> pathlib.Path:
+    """Where a dataset keeps the prepared user meshes and their convex pieces."""
+    return root / "mesh_cache"
+
+
+def object_pool(config: DatasetConfig, root: pathlib.Path | None = None) -> list[ObjectSpec]:
+    """The objects this dataset draws from: every procedural and named object plus some random_urdfs,
+    and the usable meshes of `config.objects` (prepared into `mesh_cache(root)`; the skipped ones are
+    logged to root/failures_meshes.json). Raises ValueError when the pool would be empty."""
     rng = np.random.default_rng(config.seed)
-    pick = rng.choice(len(randoms), min(config.random_objects, len(randoms)), replace=False)
-    pool = fixed + [randoms[i] for i in sorted(pick)]
+    pool: list[ObjectSpec] = []
+    if config.library_objects:
+        specs = library(seed=0)
+        fixed = [s for s in specs if s.source != "random"]
+        randoms = [s for s in specs if s.source == "random"]
+        pick = rng.choice(len(randoms), min(config.random_objects, len(randoms)), replace=False)
+        pool = fixed + [randoms[i] for i in sorted(pick)]
+    if config.objects:
+        if root is None:
+            raise ValueError("object_pool: a dataset folder is needed to prepare the objects meshes")
+        found, skipped = folder_objects([pathlib.Path(d) for d in config.objects], config.object_scale, mesh_cache(root))
+        _atomic_json(root / "failures_meshes.json", skipped)
+        pool += [dataclasses.replace(s, split=split_of(s.object_id)) for s in found]
+    if not pool:
+        raise ValueError(f"objects: no usable mesh in {list(config.objects)} (see failures_meshes.json) and the library is off")
     if config.object_limit:
         per_split = {s: [o for o in pool if o.split == s] for s in SPLITS}
         share = max(1, config.object_limit // len(SPLITS))
@@ -113,7 +140,10 @@ def _model(spec: ObjectSpec) -> ObjectModel:
     if spec.object_id not in models:
         if len(models) > 300:
             models.clear()
-        models[spec.object_id] = build_with_mass(spec)
+        if spec.source == "mesh":
+            models[spec.object_id] = build_object(spec, mesh_cache(_worker["root"]))
+        else:
+            models[spec.object_id] = build_with_mass(spec)
     return models[spec.object_id]
 
 
@@ -253,7 +283,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
     _atomic_json(manifest_path, {"version": VERSION, "config": config.as_dict(), "status": "in progress"})
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
-    pool_specs = object_pool(config)
+    pool_specs = object_pool(config, root)
     ctx = mp.get_context("fork")
     with ctx.Pool(workers, initializer=_init_worker, initargs=(str(root), config)) as pool:
         objects = list(

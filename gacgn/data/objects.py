@@ -5,7 +5,9 @@ Sources:
   - `named`: pybullet_data's household objects (mug, duck, teddy, lego, jenga, ...), from their
     convex decompositions where they ship one;
   - `proc`: household shapes generated here (boxes incl. thin and cereal-box proportions, cans,
-    bottles, bowls, mugs with handles, tori, L- and T-shapes), built from convex pieces.
+    bottles, bowls, mugs with handles, tori, L- and T-shapes; and household details: jars with
+    overhanging lids, thin-walled tumblers and trays, saucepans with a long side handle, pitchers,
+    flat packs lying flat, utensils of a handle and a head), built from convex pieces.
 
 Every object is a list of convex pieces in its own frame (metres, origin at the centre of its
 bounding box, z up as it stands), which is its collision shape in PyBullet (one convex hull per
@@ -129,9 +131,20 @@ def _arc_tube(R: float, r: float, a0: float, a1: float, n: int, plane: str = "xz
     return pieces
 
 
+def _open_box(x: float, y: float, h: float, t: float) -> list[trimesh.Trimesh]:
+    """A tray: a floor and four walls of thickness t, outer size x by y, height h, overlapping at the corners."""
+    return [
+        _box((x, y, t), (0.0, 0.0, t / 2)),
+        _box((x, t, h), (0.0, (y - t) / 2, h / 2)),
+        _box((x, t, h), (0.0, -(y - t) / 2, h / 2)),
+        _box((t, y, h), ((x - t) / 2, 0.0, h / 2)),
+        _box((t, y, h), (-(x - t) / 2, 0.0, h / 2)),
+    ]
+
+
 def proc_pieces(category: str, p: dict) -> list[trimesh.Trimesh]:
     """Convex pieces of a procedural shape (z = 0 at its base)."""
-    if category in ("box", "thin_box", "cereal_box"):
+    if category in ("box", "thin_box", "cereal_box", "flat_pack"):
         return [_box((p["x"], p["y"], p["z"]), (0.0, 0.0, p["z"] / 2))]
     if category == "can":
         return [_disk(p["radius"], 0.0, p["height"])]
@@ -149,6 +162,27 @@ def proc_pieces(category: str, p: dict) -> list[trimesh.Trimesh]:
         r, h, t = p["radius"], p["height"], p["wall"]
         handle = _arc_tube(p["handle_radius"], 0.007, -np.pi / 2, np.pi / 2, 6, "xz", (r - 0.004, 0.0, h / 2))
         return [_disk(r, 0.0, t)] + _ring_segments(r - t, r, r - t, r, 0.0, h) + handle
+    if category == "pitcher":
+        r, h, t = p["radius"], p["height"], p["wall"]
+        handle = _arc_tube(p["handle_radius"], 0.008, -np.pi / 2, np.pi / 2, 8, "xz", (r - 0.004, 0.0, h * 0.55))
+        return [_disk(r, 0.0, t)] + _ring_segments(r - t, r, r - t, r, 0.0, h, n=16) + handle
+    if category == "jar":
+        r, h, lid = p["radius"], p["height"], p["lid_height"]
+        return [_disk(r, 0.0, h - lid + 0.001), _disk(r + p["lid_overhang"], h - lid, h)]
+    if category == "tumbler":
+        rb, rt, h, t = p["radius"], p["radius"] * p["flare"], p["height"], p["wall"]
+        return [_disk(rb, 0.0, t)] + _ring_segments(rb - t, rb, rt - t, rt, 0.0, h, n=16)
+    if category == "saucepan":
+        r, h, t = p["radius"], p["height"], p["wall"]
+        length, hw, ht = p["handle_length"], p["handle_width"], p["handle_thickness"]
+        handle = _box((length + t, hw, ht), (r - t / 2 + length / 2, 0.0, h - ht / 2 - 0.004))
+        return [_disk(r, 0.0, t)] + _ring_segments(r - t, r, r - t, r, 0.0, h, n=16) + [handle]
+    if category == "tray":
+        return _open_box(p["x"], p["y"], p["height"], p["wall"])
+    if category == "utensil":
+        length, hw, ht = p["handle_length"], p["handle_width"], p["handle_thickness"]
+        hx, hy, hz = p["head_length"], p["head_width"], p["head_thickness"]
+        return [_box((length, hw, ht), (length / 2, 0.0, ht / 2)), _box((hx + 0.004, hy, hz), (length + hx / 2 - 0.002, 0.0, hz / 2))]
     if category == "torus":
         return _arc_tube(p["R"], p["r"], 0.0, 2 * np.pi, 14, "xy", (0.0, 0.0, p["r"]))
     if category == "l_shape":
@@ -254,6 +288,17 @@ PROC_COUNTS = {
     "l_shape": 15,
     "t_shape": 15,
 }
+# Household details (lids, thin walls, long handles, flat packs), drawn from their own random stream so
+# that the objects above keep their shapes and ids.
+HOUSEHOLD_COUNTS = {
+    "jar": 15,
+    "tumbler": 15,
+    "saucepan": 12,
+    "pitcher": 12,
+    "tray": 12,
+    "flat_pack": 15,
+    "utensil": 15,
+}
 
 
 def _proc_params(category: str, rng: np.random.Generator) -> dict:
@@ -277,10 +322,28 @@ def _proc_params(category: str, rng: np.random.Generator) -> dict:
         return {"R": float(u(0.035, 0.09)), "r": float(u(0.008, 0.022))}
     if category in ("l_shape", "t_shape"):
         return {"a": float(u(0.08, 0.2)), "b": float(u(0.06, 0.18)), "t": float(u(0.02, 0.05)), "height": float(u(0.02, 0.08))}
+    if category == "jar":
+        return {"radius": float(u(0.025, 0.055)), "height": float(u(0.06, 0.16)), "lid_height": float(u(0.012, 0.025)),
+                "lid_overhang": float(u(0.002, 0.006))}
+    if category == "tumbler":
+        return {"radius": float(u(0.026, 0.036)), "flare": float(u(1.05, 1.3)), "height": float(u(0.08, 0.14)), "wall": 0.003}
+    if category == "saucepan":
+        return {"radius": float(u(0.06, 0.095)), "height": float(u(0.05, 0.1)), "wall": 0.004, "handle_length": float(u(0.08, 0.15)),
+                "handle_width": float(u(0.018, 0.028)), "handle_thickness": float(u(0.01, 0.016))}
+    if category == "pitcher":
+        return {"radius": float(u(0.04, 0.06)), "height": float(u(0.14, 0.22)), "wall": 0.004, "handle_radius": float(u(0.035, 0.045))}
+    if category == "tray":
+        return {"x": float(u(0.1, 0.22)), "y": float(u(0.08, 0.18)), "height": float(u(0.02, 0.045)), "wall": float(u(0.003, 0.005))}
+    if category == "flat_pack":
+        return {"x": float(u(0.08, 0.22)), "y": float(u(0.05, 0.15)), "z": float(u(0.012, 0.04))}
+    if category == "utensil":
+        return {"handle_length": float(u(0.09, 0.18)), "handle_width": float(u(0.012, 0.022)), "handle_thickness": float(u(0.008, 0.014)),
+                "head_length": float(u(0.03, 0.07)), "head_width": float(u(0.03, 0.06)), "head_thickness": float(u(0.012, 0.03))}
     raise ValueError(category)
 
 
-_DENSITY = {"box": 300.0, "thin_box": 500.0, "cereal_box": 150.0, "can": 700.0, "bottle": 400.0}
+_DENSITY = {"box": 300.0, "thin_box": 500.0, "cereal_box": 150.0, "can": 700.0, "bottle": 400.0, "jar": 700.0,
+            "flat_pack": 400.0, "utensil": 700.0, "saucepan": 2500.0, "tray": 1200.0, "tumbler": 1500.0, "pitcher": 1500.0}
 
 
 def object_mass(category: str, volume: float) -> float:
@@ -298,6 +361,11 @@ def library(seed: int = 0) -> list[ObjectSpec]:
             object_id = f"proc_{category}_{i:03d}"
             params = _proc_params(category, rng)
             specs.append(ObjectSpec(object_id, category, "proc", params, 0.0, split_of(object_id)))
+    household = np.random.default_rng([seed, 1])
+    for category, count in HOUSEHOLD_COUNTS.items():
+        for i in range(count):
+            object_id = f"proc_{category}_{i:03d}"
+            specs.append(ObjectSpec(object_id, category, "proc", _proc_params(category, household), 0.0, split_of(object_id)))
     for name, (mesh, size) in NAMED.items():
         object_id = f"named_{name}"
         params = {"mesh": mesh, "mesh_scale": list(_NAMED_SCALE.get(name, (1.0, 1.0, 1.0))), "size": size}

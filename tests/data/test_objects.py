@@ -21,7 +21,7 @@ def test_library_sources_and_split(specs):
     assert all(objects.split_of(s.object_id) == s.split for s in specs)
 
 
-@pytest.mark.parametrize("category", sorted(objects.PROC_COUNTS))
+@pytest.mark.parametrize("category", sorted(objects.PROC_COUNTS | objects.HOUSEHOLD_COUNTS))
 def test_procedural_objects_are_watertight_and_sized(specs, category):
     spec = next(s for s in specs if s.category == category)
     model = objects.build_with_mass(spec)

@@ -70,3 +70,46 @@ def test_benchmark_runs_on_a_mesh_folder(mesh_folder, tmp_path, eval_server):
     assert all(o.startswith("mesh_") for r in records for o in r["objects"])
     report = (out / "report.md").read_text()
     assert "## Meshes skipped" in report and "huge.stl" in report and "objects_dir" in report
+
+
+def test_dataset_from_a_mesh_folder(mesh_folder, tmp_path):
+    """`gacgn-data generate --objects DIR --no-library`: the user's meshes (mm) make labelled scenes,
+    each mesh in the split of its id; the unusable ones are listed with their reason."""
+    import dataclasses
+
+    from gacgn.data.dataset import DatasetConfig, generate
+    from gacgn.data.labels import GraspLabels, LabelConfig
+    from gacgn.data.samples import load_sample, sample_paths
+    from gacgn.data.scenes import CameraConfig
+
+    config = DatasetConfig(
+        scenes=2, views=1, num_points=3000, objects=(str(mesh_folder),), object_scale=0.001, library_objects=False,
+        labels=LabelConfig(num_pairs=800),
+        camera=dataclasses.replace(CameraConfig(), width=160, height=120, fx=136.0, fy=136.0),
+    )
+    root = tmp_path / "mine"
+    manifest = generate(root, config, workers=1, progress=False)
+    records = {r["object_id"]: r for r in json.loads((root / "objects.json").read_text())}
+    assert set(records) == {"mesh_box", "mesh_can", "mesh_ell"}
+    assert all(r["status"] == "ok" and r["split"] == "train" and r["source"] == "mesh" for r in records.values())
+    assert GraspLabels.load(root / "objects" / "mesh_box.npz").p1.shape == (800, 3)
+    assert manifest["objects"]["categories"] == {"mesh": 3}
+    skipped = json.loads((root / "failures_meshes.json").read_text())
+    assert set(skipped) == {str(mesh_folder / "huge.stl"), str(mesh_folder / "broken.obj")}
+    paths = sample_paths(root, "train")
+    assert paths, manifest
+    sample = load_sample(paths[0])
+    assert sample.points.shape[1] == 3 and (sample.grasp_widths[np.isfinite(sample.grasp_widths)] > 0).all()
+
+
+def test_dataset_cli_refuses_bad_object_arguments(tmp_path, capsys):
+    from gacgn.data import cli
+
+    assert cli.main(["generate", "--out", str(tmp_path / "x"), "--objects", str(tmp_path / "nowhere")]) == 2
+    assert "--objects" in capsys.readouterr().err
+    assert cli.main(["generate", "--out", str(tmp_path / "x"), "--no-library"]) == 2
+    assert "--no-library" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert cli.main(["generate", "--out", str(tmp_path / "y"), "--objects", str(empty), "--no-library", "--quiet"]) == 2
+    assert "no usable mesh" in capsys.readouterr().err
