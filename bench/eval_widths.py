@@ -10,10 +10,13 @@ gripper that opens to the network's largest width), and for the Panda (asked for
 backend with width bins answers with the width within its range where that is likely): the share
 of candidates its width filter keeps against the share it would keep with true widths, the
 filter's precision (kept candidates whose true width fits) and recall (candidates that truly fit
-and are kept), and the width MAE of the kept candidates.
+and are kept), and the width MAE of the kept candidates. With --fit-thresholds T1,T2,... the Panda
+columns are repeated for each fit threshold of the width filter (LearnedBackendConfig.fit_threshold:
+how likely a grasp's width must be to fit before the Panda is offered it), the same candidates for
+each: the precision-recall trade-off of that one setting.
 
 Usage: python bench/eval_widths.py [--scenes 4] [--data data/default --split test] [--backends gacgn,gacgn_panda]
-       [--out runs/eval_widths/widths.json]
+       [--fit-thresholds 0.2,0.3,0.5] [--out runs/eval_widths/widths.json]
 """
 
 from __future__ import annotations
@@ -78,8 +81,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="test")
     parser.add_argument("--samples", type=int, default=20, help="views of the split (with --data)")
     parser.add_argument("--backends", default="", help="comma-separated (default: every learned backend the registry has)")
+    parser.add_argument("--fit-thresholds", default="", help="comma-separated fit thresholds to sweep (default: each backend's own)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/eval_widths/widths.json"))
     args = parser.parse_args(argv)
+    try:
+        sweep = [float(t) for t in args.fit_thresholds.split(",") if t]
+    except ValueError:
+        parser.error(f"--fit-thresholds {args.fit_thresholds!r}: not a comma-separated list of numbers")
+    if any(not 0.0 < t <= 1.0 for t in sweep):
+        parser.error(f"--fit-thresholds {args.fit_thresholds!r}: each must lie in (0, 1]")
     registry = default_registry()
     names = [b for b in args.backends.split(",") if b] or [b for b in registry.backends if b.startswith("gacgn")]
     panda = PRESETS["panda"]
@@ -87,42 +97,50 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name in names:
         generator = registry.backend(name)
+        thresholds = sweep or [generator.fit_threshold]
         # The same seed samples the same candidates for either gripper; only widths and scores differ.
         any_width = dataclasses.replace(panda, max_width=generator.config.max_width + 1.0)
-        truths, wide, narrow = [], [], []
+        truths, wide, narrow = [], [], {t: [] for t in thresholds}
         targets = synthetic_targets(args.scenes) if args.data is None else dataset_targets(args.data, args.split, args.samples)
         for seed, scene, mesh in targets:
             cands = generator.generate(scene, any_width, np.random.default_rng(seed))
             on = scene.target_mask[cands.contact_indices]
             cands = cands.subset(on)
-            for_panda = generator.generate(scene, panda, np.random.default_rng(seed)).subset(on)
             truth = true_widths(cands, mesh)
             ok = np.isfinite(truth)
             truths.append(truth[ok])
             wide.append(cands.widths[ok])
-            narrow.append(for_panda.widths[ok])
-        t, w, p = np.concatenate(truths), np.concatenate(wide), np.concatenate(narrow)
-        kept, fits = p <= limit, t <= limit
-        results[name] = {
-            "candidates": int(len(t)),
-            "median_signed_error_m": float(np.median(w - t)),
-            "mae_m": float(np.abs(w - t).mean()),
-            "true_width_median_m": float(np.median(t)),
-            "panda_kept_predicted": float(kept.mean()),
-            "panda_kept_if_true": float(fits.mean()),
-            "panda_precision": float((kept & fits).sum() / max(kept.sum(), 1)),
-            "panda_recall": float((kept & fits).sum() / max(fits.sum(), 1)),
-            "panda_kept_mae_m": float(np.abs(p - t)[kept].mean()) if kept.any() else float("nan"),
-        }
+            own = generator.fit_threshold
+            for threshold in thresholds:
+                generator.fit_threshold = threshold
+                narrow[threshold].append(generator.generate(scene, panda, np.random.default_rng(seed)).subset(on).widths[ok])
+            generator.fit_threshold = own
+        t, w = np.concatenate(truths), np.concatenate(wide)
+        for threshold in thresholds:
+            p = np.concatenate(narrow[threshold])
+            kept, fits = p <= limit, t <= limit
+            key = name if len(thresholds) == 1 else f"{name}@{threshold:g}"
+            results[key] = {
+                "fit_threshold": threshold,
+                "candidates": int(len(t)),
+                "median_signed_error_m": float(np.median(w - t)),
+                "mae_m": float(np.abs(w - t).mean()),
+                "true_width_median_m": float(np.median(t)),
+                "panda_kept_predicted": float(kept.mean()),
+                "panda_kept_if_true": float(fits.mean()),
+                "panda_precision": float((kept & fits).sum() / max(kept.sum(), 1)),
+                "panda_recall": float((kept & fits).sum() / max(fits.sum(), 1)),
+                "panda_kept_mae_m": float(np.abs(p - t)[kept].mean()) if kept.any() else float("nan"),
+            }
     source = f"{args.scenes} synthetic scenes" if args.data is None else f"{args.samples} {args.split} views of {args.data}"
     print(f"{source}, every object a target; widths along the predicted baseline vs ray-cast truth")
     print(
-        f"{'backend':14s}{'n':>7s}{'bias cm':>9s}{'MAE cm':>8s}{'true med cm':>12s}{'Panda keeps':>12s}{'if true':>9s}"
+        f"{'backend':18s}{'n':>7s}{'bias cm':>9s}{'MAE cm':>8s}{'true med cm':>12s}{'Panda keeps':>12s}{'if true':>9s}"
         f"{'precision':>10s}{'recall':>8s}{'kept MAE cm':>12s}"
     )
     for name, r in results.items():
         print(
-            f"{name:14s}{r['candidates']:7d}{100 * r['median_signed_error_m']:9.1f}{100 * r['mae_m']:8.1f}"
+            f"{name:18s}{r['candidates']:7d}{100 * r['median_signed_error_m']:9.1f}{100 * r['mae_m']:8.1f}"
             f"{100 * r['true_width_median_m']:12.1f}{100 * r['panda_kept_predicted']:11.0f}%{100 * r['panda_kept_if_true']:8.0f}%"
             f"{100 * r['panda_precision']:9.0f}%{100 * r['panda_recall']:7.0f}%{100 * r['panda_kept_mae_m']:12.1f}"
         )
