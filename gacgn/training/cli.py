@@ -4,6 +4,8 @@
                     [--seed 0] [--network-like W.pt] [--no-width-bins] [--init-from RUN/checkpoint.pt]
                     [--bundle gacgn_grasp]
   gacgn-train occupancy --data DIR --out runs/occupancy [--minutes 60] [--bundle gacgn_occupancy]
+  gacgn-train evaluate --weights W.pt --data DIR [--label-filter panda] [--out metrics.json]
+                    the grasp metrics of any weights on a dataset's val and test samples (before / after)
 
 Training resumes from OUT/checkpoint.pt. With --bundle NAME the final weights are copied to
 gacgn/weights/NAME.pt with a model card NAME.md (data version, the exact command, metrics, sha256).
@@ -21,6 +23,7 @@ import sys
 import torch
 
 from gacgn.core.files import copy_atomic
+from gacgn.core.grippers import PRESETS
 from gacgn.nets.grasp_network import NetworkConfig, parameter_count
 from gacgn.nets.occupancy_network import OccupancyConfig
 from gacgn.nets.weights import WEIGHTS_DIR, sha256_of
@@ -43,7 +46,7 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
     keys = (
         "samples", "contact_ap", "top50_precision", "object_top50_precision", "baseline_cos_median", "width_mae_m", "depth_mae_m",
         "approach_top1_accuracy", "width_mae_given_baseline_m", "depth_mae_given_baseline_m", "approach_top1_given_baseline",
-        "panda_fit_precision", "panda_fit_recall",
+        "panda_fit_precision", "panda_fit_recall", "top50_quality",
     )
     text = "\n".join(
         [
@@ -163,6 +166,37 @@ def _network_of(weights: pathlib.Path) -> NetworkConfig:
     return NetworkConfig.from_dict(blob["config"])
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    """gacgn-train evaluate: validate() of the weights on the val and test samples, printed as JSON."""
+    from gacgn.data.samples import sample_paths
+    from gacgn.nets.weights import load_network
+    from gacgn.training.grasp import validate
+
+    if not args.weights.is_file():
+        print(f"gacgn-train evaluate: --weights {args.weights}: no such file", file=sys.stderr)
+        return 2
+    if args.label_filter and args.label_filter not in PRESETS:
+        print(f"gacgn-train evaluate: --label-filter {args.label_filter!r}: not a gripper preset ({', '.join(PRESETS)})", file=sys.stderr)
+        return 2
+    model = load_network(args.weights)
+    config = dataclasses.replace(TrainConfig(), label_filter=args.label_filter)
+    result = {"weights": str(args.weights), "sha256": sha256_of(args.weights), "data": str(args.data), "label_filter": args.label_filter}
+    for split in ("val", "test"):
+        paths = sample_paths(args.data, split)
+        paths = paths[: args.samples] if args.samples else paths
+        if paths:
+            result[split] = validate(model, paths, model.config, config, torch.device("cpu"))
+    if "val" not in result and "test" not in result:
+        print(f"gacgn-train evaluate: --data {args.data}: no val or test samples", file=sys.stderr)
+        return 2
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gacgn-train", description="train GACGN models")
     sub = parser.add_subparsers(dest="model", required=True)
@@ -217,9 +251,17 @@ def main(argv: list[str] | None = None) -> int:
     ):
         o.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=f"{help_text} (default {getattr(defaults, name)})")
     o.add_argument("--quiet", action="store_true")
+    e = sub.add_parser("evaluate", help="the grasp metrics of a weights file on a dataset's held-out samples")
+    e.add_argument("--weights", required=True, type=pathlib.Path)
+    e.add_argument("--data", required=True, type=pathlib.Path)
+    e.add_argument("--label-filter", default="", help="'panda': score against the Panda-executable labels")
+    e.add_argument("--samples", type=int, default=0, help="per split (0: all)")
+    e.add_argument("--out", type=pathlib.Path, default=None, help="also write the metrics here (JSON)")
     args = parser.parse_args(argv)
     if args.model == "occupancy":
         return _occupancy(args, argv)
+    if args.model == "evaluate":
+        return _evaluate(args)
     config = dataclasses.replace(
         base,
         minutes=args.minutes,

@@ -210,8 +210,12 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
     end to end (cylinders around the predicted baseline) and given the label's baseline (a point
     often has several valid baselines, each with its own width), and the Panda's width question end
     to end (network.widths_for_range over [0, max_width - the planner's margin]): precision and
-    recall of "fits" against the label widths."""
+    recall of "fits" against the label widths; top-k quality: the mean label quality of the top-k
+    contacts (0 where a contact is no label positive; gacgn.data.labels' pad support x alignment),
+    whether or not the run learned the quality."""
     model.eval()
+    train = dataclasses.replace(train, quality_target=True)
+    qualities = []
     panda_high = PRESETS["panda"].max_width - PlanOptions().width_margin
     fit_counts = np.zeros(3)  # predicted and true, predicted, true
     rng = np.random.default_rng(12345)
@@ -226,6 +230,7 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
         pos = item["positive"]
         aps.append(average_precision(score, pos))
         precisions.append(pos[np.argsort(-score)[:top_k]].mean())
+        qualities.append(item["quality"][np.argsort(-score)[:top_k]].mean())
         for obj in np.unique(item["segmentation"]):
             on = np.flatnonzero(item["segmentation"] == obj)
             if obj == 0 or len(on) < top_k or not pos[on].any():
@@ -255,6 +260,7 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
         "contact_ap": float(np.nanmean(aps)) if aps else float("nan"),
         f"top{top_k}_precision": float(np.mean(precisions)) if precisions else float("nan"),
         f"object_top{top_k}_precision": float(np.mean(object_precisions)) if object_precisions else float("nan"),
+        f"top{top_k}_quality": float(np.mean(qualities)) if qualities else float("nan"),
         "baseline_cos_median": float(np.median(np.concatenate(errors["baseline_cos"]))) if errors["baseline_cos"] else float("nan"),
         "width_mae_m": mean("width"),
         "depth_mae_m": mean("depth"),

@@ -170,3 +170,24 @@ def test_samples_carry_label_quality_and_the_confidence_learns_it(trained):
     assert conf(as_quality, batch) < conf(as_certain, batch)
     ones = dataclasses.replace(batch, quality=None)
     assert conf(as_certain, ones) < conf(as_quality, ones)
+
+
+def test_evaluate_cli_scores_weights_on_held_out_samples(trained, tmp_path, capsys):
+    """gacgn-train evaluate: the same metrics as the end of training, for any weights file, into JSON."""
+    import json
+
+    from gacgn.training import cli
+
+    root, out, _, _ = trained
+    target = tmp_path / "m.json"
+    assert cli.main(["evaluate", "--weights", str(out / "weights.pt"), "--data", str(root), "--samples", "2", "--out", str(target)]) == 0
+    result = json.loads(target.read_text())
+    assert len(result["sha256"]) == 64
+    assert "val" in result and "test" not in result  # six scenes: train and val only
+    for split in ("val",):
+        m = result[split]
+        assert m["samples"] == 2 and 0.0 <= m["top50_quality"] <= m["top50_precision"] <= 1.0
+    assert cli.main(["evaluate", "--weights", str(tmp_path / "none.pt"), "--data", str(root)]) == 2
+    assert "--weights" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--weights", str(out / "weights.pt"), "--data", str(root), "--label-filter", "nope"]) == 2
+    assert "--label-filter" in capsys.readouterr().err
