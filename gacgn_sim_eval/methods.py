@@ -17,7 +17,7 @@ import hashlib
 import json
 import pathlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -39,7 +39,8 @@ PANDA = PRESETS["panda"]
 @dataclass
 class Proposal:
     """Grasps of one method for one trial: base poses (K, 4, 4), openings (K,), widths, depths (K,),
-    contacts (K, 3) world frame, and the planner's latency in ms (NaN when not measured)."""
+    contacts (K, 3) world frame, the planner's latency in ms (NaN when not measured) and, from the server's
+    planner, its rejection counts per stage (ProposeGraspsResponse.rejected; empty for other methods)."""
 
     T_world_base: np.ndarray
     openings: np.ndarray
@@ -47,6 +48,7 @@ class Proposal:
     depths: np.ndarray
     contacts: np.ndarray
     latency_ms: float
+    rejected: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.openings)
@@ -55,7 +57,8 @@ class Proposal:
         return self.subset(np.arange(min(n, len(self))))
 
     def subset(self, keep: np.ndarray) -> Proposal:
-        return Proposal(self.T_world_base[keep], self.openings[keep], self.widths[keep], self.depths[keep], self.contacts[keep], self.latency_ms)
+        return Proposal(self.T_world_base[keep], self.openings[keep], self.widths[keep], self.depths[keep], self.contacts[keep],
+                        self.latency_ms, self.rejected)
 
     @staticmethod
     def empty() -> Proposal:
@@ -117,7 +120,7 @@ class PlannerMethod:
                 backend=self.backend, seed=observation.seed, robot=self.robot,
             )
             observation.shared[key] = Proposal(grasps.base_poses, grasps.opening_widths, grasps.widths, grasps.finger_depths,
-                                               grasps.contacts, 1e3 * (time.perf_counter() - t0))
+                                               grasps.contacts, 1e3 * (time.perf_counter() - t0), dict(grasps.rejected))
         return observation.shared[key]
 
 

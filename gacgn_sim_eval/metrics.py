@@ -97,6 +97,12 @@ def cell_metrics(records: list[dict]) -> dict:
         out[f"success_feasible_{c}"] = wilson(sum(success(g, c) for g in feas), len(feas))
         out[f"success_overall_{c}"] = wilson(sum(success(g, c) for g in grasps), len(grasps))
         out[f"trial_success_{c}"] = wilson(sum(any(success(g, c) for g in r["grasps"]) for r in ok), len(ok))
+    out["trial_feasible"] = wilson(sum(any(feasible(g) for g in r["grasps"]) for r in ok), len(ok))
+    out["no_grasp_rejected"] = {}
+    for r in ok:
+        if r.get("failure") == "no_grasp":
+            for stage, count in r.get("rejected", {}).items():
+                out["no_grasp_rejected"][stage] = out["no_grasp_rejected"].get(stage, 0) + int(count)
     for r in ok:
         if r.get("failure"):
             out["failures"][r["failure"]] = out["failures"].get(r["failure"], 0) + 1

@@ -12,6 +12,7 @@ import pathlib
 
 import numpy as np
 
+from gacgn.planning.planner import REJECTION_STAGES
 from gacgn_sim_eval import metrics as M
 from gacgn_sim_eval.methods import METHODS
 from gacgn_sim_eval.reach import REASONS, STAGES
@@ -102,6 +103,7 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     table("Overall success of the top grasps as proposed, paper's criterion (paper Fig. 5)", "success_overall_paper", "proposed")
     table("Overall success of the top grasps as proposed, strict criterion", "success_overall_strict", "proposed")
     table("Trials with a successful grasp, paper's criterion", "trial_success_paper", "trials")
+    table("Trials with a feasible grasp among the top ones (ground truth at start and goal)", "trial_feasible", "trials")
     table("Feasible share: ground truth finds the grasp collision-free at start and goal", "feasible_share", "proposed")
     table("Reachable share of the feasible grasps: the arm has a kinematic chain", "reachable_share", "feasible")
     table("Start feasibility (ground truth)", "start_feasible", "proposed")
@@ -122,6 +124,16 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(str(cell["unreachable_stages"].get(s, 0)) for s in STAGES) + " |")
+    stages = [k for k in REJECTION_STAGES if any(c.get("no_grasp_rejected", {}).get(k) for m in methods for c in summary.get(m, {}).values())]
+    if stages:
+        lines += ["", "## Where the planner's candidates went in trials with no grasp (sums over those trials; "
+                  "`candidates` is the backend's output, the rest are rejections in pipeline order)", "",
+                  "| method | gripper | trials | " + " | ".join(stages) + " |", "|---|---|---|" + "---|" * len(stages)]
+        for m in methods:
+            for g, cell in summary.get(m, {}).items():
+                if cell.get("no_grasp_rejected"):
+                    lines.append(f"| {METHODS[m]} | {g} | {cell['failures'].get('no_grasp', 0)} | "
+                                 + " | ".join(str(cell["no_grasp_rejected"].get(k, 0)) for k in stages) + " |")
     keys = [f"{st}/{why}" for st in STAGES for why in REASONS]
     totals = {k: sum(c["unreachable_reasons"].get(k, 0) for m in methods for c in summary.get(m, {}).values()) for k in keys}
     keys = [k for k in keys if totals[k]]

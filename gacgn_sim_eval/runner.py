@@ -195,6 +195,7 @@ class Worker:
             proposal = self.methods[name].propose(client, obs, gripper, np.random.default_rng([config.seed, index, len(name)]))
             record["proposed"] = len(proposal)
             record["latency_ms"] = proposal.latency_ms
+            record["rejected"] = proposal.rejected
             if len(proposal):
                 dist, _ = cKDTree(proposal.contacts).query(label_contacts, k=1)
                 record["coverage"] = float(np.mean(dist < 0.01))

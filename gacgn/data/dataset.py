@@ -32,10 +32,10 @@ import numpy as np
 from gacgn.core.files import atomic_path, write_text_atomic
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
 from gacgn.data.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library, split_of
-from gacgn.data.user_meshes import build_object, folder_objects
 from gacgn.data.samples import Sample, save_sample
 from gacgn.data.scene_labels import SceneLabelConfig, assign_point_labels, occupancy_queries, scene_grasp_labels
 from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, UnstableScene, render, sample_camera
+from gacgn.data.user_meshes import build_object, folder_objects
 
 VERSION = "gacgn-data-1"
 SCENE_SPLIT_FRACTIONS = (0.8, 0.1, 0.1)

@@ -31,3 +31,24 @@ def test_success_criteria_from_recorded_errors():
     assert success({**g, "failure": "", "position_error": 0.01, "angle_error_deg": 5.0}, "strict")
     old = {k: v for k, v in g.items() if k != "reachable"}  # a record of the older executor
     assert reachable(old) and not reachable({**old, "failure": "unreachable"})
+
+
+def test_trials_with_a_feasible_grasp_and_where_candidates_went():
+    """trial_feasible counts trials with at least one ground-truth feasible grasp; no_grasp_rejected sums the planner's
+    rejection counts over the trials that returned no grasp (records without counts add nothing)."""
+    from gacgn_sim_eval.metrics import cell_metrics
+
+    good = {"executed": True, "failure": "", "position_error": 0.0, "angle_error_deg": 0.0, "start_feasible": True,
+            "goal_feasible": True, "reachable": True, "width": 0.03, "stage": ""}
+    hit = {**good, "failure": "start_collision", "executed": False, "start_feasible": False, "reachable": False}
+    base = {"status": "ok", "coverage": 0.0, "latency_ms": 1.0, "failure": ""}
+    records = [
+        {**base, "grasps": [hit, good]},
+        {**base, "grasps": [hit]},
+        {**base, "grasps": [], "failure": "no_grasp", "rejected": {"candidates": 40, "width": 30, "start_collision": 10}},
+        {**base, "grasps": [], "failure": "no_grasp", "rejected": {"candidates": 5, "width": 5}},
+        {**base, "grasps": [], "failure": "no_grasp"},
+    ]
+    cell = cell_metrics(records)
+    assert cell["trial_feasible"][0] == 1 / 5
+    assert cell["no_grasp_rejected"] == {"candidates": 45, "width": 35, "start_collision": 10}

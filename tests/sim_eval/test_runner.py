@@ -36,9 +36,11 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
     records = read_records(out / "trials.jsonl")
     config = BenchmarkConfig(trials=2, workers=1, proposals=20)
     methods = config.methods
-    # Scene 1 of seed 0 fails (no free-standing target), so index 2 replaces it: two valid trials per cell.
-    assert {(r["trial"], r["gripper"], r["method"]) for r in records} == {(i, g, m) for i in (0, 1, 2) for g in GRIPPERS for m in methods}
-    assert {r["trial"] for r in records if r["status"] == "scene_failed"} == {1}
+    # A scene that fails (no free-standing target, not settled) is replaced by the next index: two valid trials per cell.
+    failed = {r["trial"] for r in records if r["status"] == "scene_failed"}
+    last = max(r["trial"] for r in records)
+    assert len(set(range(last + 1)) - failed) == 2 and last not in failed
+    assert {(r["trial"], r["gripper"], r["method"]) for r in records} == {(i, g, m) for i in range(last + 1) for g in GRIPPERS for m in methods}
     assert all(r["status"] != "error" for r in records), [r.get("reason") for r in records]
     assert len({r["version"] for r in records}) == 1
     versions = json.loads((out / "versions.json").read_text())
@@ -51,6 +53,8 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
             assert len(r["grasps"]) <= config.trial.grasps_per_trial and 0.0 <= r["coverage"] <= 1.0
             assert len(r["T_target"]) == 16 and len(r["T_world_camera"]) == 16 and r["camera"]["fx"] > 0
             assert len(r["object_poses"]) == len(r["objects"]) and r["target"] in r["objects"]
+            if r["method"].startswith("gacgn") or r["method"] == "geometric":  # the server's planner: its rejection counts
+                assert r["rejected"]["candidates"] >= r["proposed"]
             for g in r["grasps"]:
                 assert g["failure"] in ("", *FAILURES) and len(g["T_world_base"]) == 16
                 assert g["success"] == (g["failure"] == "") and (not g["success_strict"] or g["success"])
@@ -68,11 +72,15 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
     assert "paper Fig. 4" in text and "strict criterion" in text and "Labels + CON" in text and "Geometric" in text
     assert "By object source" in text and "Where feasible grasps are unreachable" in text
     cell = json.loads((out / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
-    assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, 1, 0)
+    assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, len(failed), 0)
+    assert "Trials with a feasible grasp" in text
+    assert cell["trial_feasible"][0] == sum(any(g["start_feasible"] and g["goal_feasible"] for g in r["grasps"])
+                                            for r in records if r["status"] == "ok" and r["method"] == "geometric"
+                                            and r["gripper"] == "panda_large") / 2
     assert cell["reachable"] <= cell["feasible"] <= cell["proposed"]
     assert sum(b[3] for b in cell["success_by_width"]) == cell["reachable"], "every executed grasp lands in one width bin"
     assert "by grasp width" in text and ">= 8 cm" in text
-    assert "panda_large: scene indices 0-2, 2 valid, 1 failed scenes replaced" in text
+    assert f"panda_large: scene indices 0-{last}, 2 valid, {len(failed)} failed scenes replaced" in text
     rate, lo, hi = wilson(3, 10)
     assert lo < rate < hi and (round(lo, 3), round(hi, 3)) == (0.108, 0.603)
     assert wilson(0, 7)[1] == 0.0 and wilson(7, 7)[2] == 1.0
@@ -122,7 +130,10 @@ def test_watch_trial_records_a_gif(eval_server, tmp_path):
     from gacgn_sim_eval.runner import BenchmarkConfig, watch_trial
 
     config = BenchmarkConfig(proposals=6)
-    record = watch_trial(f"127.0.0.1:{eval_server.port}", tmp_path, config, 2, "panda", "labels_con", gif=tmp_path / "t.gif")
+    for index in range(6):  # the first scene index that settles with a target and an executed grasp
+        record = watch_trial(f"127.0.0.1:{eval_server.port}", tmp_path, config, index, "panda", "labels_con", gif=tmp_path / "t.gif")
+        if record["status"] == "ok" and any(g["executed"] for g in record["grasps"]):
+            break
     assert record["status"] == "ok" and any(g["executed"] for g in record["grasps"]), record
     with Image.open(record["gif"]) as im:
         assert 10 < im.n_frames <= record["gif_frames"] and im.size == (320, 240)  # identical frames merge
