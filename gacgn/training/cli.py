@@ -61,7 +61,7 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
             f"config seed {manifest.get('config', {}).get('seed', '?')}; regenerate with `gacgn-data generate --out {data}`)",
             f"- training: {summary.get('steps')} steps in {summary.get('minutes')} min on this machine's CPU",
             f"- command: `{command}`",
-            *_started_from(summary.get("train_config", {}).get("init_from", "")),
+            *_started_from(summary.get("train_config", {}).get("init_from", ""), summary.get("init_from_sha256", "")),
             "",
             "Held-out metrics (val: held-out scenes of val objects, test: of test objects), computed by",
             "`gacgn.training.grasp.validate` at the end of training: contact AP of the confidence against label",
@@ -85,13 +85,14 @@ def write_model_card(name: str, weights: pathlib.Path, data: pathlib.Path, summa
     return card
 
 
-def _started_from(init_from: str) -> list[str]:
-    """Card lines naming the run a fine-tuned model started from (its validation.json, when there is one)."""
+def _started_from(init_from: str, sha256: str = "") -> list[str]:
+    """Card lines naming the run a fine-tuned model started from (its sha256 when recorded, its validation.json
+    when there is one)."""
     if not init_from:
         return []
     path = pathlib.Path(init_from)
     summary_path = path.parent / "validation.json"
-    line = f"- started from: `{init_from}` (every tensor whose name and shape match)"
+    line = f"- started from: `{init_from}`{f' (sha256 {sha256[:12]})' if sha256 else ''} (every tensor whose name and shape match)"
     if summary_path.exists():
         first = json.loads(summary_path.read_text())
         line += (

@@ -294,16 +294,27 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
 
     loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
                       config.seed, clip_norm=10.0, desc="train grasp")
-    init = (lambda m: initialise_from(pathlib.Path(config.init_from), m)) if config.init_from else None
+    init = (lambda m: _start_from(pathlib.Path(config.init_from), m, out)) if config.init_from else None
     step, t_start = run(model, out, loop, step_losses, (lambda m, d: validate(m, val_paths, net, config, d)) if val_paths else None,
                         device, start_fresh=init, progress=progress)
     torch.save({"config": net.as_dict(), "state_dict": model.state_dict()}, out / "weights.pt")
     val = validate(model, sample_paths(data, "val"), net, config, device) if sample_paths(data, "val") else {}
     test = validate(model, sample_paths(data, "test"), net, config, device) if sample_paths(data, "test") else {}
     summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
+    if (out / "init_from.json").exists():
+        summary["init_from_sha256"] = json.loads((out / "init_from.json").read_text())["sha256"]
     write_text_atomic(out / "validation.json", json.dumps(summary, indent=2))
     plot_losses(out / "metrics.jsonl", out / "loss.png")
     return summary
+
+
+def _start_from(path: pathlib.Path, model: GACGN, out: pathlib.Path) -> None:
+    """initialise_from, recording the starting file's sha256 in out/init_from.json (the file may be replaced later,
+    e.g. when a fine-tuned model is bundled over the weights it started from)."""
+    from gacgn.nets.weights import sha256_of
+
+    initialise_from(path, model)
+    write_text_atomic(out / "init_from.json", json.dumps({"path": str(path), "sha256": sha256_of(path)}))
 
 
 def _to(batch: Batch, device: torch.device) -> Batch:

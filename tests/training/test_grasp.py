@@ -105,7 +105,11 @@ def test_train_cli_regressed_width_run_started_from_another(trained, tmp_path):
     assert NetworkConfig.from_dict(blob["config"]).width_edges == ()
     summary = json.loads((tmp_path / "run" / "validation.json").read_text())
     assert summary["train_config"]["init_from"] == str(out / "weights.pt")
-    (line,) = _started_from(str(out / "weights.pt"))
+    from gacgn.nets.weights import sha256_of
+
+    assert summary["init_from_sha256"] == sha256_of(out / "weights.pt"), "the file it started from, even if replaced later"
+    (line,) = _started_from(str(out / "weights.pt"), summary["init_from_sha256"])
+    assert f"sha256 {summary['init_from_sha256'][:12]}" in line
     steps = json.loads((out / "validation.json").read_text())["steps"]
     assert str(out / "weights.pt") in line and f"a run of {steps} steps" in line
     assert _started_from("") == []
