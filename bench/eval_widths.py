@@ -16,7 +16,7 @@ how likely a grasp's width must be to fit before the Panda is offered it), the s
 each: the precision-recall trade-off of that one setting.
 
 Usage: python bench/eval_widths.py [--scenes 4] [--data data/default --split test] [--backends gacgn,gacgn_panda]
-       [--fit-thresholds 0.2,0.3,0.5] [--out runs/eval_widths/widths.json]
+       [--fit-thresholds 0.2,0.3,0.5] [--weights-dir DIR] [--out runs/eval_widths/widths.json]
 """
 
 from __future__ import annotations
@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="test")
     parser.add_argument("--samples", type=int, default=20, help="views of the split (with --data)")
     parser.add_argument("--backends", default="", help="comma-separated (default: every learned backend the registry has)")
+    parser.add_argument("--weights-dir", type=pathlib.Path, default=None,
+                        help="the learned backends' weights from this folder (as gacgn-server --weights) instead of the bundled ones")
     parser.add_argument("--fit-thresholds", default="", help="comma-separated fit thresholds to sweep (default: each backend's own)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/eval_widths/widths.json"))
     args = parser.parse_args(argv)
@@ -90,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--fit-thresholds {args.fit_thresholds!r}: not a comma-separated list of numbers")
     if any(not 0.0 < t <= 1.0 for t in sweep):
         parser.error(f"--fit-thresholds {args.fit_thresholds!r}: each must lie in (0, 1]")
-    registry = default_registry()
+    if args.weights_dir is not None and not args.weights_dir.is_dir():
+        parser.error(f"--weights-dir {args.weights_dir}: not a folder")
+    registry = default_registry(weights_dir=args.weights_dir or "")
     names = [b for b in args.backends.split(",") if b] or [b for b in registry.backends if b.startswith("gacgn")]
     panda = PRESETS["panda"]
     limit = panda.max_width - PlanOptions().width_margin
@@ -122,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             key = name if len(thresholds) == 1 else f"{name}@{threshold:g}"
             results[key] = {
                 "fit_threshold": threshold,
+                "weights_sha256": generator.models[0].sha256 if generator.models else "",
                 "candidates": int(len(t)),
                 "median_signed_error_m": float(np.median(w - t)),
                 "mae_m": float(np.abs(w - t).mean()),

@@ -35,7 +35,10 @@ def test_fit_threshold_sweep_trades_precision_for_recall(tmp_path):
     results = json.loads(out.read_text())["backends"]
     low, high = results["gacgn@0.2"], results["gacgn@0.6"]
     assert low["candidates"] == high["candidates"] and low["mae_m"] == high["mae_m"]
+    assert len(low["weights_sha256"]) == 64
     assert low["panda_kept_predicted"] > high["panda_kept_predicted"]
     assert low["panda_recall"] > high["panda_recall"]
     with pytest.raises(SystemExit):
         eval_widths.main(["--scenes", "1", "--fit-thresholds", "0,0.5", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        eval_widths.main(["--scenes", "1", "--weights-dir", str(tmp_path / "none"), "--out", str(out)])
