@@ -53,12 +53,14 @@ with GraspPlannerClient(target, timeout=30.0) as client:
               f"{grasps.timings_ms['candidates']:.0f} ms sampling, rejected {grasps.rejected}")
         if len(grasps):
             T_world_base = grasps.base_poses[0]  # send this pose to the arm; open to grasps.opening_widths[0]
+            # Every returned grasp checked again in one call, each at its own opening.
             check = client.check_collision(
-                points_world, grasps.base_poses[:1], gripper, camera_pose=T_world_camera, points_in_world=True,
-                opening_width=float(grasps.opening_widths[0]),
+                points_world, grasps.base_poses, gripper, camera_pose=T_world_camera, points_in_world=True,
+                openings=grasps.opening_widths,
             )
             print(f"  best grasp: score {grasps.scores[0]:.2f}, width {grasps.widths[0]:.3f} m, "
-                  f"in collision: {bool(check.in_collision[0])}")
+                  f"in collision: {bool(check.in_collision[0])}; {int((~check.in_collision).sum())} of {len(check.in_collision)} "
+                  "free at their openings")
 
 # The same task for a Franka Panda standing 45 cm behind the box (its base link, z up, at x = -0.45 m in the
 # world frame), the Panda Hand on its flange as Franka mounts it (the preset's default). Only grasps this arm can

@@ -48,7 +48,8 @@ class CollisionCall:
     camera_position_world: np.ndarray
     gripper: GripperSpec
     T_world_base: np.ndarray
-    opening: float
+    opening: np.ndarray
+    """(K,) finger opening per pose, m."""
     collision_checker: str
 
 
@@ -210,14 +211,31 @@ def decode_check(request: pb.CheckCollisionRequest, config: ServerConfig) -> Col
         raise LimitExceeded("poses", f"{shape[0]} poses exceed the server limit of {config.max_poses}", "TOO_MANY_POSES")
     poses = codec.decode_tensor(request.poses, "poses", shape=(None, 4, 4), dtypes=_POINT_DTYPES, finite=True)
     poses = check_rigid_batch(poses, "poses")
-    opening = float(request.opening_width) or gripper.max_width
-    if not gripper.min_width <= opening <= gripper.max_width:
+    return CollisionCall(points_world, camera_position, gripper, poses, _decode_openings(request, gripper, len(poses)),
+                         request.collision_checker)
+
+
+def _decode_openings(request: pb.CheckCollisionRequest, gripper: GripperSpec, count: int) -> np.ndarray:
+    """(K,) finger openings (m) of a CheckCollisionRequest: opening_widths, max_opening or opening_width (0: the maximum)."""
+    given = [name for name, on in (("opening_widths", request.HasField("opening_widths")), ("max_opening", request.max_opening),
+                                   ("opening_width", request.opening_width != 0.0)) if on]
+    if len(given) > 1:
+        raise InvalidInput(given[0], f"give one of opening_widths, max_opening and opening_width, not {' and '.join(given)}",
+                           "CONFLICTING_FIELDS")
+    if request.HasField("opening_widths"):
+        field = "opening_widths"
+        openings = codec.decode_tensor(request.opening_widths, field, shape=(count,), dtypes=_POINT_DTYPES, finite=True).astype(np.float64)
+    else:
+        field = "opening_width"
+        openings = np.full(count, float(request.opening_width) or gripper.max_width)
+    outside = np.flatnonzero((openings < gripper.min_width) | (openings > gripper.max_width))
+    if len(outside):
+        k = int(outside[0])
+        where = f"[{k}] " if field == "opening_widths" else ""
         raise InvalidInput(
-            "opening_width",
-            f"{opening} m is outside the gripper's [{gripper.min_width}, {gripper.max_width}] m",
-            "OPENING_OUT_OF_RANGE",
+            field, f"{where}{openings[k]} m is outside the gripper's [{gripper.min_width}, {gripper.max_width}] m", "OPENING_OUT_OF_RANGE"
         )
-    return CollisionCall(points_world, camera_position, gripper, poses, opening, request.collision_checker)
+    return openings
 
 
 def _collision(checked: bool, score: float) -> pb.CollisionResult:

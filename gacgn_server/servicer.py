@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 import uuid
@@ -14,6 +15,7 @@ from gacgn_client.pb import grasp_planner_pb2 as pb
 from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 
 import gacgn
+from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import PRESETS
 from gacgn.planning.backends import Registry
 from gacgn.planning.planner import plan_grasps
@@ -23,6 +25,22 @@ from gacgn_server.errors import NotReady, build_status, status_for
 
 log = logging.getLogger("gacgn.server")
 Response = TypeVar("Response")
+
+REQUEST_ID_METADATA = "x-request-id"
+"""Metadata key of a caller's own request id: used in the log line, the response and the error details."""
+_REQUEST_ID = re.compile(r"[A-Za-z0-9._:/-]{1,64}")
+
+
+def caller_request_id(context: grpc.ServicerContext) -> str:
+    """The caller's `x-request-id` metadata ("" when not sent); raises InvalidInput naming it when it is not
+    1-64 characters of letters, digits and . _ : / -."""
+    for key, value in context.invocation_metadata() or ():
+        if key == REQUEST_ID_METADATA:
+            if not isinstance(value, str) or not _REQUEST_ID.fullmatch(value):
+                raise InvalidInput(REQUEST_ID_METADATA, f"{value!r} is not 1-64 characters of letters, digits and . _ : / -",
+                                   "BAD_REQUEST_ID")
+            return value
+    return ""
 
 
 class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
@@ -38,8 +56,9 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
         start = time.perf_counter()
         status = None
         note = ""
-        log.debug("%s request_id=%s started peer=%s", method, request_id, context.peer())
         try:
+            request_id = caller_request_id(context) or request_id
+            log.debug("%s request_id=%s started peer=%s", method, request_id, context.peer())
             if not self.ready.is_set():
                 raise NotReady("the server is loading its models; retry shortly")
             response = body(request_id)

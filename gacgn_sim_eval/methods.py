@@ -230,7 +230,8 @@ class LabelsConMethod:
         result = plan_grasps(scene, observation.T_target, gripper, generator, self.checker(),
                              PlanOptions(max_grasps=observation.max_grasps, seed=int(rng.integers(1 << 31))))
         g = result.grasps
-        return Proposal(g.T_world_base, g.openings, g.widths, g.depths, g.contacts, 1e3 * (time.perf_counter() - t0))
+        return Proposal(g.T_world_base, g.openings, g.widths, g.depths, g.contacts, 1e3 * (time.perf_counter() - t0),
+                        dict(result.rejected))
 
 
 def registry(cache: pathlib.Path) -> dict[str, Method]:

@@ -190,11 +190,12 @@ class GraspPlannerClient:
     def close(self) -> None:
         self._channel.close()
 
-    def _invoke(self, method, request, timeout: float | None):
+    def _invoke(self, method, request, timeout: float | None, request_id: str = ""):
         deadline = self.timeout if timeout is None else timeout
+        metadata = (("x-request-id", request_id),) if request_id else None
         for attempt in range(self.retries + 1):
             try:
-                return method(request, timeout=deadline)
+                return method(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as e:
                 if e.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.retries:
                     raise GraspPlannerError.from_rpc_error(e) from None
@@ -232,6 +233,7 @@ class GraspPlannerClient:
         seed: int | None = None,
         robot: str | dict | pb.Robot | None = None,
         timeout: float | None = None,
+        request_id: str = "",
     ) -> GraspSet:
         """Grasps on the masked target for `gripper`.
 
@@ -239,7 +241,9 @@ class GraspPlannerClient:
         mask: (N,) bool, the target's points. T_target: (4, 4) world-frame motion of the object (None = pick only).
         camera_pose: (4, 4) T_world_camera. collision_checks: "start_and_goal", "start", "goal" or "none".
         robot: the arm holding the gripper (robot_message: "panda" or a dict); only grasps it can execute at the
-        start and at the goal come back, each with its joint positions.
+        start and at the goal come back, each with its joint positions. request_id: your own id for this call
+        (1-64 of letters, digits and . _ : / -), sent as `x-request-id` metadata: the server logs it and
+        answers with it; "" lets the server make one.
         """
         if collision_checks not in _COLLISION_CHECKS:
             raise ValueError(f"collision_checks must be one of {sorted(_COLLISION_CHECKS)}, got {collision_checks!r}")
@@ -263,7 +267,7 @@ class GraspPlannerClient:
             request.target_transform.CopyFrom(codec.encode_transform(T_target))
         if robot is not None:
             request.robot.CopyFrom(robot_message(robot))
-        response = self._invoke(self._stub.ProposeGrasps, request, timeout)
+        response = self._invoke(self._stub.ProposeGrasps, request, timeout, request_id)
         return _grasp_set(response)
 
     def check_collision(
@@ -278,10 +282,15 @@ class GraspPlannerClient:
         opening_width: float = 0.0,
         collision_checker: str = "",
         timeout: float | None = None,
+        openings: float | np.ndarray | None = None,
+        request_id: str = "",
     ) -> CollisionCheck:
         """Collision flags for gripper base poses (K, 4, 4) T_world_base against the cloud (N, 3).
 
-        ignore_mask: (N,) bool points to leave out (e.g. a held object). opening_width: m, 0 = max.
+        ignore_mask: (N,) bool points to leave out (e.g. a held object). openings: the finger opening in
+        metres, one for every pose or (K,) one per pose (0 is a closed gripper); None: the gripper's
+        max_width. opening_width: the older single opening (m, 0 = max), used only when openings is None.
+        request_id: as for propose_grasps.
         """
         poses = np.asarray(poses, dtype=np.float64)
         if poses.ndim != 3 or poses.shape[1:] != (4, 4):
@@ -291,14 +300,24 @@ class GraspPlannerClient:
             points_frame=pb.POINTS_FRAME_WORLD if points_in_world else pb.POINTS_FRAME_CAMERA,
             gripper=gripper_message(gripper),
             poses=codec.encode_tensor(poses),
-            opening_width=opening_width,
             collision_checker=collision_checker,
         )
+        if openings is not None:
+            if opening_width:
+                raise ValueError("give openings or opening_width, not both")
+            values = np.broadcast_to(np.asarray(openings, dtype=np.float64), (len(poses),)) if np.ndim(openings) == 0 else np.asarray(openings, dtype=np.float64)
+            if values.shape != (len(poses),):
+                raise ValueError(f"openings must be a number or ({len(poses)},), one per pose, got shape {values.shape}")
+            request.opening_widths.CopyFrom(codec.encode_tensor(np.ascontiguousarray(values)))
+        elif opening_width:
+            request.opening_width = opening_width
+        else:
+            request.max_opening = True
         if ignore_mask is not None:
             request.ignore_mask.CopyFrom(_mask_tensor(ignore_mask, len(points), "ignore_mask"))
         if camera_pose is not None:
             request.camera_pose.CopyFrom(codec.encode_transform(camera_pose))
-        response = self._invoke(self._stub.CheckCollision, request, timeout)
+        response = self._invoke(self._stub.CheckCollision, request, timeout, request_id)
         return CollisionCheck(
             in_collision=np.array(response.in_collision, dtype=bool),
             scores=np.array(response.scores, dtype=np.float32),

@@ -39,6 +39,12 @@ function float64PosesTensor(matrices) {
   return { dtype: "DATA_TYPE_FLOAT64", shape: [matrices.length, 4, 4], data };
 }
 
+function float64Tensor(values) {
+  const data = Buffer.alloc(values.length * 8);
+  values.forEach((v, i) => data.writeDoubleLE(v, 8 * i));
+  return { dtype: "DATA_TYPE_FLOAT64", shape: [values.length], data };
+}
+
 // --- A scene: a 12 x 5 x 5 cm box on a table, seen by a camera 0.7 m away -----------------------
 function mulberry32(seed) {
   return () => {
@@ -130,17 +136,19 @@ async function main() {
     );
     if (reply.grasps.length === 0) continue;
     const best = reply.grasps[0];
+    // Every returned grasp checked again in one call, each at its own opening.
     const check = await call("CheckCollision", {
       points: float32Tensor(points, 3),
       points_frame: "POINTS_FRAME_WORLD",
       camera_pose: { matrix: cameraPose },
       gripper: { preset },
-      poses: float64PosesTensor([best.base_pose.matrix]),
-      opening_width: best.opening_width,
+      poses: float64PosesTensor(reply.grasps.map((g) => g.base_pose.matrix)),
+      opening_widths: float64Tensor(reply.grasps.map((g) => g.opening_width)),
     });
     console.log(
       `  best grasp: score ${best.score.toFixed(2)}, width ${best.width.toFixed(3)} m, ` +
-        `in collision: ${check.in_collision[0]} (${check.collision_checker})`,
+        `in collision: ${check.in_collision[0]} (${check.collision_checker}); ` +
+        `${check.in_collision.filter((c) => !c).length} of ${check.in_collision.length} free at their openings`,
     );
   }
 

@@ -244,6 +244,25 @@ def test_opening_out_of_range(running_server):
     assert_error(call_error(running_server, "CheckCollision", request), INVALID, "opening_width", "OPENING_OUT_OF_RANGE")
 
 
+def test_per_pose_openings_errors(running_server):
+    """opening_widths: one per pose, each within the gripper's range (the error names the pose), and not beside the
+    other two ways of giving the opening."""
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    request = check_request(poses)
+    request.opening_widths.CopyFrom(codec.encode_tensor(np.array([0.02, 0.5, 0.03])))
+    err = call_error(running_server, "CheckCollision", request)
+    assert_error(err, INVALID, "opening_widths", "OPENING_OUT_OF_RANGE")
+    assert "[1] 0.5 m" in err.details()
+    request.opening_widths.CopyFrom(codec.encode_tensor(np.array([0.02, 0.03])))
+    assert_error(call_error(running_server, "CheckCollision", request), INVALID, "opening_widths", "BAD_SHAPE")
+    request.opening_widths.CopyFrom(codec.encode_tensor(np.array([0.02, 0.03, 0.04])))
+    request.max_opening = True
+    assert_error(call_error(running_server, "CheckCollision", request), INVALID, "opening_widths", "CONFLICTING_FIELDS")
+    both = check_request(poses)
+    both.max_opening, both.opening_width = True, 0.05
+    assert_error(call_error(running_server, "CheckCollision", both), INVALID, "max_opening", "CONFLICTING_FIELDS")
+
+
 def test_empty_propose_request(running_server):
     err = call_error(running_server, "ProposeGrasps", pb.ProposeGraspsRequest())
     assert_error(err, INVALID, "points", "MISSING_FIELD")

@@ -96,6 +96,30 @@ def test_check_collision_agrees_with_geometry(client, table_scene):
     assert ignored.in_collision.tolist() == [False]
 
 
+def test_per_pose_openings_answer_as_one_call_per_opening(client, table_scene):
+    """CheckCollision with (K,) openings gives each pose the result of a call at its own opening; a closed gripper
+    (0) is a real opening, and `openings=None` is the maximum as opening_width = 0 was."""
+    g = PRESETS["panda"]
+    rng = np.random.default_rng(3)
+    centre = table_scene.points_world[table_scene.mask(0)].mean(axis=0)
+    poses = np.repeat(np.eye(4)[None], 12, axis=0)
+    poses[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
+    poses[:, :3, 3] = centre + np.c_[rng.uniform(-0.05, 0.05, (12, 2)), rng.uniform(0.02, 0.15, 12)]
+    openings = np.r_[0.0, rng.uniform(0.0, g.max_width, 10), g.max_width]
+    kwargs = dict(camera_pose=table_scene.T_world_camera, points_in_world=True)
+    together = client.check_collision(table_scene.points_world, poses, "panda", openings=openings, **kwargs)
+    one_by_one = [client.check_collision(table_scene.points_world, poses[k : k + 1], "panda", openings=openings[k], **kwargs)
+                  for k in range(len(poses))]
+    assert together.in_collision.tolist() == [c.in_collision[0] for c in one_by_one]
+    np.testing.assert_allclose(together.scores, [c.scores[0] for c in one_by_one], atol=1e-6)
+    assert len(set(together.in_collision.tolist())) == 2, "the poses cover free and colliding cases"
+    widest = client.check_collision(table_scene.points_world, poses, "panda", **kwargs)
+    legacy = client.check_collision(table_scene.points_world, poses, "panda", opening_width=g.max_width, **kwargs)
+    assert widest.in_collision.tolist() == legacy.in_collision.tolist()
+    with pytest.raises(ValueError, match="one per pose"):
+        client.check_collision(table_scene.points_world, poses, "panda", openings=openings[:3], **kwargs)
+
+
 def test_body_mesh_collides_where_the_boxes_do_not(client, table_scene):
     """A wrist camera beside the palm (a closed mesh sent with the gripper): a pose whose fingers and palm
     clear an object but whose camera goes through it collides with both checkers, only with the mesh."""
@@ -231,3 +255,29 @@ def test_server_info_lists_robot_presets(client):
     panda = presets["panda"]
     assert len(panda.joint_names) == len(panda.lower_limits) == len(panda.upper_limits) == len(panda.home_positions) == 7
     assert len(panda.flange_to_gripper.matrix) == 16
+
+
+def test_callers_request_id_is_logged_and_echoed(client, table_scene, caplog):
+    """`x-request-id` metadata (the client's request_id=): the server's log line, the response and an error's details
+    carry the caller's id; an id that is not a plain token is refused naming the metadata key."""
+    import logging
+
+    from gacgn_client import GraspPlannerError
+
+    with caplog.at_level(logging.INFO, logger="gacgn.server"):
+        grasps = client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", max_grasps=2, backend="geometric",
+                                       request_id="cell-7/pick:42")
+    assert grasps.request_id == "cell-7/pick:42"
+    assert any("ProposeGrasps request_id=cell-7/pick:42 code=OK" in r.getMessage() for r in caplog.records)
+    check = client.check_collision(table_scene.points_world, np.eye(4)[None], "panda", camera_pose=table_scene.T_world_camera,
+                                   points_in_world=True, request_id="check.1")
+    assert check.request_id == "check.1"
+    with pytest.raises(GraspPlannerError) as e:
+        client.propose_grasps(**camera_frame_request(table_scene), gripper="no_such_hand", request_id="bad-gripper-1")
+    assert e.value.request_id == "bad-gripper-1" and e.value.reason == "UNKNOWN_PRESET"
+    for bad in ("has space", "x" * 65):
+        with pytest.raises(GraspPlannerError) as e:
+            client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", request_id=bad)
+        assert (e.value.code, e.value.reason, e.value.field) == (grpc.StatusCode.INVALID_ARGUMENT, "BAD_REQUEST_ID", "x-request-id")
+    assert client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", max_grasps=1,
+                                 backend="geometric").request_id, "without one the server makes one"

@@ -283,7 +283,7 @@ class ProposeGraspsResponse(_message.Message):
     def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., rejected: _Optional[_Union[RejectionCounts, _Mapping]] = ..., backend: _Optional[str] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., gripper: _Optional[_Union[GripperSpec, _Mapping]] = ..., joint_names: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class CheckCollisionRequest(_message.Message):
-    __slots__ = ("points", "ignore_mask", "points_frame", "camera_pose", "gripper", "poses", "opening_width", "collision_checker")
+    __slots__ = ("points", "ignore_mask", "points_frame", "camera_pose", "gripper", "poses", "opening_width", "collision_checker", "opening_widths", "max_opening")
     POINTS_FIELD_NUMBER: _ClassVar[int]
     IGNORE_MASK_FIELD_NUMBER: _ClassVar[int]
     POINTS_FRAME_FIELD_NUMBER: _ClassVar[int]
@@ -292,6 +292,8 @@ class CheckCollisionRequest(_message.Message):
     POSES_FIELD_NUMBER: _ClassVar[int]
     OPENING_WIDTH_FIELD_NUMBER: _ClassVar[int]
     COLLISION_CHECKER_FIELD_NUMBER: _ClassVar[int]
+    OPENING_WIDTHS_FIELD_NUMBER: _ClassVar[int]
+    MAX_OPENING_FIELD_NUMBER: _ClassVar[int]
     points: Tensor
     ignore_mask: Tensor
     points_frame: PointsFrame
@@ -300,7 +302,9 @@ class CheckCollisionRequest(_message.Message):
     poses: Tensor
     opening_width: float
     collision_checker: str
-    def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., ignore_mask: _Optional[_Union[Tensor, _Mapping]] = ..., points_frame: _Optional[_Union[PointsFrame, str]] = ..., camera_pose: _Optional[_Union[Transform, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., poses: _Optional[_Union[Tensor, _Mapping]] = ..., opening_width: _Optional[float] = ..., collision_checker: _Optional[str] = ...) -> None: ...
+    opening_widths: Tensor
+    max_opening: bool
+    def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., ignore_mask: _Optional[_Union[Tensor, _Mapping]] = ..., points_frame: _Optional[_Union[PointsFrame, str]] = ..., camera_pose: _Optional[_Union[Transform, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., poses: _Optional[_Union[Tensor, _Mapping]] = ..., opening_width: _Optional[float] = ..., collision_checker: _Optional[str] = ..., opening_widths: _Optional[_Union[Tensor, _Mapping]] = ..., max_opening: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionResponse(_message.Message):
     __slots__ = ("in_collision", "scores", "collision_checker", "request_id", "timings")
