@@ -234,6 +234,8 @@ class GraspPlannerClient:
         robot: str | dict | pb.Robot | None = None,
         timeout: float | None = None,
         request_id: str = "",
+        approach_distance: float = 0.0,
+        approach_steps: int = 0,
     ) -> GraspSet:
         """Grasps on the masked target for `gripper`.
 
@@ -243,7 +245,8 @@ class GraspPlannerClient:
         robot: the arm holding the gripper (robot_message: "panda" or a dict); only grasps it can execute at the
         start and at the goal come back, each with its joint positions. request_id: your own id for this call
         (1-64 of letters, digits and . _ : / -), sent as `x-request-id` metadata: the server logs it and
-        answers with it; "" lets the server make one.
+        answers with it; "" lets the server make one. approach_distance: m, also check each grasp along its last
+        approach_distance of approach (and of the place at the goal), at approach_steps poses (0: 4); 0: off.
         """
         if collision_checks not in _COLLISION_CHECKS:
             raise ValueError(f"collision_checks must be one of {sorted(_COLLISION_CHECKS)}, got {collision_checks!r}")
@@ -258,6 +261,8 @@ class GraspPlannerClient:
                 collision_checks=_COLLISION_CHECKS[collision_checks],
                 collision_checker=collision_checker,
                 seed=seed,
+                approach_distance=approach_distance,
+                approach_steps=approach_steps,
             ),
             backend=backend,
         )

@@ -49,9 +49,14 @@ REJECTION_STAGES = (
     "unreachable_goal",
     "start_collision",
     "goal_collision",
+    "approach_collision",
     "truncated",
 )
 """Keys of PlanResult.rejected, in pipeline order ("candidates" counts the backend's output)."""
+MAX_APPROACH_DISTANCE = 0.5
+"""Metres: the longest approach checked (PlanOptions.approach_distance)."""
+MAX_APPROACH_STEPS = 16
+"""Most poses checked along one approach (PlanOptions.approach_steps): the check's cost is this many times a pose's."""
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,13 @@ class PlanOptions:
     resting_clearance: float = 0.01
     """Target points within this (m) of other points at the start count as resting contacts and are
     left out of the check of the moved target at the goal."""
+    approach_distance: float = 0.0
+    """Metres: also check each grasp along its approach, the gripper (fingers at the grasp's opening) backed off
+    along -approach by up to this distance from the grasp (the pre-grasp) at the start, and from the goal pose
+    (the pre-place) at the goal, with the same checker; 0: grasp and goal poses only."""
+    approach_steps: int = 4
+    """Poses checked along each approach, evenly spaced from approach_distance / approach_steps to
+    approach_distance (the grasp pose itself is the start check)."""
 
 
 @dataclass(frozen=True)
@@ -295,6 +307,7 @@ class Insertion:
     unreachable_start: int = 0
     unreachable_goal: int = 0
     reach_ms: float = 0.0
+    approach_collisions: int = 0
 
 
 @dataclass(frozen=True)
@@ -351,14 +364,34 @@ def pose_grasps(cands: GraspCandidates, gripper: GripperSpec, T_target: np.ndarr
     return PosedGrasps(T_world_tcp, T_world_base, T_target @ T_world_base, openings)
 
 
+def approach_poses(T_world_base: np.ndarray, distance: float, steps: int) -> np.ndarray:
+    """(M, S, 4, 4) base poses backed off along each pose's -approach (its z axis) by distance * k / S, k = 1..S;
+    T_world_base (M, 4, 4) world frame, distance m."""
+    offsets = distance * np.arange(1, steps + 1) / steps  # (S,)
+    out = np.repeat(T_world_base[:, None], steps, axis=1).copy()
+    out[..., :3, 3] -= offsets[None, :, None] * T_world_base[:, None, :3, 2]
+    return out
+
+
+def _approach_blocked(model: SceneCollisionModel, T_world_base: np.ndarray, gripper: GripperSpec, openings: np.ndarray,
+                      options: PlanOptions) -> np.ndarray:
+    """(M,) bool: some pose along the approach to T_world_base (M, 4, 4) collides in `model`, fingers at `openings` (M,) m."""
+    steps = max(1, options.approach_steps)
+    path = approach_poses(T_world_base, options.approach_distance, steps).reshape(-1, 4, 4)
+    hit = model.check(path, gripper, np.repeat(openings, steps)).in_collision
+    return hit.reshape(len(T_world_base), steps).any(axis=1)
+
+
 def first_free_insertion(
     T_world_tcp: np.ndarray, T_world_base: np.ndarray, T_world_base_goal: np.ndarray, depths: np.ndarray, openings: np.ndarray,
     T_target: np.ndarray, gripper: GripperSpec, models: SceneModels, robot: Robot | None = None,
+    options: PlanOptions = PlanOptions(),
 ) -> Insertion:
     """Check M candidates (grasp poses T_world_tcp, their base poses at the first insertion at start and goal
     (M, 4, 4) as pose_grasps gives them; depths and openings (M,) m) at each insertion of CONTACT_FRACTIONS in
-    turn; each keeps the first one the robot (if any) reaches and that is free at start and goal. Reach comes
-    first, so the collision checks spend no time on grasps the arm cannot execute. The inputs are not changed."""
+    turn; each keeps the first one the robot (if any) reaches and that is free at start and goal (and, with
+    options.approach_distance, along its approach at both). Reach comes first, so the collision checks spend no
+    time on grasps the arm cannot execute. The inputs are not changed."""
     M = len(T_world_tcp)
     J = robot.arm.dof if robot is not None else 0
     T_world_base, T_world_base_goal = T_world_base.copy(), T_world_base_goal.copy()
@@ -367,7 +400,8 @@ def first_free_insertion(
     flipped = np.zeros(M, dtype=bool)
     q_grasp, q_goal = np.full((M, J), np.nan), np.full((M, J), np.nan)
     pending = np.ones(M, dtype=bool)
-    cause = np.zeros(M, dtype=np.int8)  # 1: start collision, 2: goal collision, 3: unreachable start, 4: unreachable goal
+    cause = np.zeros(M, dtype=np.int8)  # 1: start collision, 2: goal collision, 3: unreachable start, 4: unreachable goal,
+    # 5: approach collision
     reach_ms = 0.0
     for fraction in CONTACT_FRACTIONS if M else ():
         rows = np.flatnonzero(pending)
@@ -394,12 +428,18 @@ def first_free_insertion(
             goal_score[rows[ok]] = res.score
             cause[rows[ok][res.in_collision]] = 2
             ok[np.flatnonzero(ok)[res.in_collision]] = False
+        if options.approach_distance > 0:
+            for model, poses in ((models.start, T_world_base), (models.goal, T_world_base_goal)):
+                if model is not None and ok.any():
+                    blocked = _approach_blocked(model, poses[rows[ok]], gripper, openings[rows[ok]], options)
+                    cause[rows[ok][blocked]] = 5
+                    ok[np.flatnonzero(ok)[blocked]] = False
         pending[rows[ok]] = False
         if not pending.any():
             break
     count = lambda c: int((pending & (cause == c)).sum())  # noqa: E731
     return Insertion(~pending, T_world_base, T_world_base_goal, start_score, goal_score, count(1), count(2),
-                     flipped, q_grasp, q_goal, count(3), count(4), reach_ms)
+                     flipped, q_grasp, q_goal, count(3), count(4), reach_ms, count(5))
 
 
 def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels,
@@ -417,7 +457,7 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
     q_grasp, q_goal = np.full((K, J), np.nan), np.full((K, J), np.nan)
     reach_ms = 0.0
     rejected = dict.fromkeys(("duplicate", "unreachable_start", "unreachable_goal", "start_collision", "goal_collision",
-                              "truncated"), 0)
+                              "approach_collision", "truncated"), 0)
     kept: list[int] = []
     kept_t: list[np.ndarray] = []
     kept_a: list[np.ndarray] = []
@@ -428,7 +468,7 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
         idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(idx)
         checked = first_free_insertion(posed.T_world_tcp[idx], posed.T_world_base[idx], posed.T_world_base_goal[idx],
-                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot)
+                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot, options)
         T_world_base[idx], T_world_base_goal[idx] = checked.T_world_base, checked.T_world_base_goal
         start_score[idx], goal_score[idx] = checked.start_score, checked.goal_score
         flipped[idx], q_grasp[idx], q_goal[idx] = checked.flipped, checked.q_grasp, checked.q_goal
@@ -437,6 +477,7 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
         rejected["goal_collision"] += checked.goal_collisions
         rejected["unreachable_start"] += checked.unreachable_start
         rejected["unreachable_goal"] += checked.unreachable_goal
+        rejected["approach_collision"] += checked.approach_collisions
         for i in idx[checked.free]:
             if len(kept) >= options.max_grasps:
                 rejected["truncated"] += 1
@@ -469,6 +510,11 @@ def plan_grasps(
     gripper.validate("gripper")
     if options.max_grasps < 1:
         raise InvalidInput("options.max_grasps", f"must be >= 1, got {options.max_grasps}", "INVALID_VALUE")
+    if not 0.0 <= options.approach_distance <= MAX_APPROACH_DISTANCE:
+        raise InvalidInput("options.approach_distance", f"must lie in [0, {MAX_APPROACH_DISTANCE}] m, got {options.approach_distance}",
+                           "OUT_OF_RANGE")
+    if not 1 <= options.approach_steps <= MAX_APPROACH_STEPS:
+        raise InvalidInput("options.approach_steps", f"must lie in [1, {MAX_APPROACH_STEPS}], got {options.approach_steps}", "OUT_OF_RANGE")
     check_start = options.check_start and checker is not None
     check_goal = options.check_goal and checker is not None
     timings: dict[str, float] = {}

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import PRESETS
 from gacgn.core.transforms import invert
 from gacgn.data import synthetic
@@ -271,3 +272,54 @@ def test_plan_with_the_panda_returns_its_joint_positions(table_scene):
     far[0, 3] = -3.0
     none = plan_grasps(*args, robot=make_robot("panda", T_world_robot=far))
     assert len(none.grasps) == 0 and none.rejected["unreachable_start"] > 0 and none.rejected["start_collision"] == 0
+
+
+def test_approach_check_rejects_grasps_whose_approach_is_blocked():
+    """options.approach_distance: a grasp free where it closes but whose approach passes through an obstacle (here,
+    anything higher than 2 cm above the grasp's base pose in candidate 1's column, e.g. a shelf) is rejected as
+    approach_collision at the start and, moved by T_target, at the goal; without the option both are kept."""
+    from gacgn.planning.planner import approach_poses
+
+    g = PRESETS["panda"]
+    cands, _ = _candidates(3)
+    posed = pose_grasps(cands, g, np.eye(4), PlanOptions())
+    base_z, x = posed.T_world_base[0, 2, 3], posed.T_world_base[:, 0, 3]
+    shelf = lambda T: np.isclose(T[:, 0, 3], x[1]) & (T[:, 2, 3] > base_z + 0.02)  # noqa: E731
+    T_target = np.eye(4)
+    T_target[1, 3] = 0.3
+    goal_shelf = lambda T: np.isclose(T[:, 0, 3], x[2]) & (T[:, 2, 3] > base_z + 0.02) & np.isclose(T[:, 1, 3], 0.3)  # noqa: E731
+    args = (posed.T_world_tcp, posed.T_world_base, T_target @ posed.T_world_base, cands.depths, posed.openings, T_target, g)
+    plain = first_free_insertion(*args, SceneModels(_Fake(shelf), _Fake(goal_shelf)))
+    assert plain.free.tolist() == [True, True, True]
+    options = PlanOptions(approach_distance=0.1, approach_steps=4)
+    start, goal = _Fake(shelf), _Fake(goal_shelf)
+    checked = first_free_insertion(*args, SceneModels(start, goal), options=options)
+    assert checked.free.tolist() == [True, False, False]
+    assert (checked.approach_collisions, checked.start_collisions, checked.goal_collisions) == (2, 0, 0)
+    path = approach_poses(posed.T_world_base[:1], 0.1, 4)
+    assert path.shape == (1, 4, 4, 4)
+    np.testing.assert_allclose(path[0, :, 2, 3] - base_z, [0.025, 0.05, 0.075, 0.1])  # backed off along -approach (+z)
+    with pytest.raises(InvalidInput, match="approach_distance"):
+        plan_grasps(Scene.create(np.zeros((3, 3), np.float32), np.ones(3, bool), np.ones(3)), np.eye(4), g,
+                    GeometricGraspGenerator(), None, PlanOptions(approach_distance=2.0))
+
+
+def test_planned_grasps_with_the_approach_check_have_free_approaches(table_scene):
+    """End to end on a table scene: every grasp returned with the approach check is free along its approach under
+    the same checker, and the check's rejections are counted."""
+    from gacgn.planning.planner import approach_poses
+
+    checker = PointCloudCollisionChecker()
+    scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
+    T_target = np.eye(4)
+    T_target[2, 3] = 0.1  # lifted 10 cm: the goal's approach runs above the table, past the other objects
+    options = PlanOptions(max_grasps=10, approach_distance=0.12, approach_steps=6)
+    result = plan_grasps(scene, T_target, PRESETS["panda"], GeometricGraspGenerator(), checker, options)
+    assert len(result.grasps) > 0 and result.rejected["approach_collision"] > 0
+    g, openings = PRESETS["panda"], np.repeat(result.grasps.openings, 6)
+    start = checker.encode(scene.points_world, scene.camera_position_world)
+    path = approach_poses(result.grasps.T_world_base, 0.12, 6).reshape(-1, 4, 4)
+    assert not start.check(path, g, openings).in_collision.any()
+    goal = checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
+    path = approach_poses(result.grasps.T_world_base_goal, 0.12, 6).reshape(-1, 4, 4)
+    assert not goal.check(path, g, openings).in_collision.any()

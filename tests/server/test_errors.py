@@ -263,6 +263,16 @@ def test_per_pose_openings_errors(running_server):
     assert_error(call_error(running_server, "CheckCollision", both), INVALID, "max_opening", "CONFLICTING_FIELDS")
 
 
+@pytest.mark.parametrize("options", [
+    pb.ProposeOptions(approach_distance=0.8), pb.ProposeOptions(approach_distance=-0.1),
+    pb.ProposeOptions(approach_distance=float("nan")), pb.ProposeOptions(approach_distance=0.1, approach_steps=17),
+])
+def test_approach_options_out_of_range(running_server, options):
+    field = "options.approach_steps" if options.approach_steps else "options.approach_distance"
+    err = call_error(running_server, "ProposeGrasps", propose_request(options=options))
+    assert err.code() == INVALID and field in err.details(), err.details()
+
+
 def test_empty_propose_request(running_server):
     err = call_error(running_server, "ProposeGrasps", pb.ProposeGraspsRequest())
     assert_error(err, INVALID, "points", "MISSING_FIELD")

@@ -281,3 +281,20 @@ def test_callers_request_id_is_logged_and_echoed(client, table_scene, caplog):
         assert (e.value.code, e.value.reason, e.value.field) == (grpc.StatusCode.INVALID_ARGUMENT, "BAD_REQUEST_ID", "x-request-id")
     assert client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", max_grasps=1,
                                  backend="geometric").request_id, "without one the server makes one"
+
+
+def test_approach_check_through_the_service(client, table_scene):
+    """approach_distance over gRPC: the response counts approach_collision rejections, and every grasp it returns is
+    free along its approach under CheckCollision of the same checker, each pose at its grasp's opening."""
+    from gacgn.planning.planner import approach_poses
+
+    T_lift = np.eye(4)
+    T_lift[2, 3] = 0.1
+    grasps = client.propose_grasps(**camera_frame_request(table_scene), T_target=T_lift, gripper="panda", max_grasps=8,
+                                   backend="geometric", collision_checker="pointcloud", approach_distance=0.12, approach_steps=6)
+    assert len(grasps) > 0 and grasps.rejected["approach_collision"] > 0
+    path = approach_poses(grasps.base_poses, 0.12, 6).reshape(-1, 4, 4)
+    check = client.check_collision(table_scene.points_world, path, "panda", camera_pose=table_scene.T_world_camera,
+                                   points_in_world=True, collision_checker="pointcloud",
+                                   openings=np.repeat(grasps.opening_widths, 6))
+    assert not check.in_collision.any()

@@ -151,18 +151,22 @@ class Robot(_message.Message):
     def __init__(self, preset: _Optional[str] = ..., urdf: _Optional[_Union[UrdfArm, _Mapping]] = ..., base_pose: _Optional[_Union[Transform, _Mapping]] = ..., flange_to_gripper: _Optional[_Union[Transform, _Mapping]] = ..., home_positions: _Optional[_Iterable[float]] = ..., pre_grasp_distance: _Optional[float] = ..., lift_distance: _Optional[float] = ...) -> None: ...
 
 class ProposeOptions(_message.Message):
-    __slots__ = ("max_grasps", "score_threshold", "collision_checks", "seed", "collision_checker")
+    __slots__ = ("max_grasps", "score_threshold", "collision_checks", "seed", "collision_checker", "approach_distance", "approach_steps")
     MAX_GRASPS_FIELD_NUMBER: _ClassVar[int]
     SCORE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     COLLISION_CHECKS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     COLLISION_CHECKER_FIELD_NUMBER: _ClassVar[int]
+    APPROACH_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    APPROACH_STEPS_FIELD_NUMBER: _ClassVar[int]
     max_grasps: int
     score_threshold: float
     collision_checks: CollisionChecks
     seed: int
     collision_checker: str
-    def __init__(self, max_grasps: _Optional[int] = ..., score_threshold: _Optional[float] = ..., collision_checks: _Optional[_Union[CollisionChecks, str]] = ..., seed: _Optional[int] = ..., collision_checker: _Optional[str] = ...) -> None: ...
+    approach_distance: float
+    approach_steps: int
+    def __init__(self, max_grasps: _Optional[int] = ..., score_threshold: _Optional[float] = ..., collision_checks: _Optional[_Union[CollisionChecks, str]] = ..., seed: _Optional[int] = ..., collision_checker: _Optional[str] = ..., approach_distance: _Optional[float] = ..., approach_steps: _Optional[int] = ...) -> None: ...
 
 class ProposeGraspsRequest(_message.Message):
     __slots__ = ("points", "target_mask", "points_frame", "camera_pose", "target_transform", "gripper", "options", "backend", "robot")
@@ -237,7 +241,7 @@ class StageTiming(_message.Message):
     def __init__(self, stage: _Optional[str] = ..., milliseconds: _Optional[float] = ...) -> None: ...
 
 class RejectionCounts(_message.Message):
-    __slots__ = ("candidates", "not_on_target", "width", "depth", "score", "duplicate", "start_collision", "goal_collision", "truncated", "unreachable_start", "unreachable_goal")
+    __slots__ = ("candidates", "not_on_target", "width", "depth", "score", "duplicate", "start_collision", "goal_collision", "truncated", "unreachable_start", "unreachable_goal", "approach_collision")
     CANDIDATES_FIELD_NUMBER: _ClassVar[int]
     NOT_ON_TARGET_FIELD_NUMBER: _ClassVar[int]
     WIDTH_FIELD_NUMBER: _ClassVar[int]
@@ -249,6 +253,7 @@ class RejectionCounts(_message.Message):
     TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     UNREACHABLE_START_FIELD_NUMBER: _ClassVar[int]
     UNREACHABLE_GOAL_FIELD_NUMBER: _ClassVar[int]
+    APPROACH_COLLISION_FIELD_NUMBER: _ClassVar[int]
     candidates: int
     not_on_target: int
     width: int
@@ -260,7 +265,8 @@ class RejectionCounts(_message.Message):
     truncated: int
     unreachable_start: int
     unreachable_goal: int
-    def __init__(self, candidates: _Optional[int] = ..., not_on_target: _Optional[int] = ..., width: _Optional[int] = ..., depth: _Optional[int] = ..., score: _Optional[int] = ..., duplicate: _Optional[int] = ..., start_collision: _Optional[int] = ..., goal_collision: _Optional[int] = ..., truncated: _Optional[int] = ..., unreachable_start: _Optional[int] = ..., unreachable_goal: _Optional[int] = ...) -> None: ...
+    approach_collision: int
+    def __init__(self, candidates: _Optional[int] = ..., not_on_target: _Optional[int] = ..., width: _Optional[int] = ..., depth: _Optional[int] = ..., score: _Optional[int] = ..., duplicate: _Optional[int] = ..., start_collision: _Optional[int] = ..., goal_collision: _Optional[int] = ..., truncated: _Optional[int] = ..., unreachable_start: _Optional[int] = ..., unreachable_goal: _Optional[int] = ..., approach_collision: _Optional[int] = ...) -> None: ...
 
 class ProposeGraspsResponse(_message.Message):
     __slots__ = ("grasps", "timings", "rejected", "backend", "collision_checker", "request_id", "gripper", "joint_names")
