@@ -98,6 +98,14 @@ def cell_metrics(records: list[dict]) -> dict:
         out[f"success_overall_{c}"] = wilson(sum(success(g, c) for g in grasps), len(grasps))
         out[f"trial_success_{c}"] = wilson(sum(any(success(g, c) for g in r["grasps"]) for r in ok), len(ok))
     out["trial_feasible"] = wilson(sum(any(feasible(g) for g in r["grasps"]) for r in ok), len(ok))
+    executed = [g for g in grasps if g.get("executed") and "approach_flagged" in g]
+    out["approach_check"] = {
+        "executed": len(executed),
+        "flagged": sum(g["approach_flagged"] for g in executed),
+        "flagged_failed": sum(g["approach_flagged"] and not success(g) for g in executed),
+        "flagged_succeeded": sum(g["approach_flagged"] and success(g) for g in executed),
+        "failed": sum(not success(g) for g in executed),
+    }
     out["no_grasp_rejected"] = {}
     for r in ok:
         if r.get("failure") == "no_grasp":

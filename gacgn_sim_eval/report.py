@@ -134,6 +134,17 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
                 if cell.get("no_grasp_rejected"):
                     lines.append(f"| {METHODS[m]} | {g} | {cell['failures'].get('no_grasp', 0)} | "
                                  + " | ".join(str(cell["no_grasp_rejected"].get(k, 0)) for k in stages) + " |")
+    if any(c.get("approach_check", {}).get("executed") for m in methods for c in summary.get(m, {}).values()):
+        lines += ["", f"## The approach check on the executed grasps (the server's checker along the last {100 * t.pre_grasp:.0f} cm of "
+                  "each approach and place, as `options.approach_distance` would check them)", "",
+                  "| method | gripper | executed | failed (paper's criterion) | flagged | flagged and failed (saved) | "
+                  "flagged but succeeded (lost) |", "|---|---|---|---|---|---|---|"]
+        for m in methods:
+            for g, cell in summary.get(m, {}).items():
+                a = cell.get("approach_check", {})
+                if a.get("executed"):
+                    lines.append(f"| {METHODS[m]} | {g} | {a['executed']} | {a['failed']} | {a['flagged']} | {a['flagged_failed']} | "
+                                 f"{a['flagged_succeeded']} |")
     keys = [f"{st}/{why}" for st in STAGES for why in REASONS]
     totals = {k: sum(c["unreachable_reasons"].get(k, 0) for m in methods for c in summary.get(m, {}).values()) for k in keys}
     keys = [k for k in keys if totals[k]]

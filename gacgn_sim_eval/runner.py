@@ -34,13 +34,14 @@ from gacgn_client import GraspPlannerClient
 from scipy.spatial import cKDTree
 
 from gacgn.core.files import write_text_atomic
-from gacgn.core.grippers import PRESETS
+from gacgn.core.grippers import PRESETS, GripperSpec
 from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
 from gacgn.data.scenes import Simulator, UnstableScene
-from gacgn_sim_eval.methods import METHODS, Method, object_labels, registry
+from gacgn.planning.planner import approach_poses
+from gacgn_sim_eval.methods import METHODS, Method, Proposal, object_labels, registry
 from gacgn_sim_eval.metrics import scene_status
-from gacgn_sim_eval.trial import TrialConfig, TrialWorld
+from gacgn_sim_eval.trial import Observation, TrialConfig, TrialWorld
 
 GRIPPERS = ("panda", "panda_large", "robotiq_2f_140")
 """Columns of the tables."""
@@ -104,6 +105,27 @@ def provenance(info, config: BenchmarkConfig) -> dict:
     }
     prov["id"] = hashlib.sha256(json.dumps(prov, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return prov
+
+
+APPROACH_STEPS = 4
+"""Poses per approach in approach_flags (the planner's default approach_steps)."""
+
+
+def approach_flags(client: GraspPlannerClient, obs: Observation, gripper: GripperSpec, top: Proposal, distance: float) -> np.ndarray:
+    """(K,) bool: the server's checker finds the grasp's approach blocked, the gripper backed off along -approach by up
+    to `distance` m (APPROACH_STEPS poses, fingers at the grasp's opening) at the start, or along the place at the goal
+    (the scene without the target); what the planner's approach check (options.approach_distance) would reject."""
+    K = len(top)
+    if K == 0:
+        return np.zeros(0, dtype=bool)
+    openings = np.repeat(np.clip(top.openings, gripper.min_width, gripper.max_width), APPROACH_STEPS)
+    blocked = np.zeros(K, dtype=bool)
+    for T_world_base, ignore in ((top.T_world_base, None), (obs.T_target @ top.T_world_base, obs.mask)):
+        path = approach_poses(T_world_base, distance, APPROACH_STEPS).reshape(-1, 4, 4)
+        check = client.check_collision(obs.points_world, path, gripper.as_dict(), ignore_mask=ignore, camera_pose=obs.T_world_camera,
+                                       points_in_world=True, openings=openings)
+        blocked |= check.in_collision.reshape(K, APPROACH_STEPS).any(axis=1)
+    return blocked
 
 
 class Worker:
@@ -202,11 +224,13 @@ class Worker:
             else:
                 record["coverage"] = 0.0
             top = proposal.head(config.trial.grasps_per_trial)
+            flagged = approach_flags(client, obs, gripper, top, config.trial.pre_grasp)
             outcomes = []
             for i in range(len(top)):
                 o = world.execute(target, top.T_world_base[i], float(top.openings[i]), obs.T_target,
                                   rng=np.random.default_rng([config.seed, index, i])).as_dict()
                 o["width"], o["depth"] = float(top.widths[i]), float(top.depths[i])
+                o["approach_flagged"] = bool(flagged[i])
                 outcomes.append(o)
             record["grasps"] = outcomes
             record["failure"] = "no_grasp" if not outcomes else ""

@@ -60,6 +60,7 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
                 assert g["success"] == (g["failure"] == "") and (not g["success_strict"] or g["success"])
                 assert not g["executed"] or (g["reachable"] and len(g["joint_targets"]) == 5)
                 assert g["reachable"] or not g["executed"]
+                assert isinstance(g["approach_flagged"], bool)
                 if g["failure"] == "unreachable":
                     assert g["stage"] and not g["executed"] and g["start_feasible"] and g["goal_feasible"]
     assert any(g["executed"] for r in records if r["status"] == "ok" for g in r["grasps"])
@@ -73,7 +74,9 @@ def test_readme_quick_command_runs_resumes_and_reports(eval_server, tmp_path):
     assert "By object source" in text and "Where feasible grasps are unreachable" in text
     cell = json.loads((out / "metrics.json").read_text())["cells"]["geometric"]["panda_large"]
     assert (cell["trials"], cell["scene_failures"], cell["errors"]) == (2, len(failed), 0)
-    assert "Trials with a feasible grasp" in text
+    assert "Trials with a feasible grasp" in text and "The approach check on the executed grasps" in text
+    a = cell["approach_check"]
+    assert a["flagged_failed"] + a["flagged_succeeded"] == a["flagged"] <= a["executed"] and a["failed"] <= a["executed"]
     assert cell["trial_feasible"][0] == sum(any(g["start_feasible"] and g["goal_feasible"] for g in r["grasps"])
                                             for r in records if r["status"] == "ok" and r["method"] == "geometric"
                                             and r["gripper"] == "panda_large") / 2
