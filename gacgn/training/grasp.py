@@ -6,7 +6,10 @@ grouping, and the labels of the num_contacts prediction points: positive, baseli
 finger depth per approach bin (re-binned from the dataset's world-frame bins to the network's).
 
 Losses: confidence BCE averaged over the top-k hardest points (Contact-GraspNet), its target on a positive
-the label's quality (TrainConfig.quality_target) or 1; on positives,
+quality_floor + (1 - quality_floor) x the label's quality (TrainConfig.quality_target) or 1, 0 elsewhere; the
+hardest points are those furthest from their target in KL (the BCE less the target's own entropy, which a soft
+target cannot get below: ranked by plain BCE, mid-quality positives would fill the top-k and the negatives that
+matter would get no gradient); on positives,
 1 - cos for the baseline, cross-entropy against two-hot width bins (smooth L1 in cm for networks
 with one regressed width), multi-label BCE over the approach bins, smooth L1 (in cm) for the depth
 of each valid bin.
@@ -66,6 +69,9 @@ class TrainConfig:
     quality_target: bool = True
     """The confidence learns each positive's label quality (gacgn.data.labels: pad support and alignment) as a soft
     target, so the ranking prefers well-supported, aligned grasps; False: 1 for every positive (the bundled models)."""
+    quality_floor: float = 0.5
+    """With quality_target: a positive's target is quality_floor + (1 - quality_floor) x its quality, so every label
+    grasp (even of quality 0, which holds 65 % of the time in the physics check) ranks above points with no grasp."""
     seed: int = 0
     checkpoint_every: int = 200
     validate_every: int = 600
@@ -167,12 +173,29 @@ def collate(items: list[dict]) -> Batch:
     )
 
 
-def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int, edges: tuple[float, ...] = ()) -> dict[str, torch.Tensor]:
+def confidence_targets(positive: torch.Tensor, quality: torch.Tensor | None, floor: float) -> torch.Tensor:
+    """(B, C) the confidence's target: 0 off the labels; on a positive 1, or floor + (1 - floor) x quality."""
+    if quality is None:
+        return positive.float()
+    return positive.float() * (floor + (1.0 - floor) * quality.to(positive.device))
+
+
+def confidence_loss(logit: torch.Tensor, target: torch.Tensor, topk: int) -> torch.Tensor:
+    """Mean over the top-k hardest points plus the mean over all, of the KL divergence between Bernoulli(target) and
+    Bernoulli(sigmoid(logit)) (B, C): the BCE less the target's entropy, so that a soft target's irreducible loss
+    does not count as hardness. Its gradient is the BCE's."""
+    bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    t = target.clamp(1e-6, 1.0 - 1e-6)
+    entropy = -(t * t.log() + (1.0 - t) * (1.0 - t).log())
+    kl = bce - torch.where((target > 0) & (target < 1), entropy, torch.zeros_like(entropy))
+    return kl.topk(min(topk, kl.shape[1]), dim=1).values.mean() + kl.mean()
+
+
+def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int, edges: tuple[float, ...] = (),
+           quality_floor: float = TrainConfig.quality_floor) -> dict[str, torch.Tensor]:
     """The training losses (scalars); edges: the network's width bins (NetworkConfig.width_edges)."""
     pos = batch.positive
-    target = pos.float() if batch.quality is None else batch.quality.to(pos.device) * pos.float()
-    bce = F.binary_cross_entropy_with_logits(out["confidence_logit"], target, reduction="none")
-    conf = bce.topk(min(topk, bce.shape[1]), dim=1).values.mean() + bce.mean()
+    conf = confidence_loss(out["confidence_logit"], confidence_targets(pos, batch.quality, quality_floor), topk)
     zero = out["width"].sum() * 0.0
     if pos.any():
         cos = (out["baseline"][pos] * batch.baseline[pos]).sum(dim=1)
@@ -290,7 +313,7 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
         # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
         teacher = (batch.baseline.to(device), batch.positive.to(device))
         result = model(batch.xyz.to(device), batch.grouping.to(device), teacher=teacher)
-        return losses(result, _to(batch, device), config.topk_negatives, net.width_edges)
+        return losses(result, _to(batch, device), config.topk_negatives, net.width_edges, config.quality_floor)
 
     loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
                       config.seed, clip_norm=10.0, desc="train grasp")

@@ -149,7 +149,7 @@ def test_panda_label_filter():
 
 def test_samples_carry_label_quality_and_the_confidence_learns_it(trained):
     """The dataset made on the fly stores each labelled point's quality; prepare_sample hands it to the loss, whose
-    confidence target on a positive is that quality (1 with quality_target off)."""
+    confidence target on a positive is quality_floor + (1 - quality_floor) x that quality (1 with quality_target off)."""
     from gacgn.data.samples import load_sample, sample_paths
     from gacgn.training.grasp import TrainConfig, collate, losses, prepare_sample
 
@@ -165,7 +165,9 @@ def test_samples_carry_label_quality_and_the_confidence_learns_it(trained):
     np.testing.assert_array_less(with_quality["quality"][pos], 1.0 + 1e-6)
     batch = collate([with_quality])
     C = pos.shape[0]
-    as_quality = torch.logit(torch.from_numpy(np.clip(with_quality["quality"], 1e-3, 1 - 1e-3)))[None]
+    floor = TrainConfig().quality_floor
+    target = np.where(pos, floor + (1 - floor) * with_quality["quality"], 0.0)
+    as_quality = torch.logit(torch.from_numpy(np.clip(target, 1e-3, 1 - 1e-3)))[None]
     as_certain = torch.logit(torch.from_numpy(np.where(pos, 1 - 1e-3, 1e-3)))[None]
     K = batch.depth.shape[2]
     rest = {"baseline": batch.baseline, "width": batch.width, "approach_logit": torch.zeros(1, C, K), "depth": batch.depth}
@@ -195,3 +197,21 @@ def test_evaluate_cli_scores_weights_on_held_out_samples(trained, tmp_path, caps
     assert "--weights" in capsys.readouterr().err
     assert cli.main(["evaluate", "--weights", str(out / "weights.pt"), "--data", str(root), "--label-filter", "nope"]) == 2
     assert "--label-filter" in capsys.readouterr().err
+
+
+def test_hardest_points_are_the_mispredicted_ones_not_the_soft_targets():
+    """confidence_loss ranks points by KL, not BCE: positives predicted at their soft target cost nothing, so the top-k
+    goes to a negative scored high (with plain BCE their entropy, about 0.69 at 0.5, would outrank it)."""
+    from gacgn.training.grasp import confidence_loss, confidence_targets
+
+    positive = torch.tensor([[True, True, True, False, False]])
+    quality = torch.tensor([[0.0, 0.4, 1.0, 0.0, 0.0]])
+    target = confidence_targets(positive, quality, 0.5)
+    torch.testing.assert_close(target, torch.tensor([[0.5, 0.7, 1.0, 0.0, 0.0]]))
+    perfect = torch.logit(target.clamp(1e-4, 1 - 1e-4))
+    assert confidence_loss(perfect, target, topk=2) < 1e-3
+    logit = perfect.clone().requires_grad_(True)
+    wrong = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.5]])  # the last negative scored high: its logit raised by 12
+    loss = confidence_loss(logit + wrong * 8.0, target, topk=1)
+    loss.backward()
+    assert logit.grad[0, 4] > 0 and torch.allclose(logit.grad[0, :3], torch.zeros(3), atol=1e-3)
