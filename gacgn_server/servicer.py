@@ -37,7 +37,8 @@ def caller_request_id(context: grpc.ServicerContext) -> str:
     for key, value in context.invocation_metadata() or ():
         if key == REQUEST_ID_METADATA:
             if not isinstance(value, str) or not _REQUEST_ID.fullmatch(value):
-                raise InvalidInput(REQUEST_ID_METADATA, f"{value!r} is not 1-64 characters of letters, digits and . _ : / -",
+                shown = repr(value) if len(str(value)) <= 80 else f"{str(value)[:80]!r}... ({len(value)} characters)"
+                raise InvalidInput(REQUEST_ID_METADATA, f"{shown} is not 1-64 characters of letters, digits and . _ : / -",
                                    "BAD_REQUEST_ID")
             return value
     return ""

@@ -275,10 +275,11 @@ def test_callers_request_id_is_logged_and_echoed(client, table_scene, caplog):
     with pytest.raises(GraspPlannerError) as e:
         client.propose_grasps(**camera_frame_request(table_scene), gripper="no_such_hand", request_id="bad-gripper-1")
     assert e.value.request_id == "bad-gripper-1" and e.value.reason == "UNKNOWN_PRESET"
-    for bad in ("has space", "x" * 65):
+    for bad in ("has space", "x" * 65, "y" * 5000):
         with pytest.raises(GraspPlannerError) as e:
             client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", request_id=bad)
         assert (e.value.code, e.value.reason, e.value.field) == (grpc.StatusCode.INVALID_ARGUMENT, "BAD_REQUEST_ID", "x-request-id")
+        assert len(e.value.details) < 300, "a long id is not echoed whole"
     assert client.propose_grasps(**camera_frame_request(table_scene), gripper="panda", max_grasps=1,
                                  backend="geometric").request_id, "without one the server makes one"
 
