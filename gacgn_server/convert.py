@@ -189,8 +189,6 @@ def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> Pr
         approach_distance=float(opts.approach_distance),
         approach_steps=int(opts.approach_steps) or PlanOptions().approach_steps,
     )
-    if not np.isfinite(options.approach_distance):
-        raise InvalidInput("options.approach_distance", f"must be finite, got {options.approach_distance}", "NON_FINITE")
     return ProposeCall(
         scene=Scene(points_world, camera_position, mask),
         T_target=T_target,

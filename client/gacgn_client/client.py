@@ -310,10 +310,11 @@ class GraspPlannerClient:
         if openings is not None:
             if opening_width:
                 raise ValueError("give openings or opening_width, not both")
-            values = np.broadcast_to(np.asarray(openings, dtype=np.float64), (len(poses),)) if np.ndim(openings) == 0 else np.asarray(openings, dtype=np.float64)
+            values = np.asarray(openings, dtype=np.float64)
+            values = np.full(len(poses), float(values)) if values.ndim == 0 else values
             if values.shape != (len(poses),):
                 raise ValueError(f"openings must be a number or ({len(poses)},), one per pose, got shape {values.shape}")
-            request.opening_widths.CopyFrom(codec.encode_tensor(np.ascontiguousarray(values)))
+            request.opening_widths.CopyFrom(codec.encode_tensor(values))
         elif opening_width:
             request.opening_width = opening_width
         else:
