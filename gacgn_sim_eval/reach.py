@@ -37,8 +37,10 @@ class ReachConfig:
     lift: float = 0.12
     place_above: float = 0.005
     """The place move stops this far above the goal pose, back along the approach."""
-    postures: int = 4
-    """Pre-grasp postures tried per variant (home-seeded first)."""
+    postures: int = 12
+    """Pre-grasp postures tried per variant (home-seeded first). 12, not 4: on a run's records
+    (`python bench/replay_reach.py`) 12 recover the pre-grasp and lift failures that more postures
+    do, and 24 recover no more."""
 
 
 @dataclass(frozen=True)
