@@ -101,7 +101,7 @@ def main() -> None:
             continue
         got = [results[b][0][gripper, stage] for b in budgets]
         print(f"{gripper:<16}{stage:<18}{n:>7}" + "".join(f"{v:>13}" for v in got))
-        rows.append({"gripper": gripper, "stage": stage, "failed": n, "recovered": dict(zip(map(str, budgets), got))})
+        rows.append({"gripper": gripper, "stage": stage, "failed": n, "recovered": dict(zip(map(str, budgets), got, strict=True))})
     print("unreachable share of feasible grasps, recorded -> after replay (pre_grasp_blocked kept as recorded):")
     shares = {}
     for gripper in sorted(feasible):

@@ -26,7 +26,11 @@ class ServerConfig:
     max_poses: int = 20_000
     """Most poses per CheckCollision."""
     max_grasps: int = 500
-    """Most grasps per ProposeGrasps."""
+    """Most grasps per ProposeGrasps (per gripper and target)."""
+    max_grippers: int = 8
+    """Most grippers per ProposeGrasps (ProposeGraspsRequest.grippers)."""
+    max_targets: int = 16
+    """Most targets per ProposeGrasps (ProposeGraspsRequest.targets)."""
     backend: str = ""
     """Default planner backend; empty: `gacgn` when its weights are found, else `geometric`."""
     collision_checker: str = ""
@@ -66,6 +70,8 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("max_points", "most points per cloud"),
         ("max_poses", "most poses per CheckCollision"),
         ("max_grasps", "most grasps per ProposeGrasps"),
+        ("max_grippers", "most grippers per ProposeGrasps"),
+        ("max_targets", "most targets per ProposeGrasps"),
         ("backend", "default planner backend"),
         ("collision_checker", "default collision checker"),
         ("weights", "folder of model weights (default: bundled)"),

@@ -15,8 +15,9 @@ from gacgn.core.errors import InvalidInput
 from gacgn.core.gripper_mesh import BodyMesh
 from gacgn.core.grippers import GripperSpec, preset
 from gacgn.core.transforms import check_rigid, check_rigid_batch, transform_points
+from gacgn.planning.choice import best_gripper, summarize
 from gacgn.planning.collision import CollisionResult
-from gacgn.planning.planner import PlanOptions, PlanResult, Scene
+from gacgn.planning.planner import ManyPlans, PlanOptions, PlanResult, PlanTarget
 from gacgn.planning.reach import Robot
 from gacgn.planning.robots import ROBOT_PRESETS, make_robot, preset_arm
 from gacgn_server.config import ServerConfig
@@ -29,15 +30,20 @@ DEFAULT_MAX_GRASPS = 20
 
 @dataclass(frozen=True)
 class ProposeCall:
-    """A decoded ProposeGrasps request."""
+    """A decoded ProposeGrasps request: the scene's points (N, 3) and camera position (3,), world frame; one
+    PlanTarget per target (its mask may select nothing: that target is answered with its error) and one
+    GripperSpec per gripper, in request order; single: the request used target_mask and gripper (the response
+    then repeats its one plan in the top-level fields)."""
 
-    scene: Scene
-    T_target: np.ndarray
-    gripper: GripperSpec
+    points_world: np.ndarray
+    camera_position_world: np.ndarray
+    targets: list[PlanTarget]
+    grippers: list[GripperSpec]
     options: PlanOptions
     backend: str
     collision_checker: str
     robot: Robot | None = None
+    single: bool = True
 
 
 @dataclass(frozen=True)
@@ -58,19 +64,19 @@ def _require(message, name: str) -> None:
         raise InvalidInput(name, "is required", "MISSING_FIELD")
 
 
-def decode_gripper(gripper: pb.Gripper) -> GripperSpec:
-    """Resolve a preset name or validate an explicit GripperSpec."""
+def decode_gripper(gripper: pb.Gripper, field: str = "gripper") -> GripperSpec:
+    """Resolve a preset name or validate an explicit GripperSpec; errors name `field` (e.g. "grippers[1]")."""
     kind = gripper.WhichOneof("gripper")
     if kind is None:
-        raise InvalidInput("gripper", "set either gripper.preset or gripper.spec", "MISSING_FIELD")
+        raise InvalidInput(field, f"set either {field}.preset or {field}.spec", "MISSING_FIELD")
     if kind == "preset":
-        return preset(gripper.preset, "gripper.preset")
+        return preset(gripper.preset, f"{field}.preset")
     spec = gripper.spec
     values = {name: float(getattr(spec, name)) for name in codec.GRIPPER_FIELDS}
     body = None
     if spec.HasField("body_mesh"):
-        body = BodyMesh.create(*codec.decode_mesh(spec.body_mesh, "gripper.spec.body_mesh"), "gripper.spec.body_mesh")
-    return GripperSpec(name=spec.name or "custom", **values, body_mesh=body).validate("gripper.spec")
+        body = BodyMesh.create(*codec.decode_mesh(spec.body_mesh, f"{field}.spec.body_mesh"), f"{field}.spec.body_mesh")
+    return GripperSpec(name=spec.name or "custom", **values, body_mesh=body).validate(f"{field}.spec")
 
 
 def decode_robot(robot: pb.Robot) -> Robot:
@@ -157,18 +163,55 @@ _CHECKS = {
 }
 
 
+def _one_of(request, single: str, many: str) -> None:
+    """Raise unless exactly one of the request's fields `single` (a message) and `many` (a repeated field) is set."""
+    if request.HasField(single) and len(getattr(request, many)):
+        raise InvalidInput(many, f"give either {single} or {many}, not both", "CONFLICTING_FIELDS")
+    if not request.HasField(single) and not len(getattr(request, many)):
+        raise InvalidInput(single, f"is required (or {many})", "MISSING_FIELD")
+
+
+def _decode_targets(request: pb.ProposeGraspsRequest, num_points: int, config: ServerConfig) -> list[PlanTarget]:
+    """The request's targets: target_mask (which must select a point) with target_transform, or each of targets."""
+    _one_of(request, "target_mask", "targets")
+    T_shared = np.eye(4)
+    if request.HasField("target_transform"):
+        T_shared = check_rigid(codec.decode_transform(request.target_transform, "target_transform"), "target_transform")
+    if request.HasField("target_mask"):
+        mask = _decode_mask(request.target_mask, "target_mask", num_points)
+        if not mask.any():
+            raise InvalidInput("target_mask", "selects no points", "EMPTY_MASK")
+        return [PlanTarget(mask, T_shared)]
+    if len(request.targets) > config.max_targets:
+        raise LimitExceeded("targets", f"{len(request.targets)} targets exceed the server limit of {config.max_targets}", "TOO_MANY_TARGETS")
+    targets = []
+    for i, t in enumerate(request.targets):
+        if not t.HasField("mask"):
+            raise InvalidInput(f"targets[{i}].mask", "is required", "MISSING_FIELD")
+        mask = _decode_mask(t.mask, f"targets[{i}].mask", num_points)
+        T = T_shared
+        if t.HasField("target_transform"):
+            field = f"targets[{i}].target_transform"
+            T = check_rigid(codec.decode_transform(t.target_transform, field), field)
+        targets.append(PlanTarget(mask, T))
+    return targets
+
+
+def _decode_grippers(request: pb.ProposeGraspsRequest, config: ServerConfig) -> list[GripperSpec]:
+    _one_of(request, "gripper", "grippers")
+    if request.HasField("gripper"):
+        return [decode_gripper(request.gripper)]
+    if len(request.grippers) > config.max_grippers:
+        raise LimitExceeded("grippers", f"{len(request.grippers)} grippers exceed the server limit of {config.max_grippers}",
+                            "TOO_MANY_GRIPPERS")
+    return [decode_gripper(g, f"grippers[{i}]") for i, g in enumerate(request.grippers)]
+
+
 def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> ProposeCall:
     """Validate and decode a ProposeGraspsRequest. Raises InvalidInput, codec.CodecError or LimitExceeded."""
     points_world, camera_position = _decode_cloud(request, config)
-    _require(request, "target_mask")
-    mask = _decode_mask(request.target_mask, "target_mask", len(points_world))
-    if not mask.any():
-        raise InvalidInput("target_mask", "selects no points", "EMPTY_MASK")
-    T_target = np.eye(4)
-    if request.HasField("target_transform"):
-        T_target = check_rigid(codec.decode_transform(request.target_transform, "target_transform"), "target_transform")
-    _require(request, "gripper")
-    gripper = decode_gripper(request.gripper)
+    targets = _decode_targets(request, len(points_world), config)
+    grippers = _decode_grippers(request, config)
     opts = request.options
     max_grasps = opts.max_grasps or DEFAULT_MAX_GRASPS
     if max_grasps > config.max_grasps:
@@ -190,13 +233,15 @@ def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> Pr
         approach_steps=int(opts.approach_steps) or PlanOptions().approach_steps,
     )
     return ProposeCall(
-        scene=Scene(points_world, camera_position, mask),
-        T_target=T_target,
-        gripper=gripper,
+        points_world=points_world,
+        camera_position_world=camera_position,
+        targets=targets,
+        grippers=grippers,
         options=options,
         backend=request.backend,
         collision_checker=opts.collision_checker,
         robot=decode_robot(request.robot) if request.HasField("robot") else None,
+        single=request.HasField("target_mask") and request.HasField("gripper"),
     )
 
 
@@ -246,10 +291,9 @@ def _collision(checked: bool, score: float) -> pb.CollisionResult:
     return pb.CollisionResult(status=pb.COLLISION_STATUS_FREE, score=float(score))
 
 
-def encode_propose(result: PlanResult, call: ProposeCall, backend: str, checker: str, request_id: str) -> pb.ProposeGraspsResponse:
-    """Build the ProposeGraspsResponse of a plan (returned grasps are collision-free where checked)."""
+def _encode_grasps(result: PlanResult) -> list[pb.Grasp]:
     g = result.grasps
-    grasps = [
+    return [
         pb.Grasp(
             grasp_pose=codec.encode_transform(g.T_world_tcp[i]),
             base_pose=codec.encode_transform(g.T_world_base[i]),
@@ -269,16 +313,53 @@ def encode_propose(result: PlanResult, call: ProposeCall, backend: str, checker:
         )
         for i in range(len(g))
     ]
-    return pb.ProposeGraspsResponse(
-        grasps=grasps,
-        timings=[pb.StageTiming(stage=k, milliseconds=v) for k, v in result.timings_ms.items()],
+
+
+def _encode_plan(result: PlanResult, gripper: GripperSpec) -> pb.GripperPlan:
+    s = summarize(result)
+    found = s.grasps_found > 0
+    return pb.GripperPlan(
+        gripper=encode_gripper(gripper),
+        grasps=_encode_grasps(result),
         rejected=pb.RejectionCounts(**result.rejected),
-        backend=backend,
-        collision_checker=checker if (result.start_checked or result.goal_checked) else "",
-        request_id=request_id,
-        gripper=encode_gripper(call.gripper),
-        joint_names=list(result.joint_names),
+        timings=[pb.StageTiming(stage=k, milliseconds=v) for k, v in result.timings_ms.items()],
+        summary=pb.PlanSummary(
+            grasps_found=s.grasps_found,
+            best_score=s.best_score,
+            best_start_collision=_collision(s.start_checked and found, s.best_start_score),
+            best_goal_collision=_collision(s.goal_checked and found, s.best_goal_score),
+            feasible=s.feasible,
+        ),
     )
+
+
+def _encode_target(plans: list[PlanResult], error: InvalidInput | None, grippers: list[GripperSpec]) -> pb.TargetPlans:
+    if error is not None:
+        return pb.TargetPlans(best_gripper=-1, error_reason=error.reason, error_field=error.field, error_message=str(error))
+    best = best_gripper([summarize(r) for r in plans])
+    return pb.TargetPlans(plans=[_encode_plan(r, g) for r, g in zip(plans, grippers, strict=True)], best_gripper=best,
+                          best_gripper_name=grippers[best].name if best >= 0 else "")
+
+
+def encode_propose(many: ManyPlans, call: ProposeCall, backend: str, checker: str, request_id: str,
+                   timings_ms: dict[str, float]) -> pb.ProposeGraspsResponse:
+    """Build the ProposeGraspsResponse of a request's plans (returned grasps are collision-free where checked);
+    timings_ms: the call's shared stages (the single-question form adds its plan's own)."""
+    response = pb.ProposeGraspsResponse(
+        targets=[_encode_target(plans, error, call.grippers) for plans, error in zip(many.plans, many.errors, strict=True)],
+        backend=backend,
+        collision_checker=checker if (call.options.check_start or call.options.check_goal) and checker else "",
+        request_id=request_id,
+        joint_names=list(call.robot.arm.joint_names) if call.robot is not None else [],
+    )
+    if call.single:
+        result = many.plans[0][0]
+        response.grasps.extend(_encode_grasps(result))
+        response.rejected.CopyFrom(pb.RejectionCounts(**result.rejected))
+        response.gripper.CopyFrom(encode_gripper(call.grippers[0]))
+        timings_ms = {**timings_ms, **result.timings_ms}
+    response.timings.extend(pb.StageTiming(stage=k, milliseconds=v) for k, v in timings_ms.items())
+    return response
 
 
 def encode_check(result: CollisionResult, checker: str, request_id: str, timings: dict[str, float]) -> pb.CheckCollisionResponse:

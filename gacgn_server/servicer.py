@@ -18,7 +18,7 @@ import gacgn
 from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import PRESETS
 from gacgn.planning.backends import Registry
-from gacgn.planning.planner import plan_grasps
+from gacgn.planning.planner import plan_many
 from gacgn_server import convert
 from gacgn_server.config import ServerConfig
 from gacgn_server.errors import NotReady, build_status, status_for
@@ -89,12 +89,11 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
             checks = call.options.check_start or call.options.check_goal
             checker = self.registry.checker(call.collision_checker, "options.collision_checker") if checks else None
             decode_ms = 1e3 * (time.perf_counter() - t0)
-            result = plan_grasps(call.scene, call.T_target, call.gripper, generator, checker, call.options, call.robot)
+            many = plan_many(call.points_world, call.camera_position_world, call.targets, call.grippers, generator, checker,
+                             call.options, call.robot)
             t0 = time.perf_counter()
-            result.timings_ms = {"decode": decode_ms, **result.timings_ms}
-            response = convert.encode_propose(
-                result, call, generator.name, checker.name if checker else "", request_id
-            )
+            response = convert.encode_propose(many, call, generator.name, checker.name if checker else "", request_id,
+                                              {"decode": decode_ms, **many.timings_ms})
             response.timings.add(stage="encode", milliseconds=1e3 * (time.perf_counter() - t0))
             return response
 
@@ -140,6 +139,8 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
                     max_poses=self.config.max_poses,
                     max_grasps=self.config.max_grasps,
                     max_message_bytes=self.config.max_message_bytes,
+                    max_grippers=self.config.max_grippers,
+                    max_targets=self.config.max_targets,
                 ),
             )
 

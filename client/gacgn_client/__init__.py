@@ -1,7 +1,28 @@
 """Python client of the GACGN grasp-planning service (needs only grpcio, protobuf and numpy)."""
 
-from gacgn_client.client import CollisionCheck, GraspPlannerClient, GraspSet, gripper_message, robot_message
+from gacgn_client.client import (
+    BestGripper,
+    CollisionCheck,
+    GraspPlannerClient,
+    GraspSet,
+    GripperPlan,
+    ManyPlans,
+    TargetPlans,
+    gripper_message,
+    robot_message,
+)
 from gacgn_client.errors import GraspPlannerError
 
-__all__ = ["CollisionCheck", "GraspPlannerClient", "GraspPlannerError", "GraspSet", "gripper_message", "robot_message"]
+__all__ = [
+    "BestGripper",
+    "CollisionCheck",
+    "GraspPlannerClient",
+    "GraspPlannerError",
+    "GraspSet",
+    "GripperPlan",
+    "ManyPlans",
+    "TargetPlans",
+    "gripper_message",
+    "robot_message",
+]
 __version__ = "0.1.0"

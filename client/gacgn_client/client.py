@@ -67,6 +67,65 @@ class GraspSet:
 
 
 @dataclass(frozen=True)
+class GripperPlan:
+    """One gripper's answer for one target: its grasps (timings_ms: this gripper's own stages), and a summary:
+    grasps_found, best_score (0 when none), feasible (at least one grasp checked free at the start and the goal,
+    and reachable with a robot)."""
+
+    gripper: pb.GripperSpec
+    grasps: GraspSet
+    grasps_found: int
+    best_score: float
+    feasible: bool
+
+    @property
+    def gripper_name(self) -> str:
+        return self.gripper.name
+
+
+@dataclass(frozen=True)
+class TargetPlans:
+    """One target's answer: a GripperPlan per requested gripper (request order) and the best gripper's index
+    into them (-1 when none has a grasp) and name; error_reason / error_field / error_message say why a
+    target has no plans (e.g. EMPTY_MASK: its mask selects no point)."""
+
+    plans: list[GripperPlan]
+    best_gripper: int
+    best_gripper_name: str
+    error_reason: str = ""
+    error_field: str = ""
+    error_message: str = ""
+
+    @property
+    def best(self) -> GripperPlan | None:
+        """The best gripper's plan, None when no gripper has a grasp."""
+        return self.plans[self.best_gripper] if self.best_gripper >= 0 else None
+
+
+@dataclass(frozen=True)
+class ManyPlans:
+    """A call's answer for several targets and grippers: targets[t].plans[g]; timings_ms: the stages they
+    shared (decode, candidates: one network pass, encode_wait, encode)."""
+
+    targets: list[TargetPlans]
+    backend: str
+    collision_checker: str
+    request_id: str
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BestGripper:
+    """best_gripper's answer: the index into the grippers asked (-1 when none has a grasp), its name, and
+    its grasps (empty when none), with every gripper's plan."""
+
+    index: int
+    name: str
+    grasps: GraspSet | None
+    plans: list[GripperPlan]
+
+
+@dataclass(frozen=True)
 class CollisionCheck:
     """in_collision: (K,) bool; scores: (K,) float32 in [0, 1]."""
 
@@ -248,13 +307,22 @@ class GraspPlannerClient:
         answers with it; "" lets the server make one. approach_distance: m, also check each grasp along its last
         approach_distance of approach (and of the place at the goal), at approach_steps poses (0: 4); 0: off.
         """
+        request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
+                                        collision_checks, collision_checker, seed, approach_distance, approach_steps)
+        request.target_mask.CopyFrom(_mask_tensor(mask, len(points), "mask"))
+        request.gripper.CopyFrom(gripper_message(gripper))
+        response = self._invoke(self._stub.ProposeGrasps, request, timeout, request_id)
+        return _grasp_set(response)
+
+    @staticmethod
+    def _propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold, collision_checks,
+                         collision_checker, seed, approach_distance, approach_steps) -> pb.ProposeGraspsRequest:
+        """A ProposeGraspsRequest without its targets and grippers (propose_grasps' arguments)."""
         if collision_checks not in _COLLISION_CHECKS:
             raise ValueError(f"collision_checks must be one of {sorted(_COLLISION_CHECKS)}, got {collision_checks!r}")
         request = pb.ProposeGraspsRequest(
             points=_points_tensor(points, "points"),
-            target_mask=_mask_tensor(mask, len(points), "mask"),
             points_frame=pb.POINTS_FRAME_WORLD if points_in_world else pb.POINTS_FRAME_CAMERA,
-            gripper=gripper_message(gripper),
             options=pb.ProposeOptions(
                 max_grasps=max_grasps,
                 score_threshold=score_threshold,
@@ -272,8 +340,63 @@ class GraspPlannerClient:
             request.target_transform.CopyFrom(codec.encode_transform(T_target))
         if robot is not None:
             request.robot.CopyFrom(robot_message(robot))
+        return request
+
+    def propose_many(
+        self,
+        points: np.ndarray,
+        masks: list[np.ndarray] | np.ndarray,
+        grippers: list[str | dict | pb.GripperSpec],
+        T_target: np.ndarray | None = None,
+        *,
+        T_targets: list[np.ndarray | None] | None = None,
+        camera_pose: np.ndarray | None = None,
+        points_in_world: bool = False,
+        max_grasps: int = 20,
+        score_threshold: float = 0.0,
+        collision_checks: str = "start_and_goal",
+        collision_checker: str = "",
+        backend: str = "",
+        seed: int | None = None,
+        robot: str | dict | pb.Robot | None = None,
+        timeout: float | None = None,
+        request_id: str = "",
+        approach_distance: float = 0.0,
+        approach_steps: int = 0,
+    ) -> ManyPlans:
+        """Grasps for several targets and several grippers in one call (one network pass, one scene encoding).
+
+        masks: a list of (N,) bool target masks, or one (N,) mask. grippers: preset names, dicts or GripperSpecs.
+        T_target: (4, 4) the move shared by every target (None: pick only); T_targets: one (4, 4) or None per mask,
+        None taking T_target. The other arguments are propose_grasps'. A mask that selects no point answers its
+        target with error_reason EMPTY_MASK and the others are still answered."""
+        masks = [masks] if isinstance(masks, np.ndarray) and masks.ndim == 1 else list(masks)
+        if T_targets is not None and len(T_targets) != len(masks):
+            raise ValueError(f"T_targets has {len(T_targets)} entries for {len(masks)} masks")
+        request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
+                                        collision_checks, collision_checker, seed, approach_distance, approach_steps)
+        for i, mask in enumerate(masks):
+            target = request.targets.add(mask=_mask_tensor(mask, len(points), f"masks[{i}]"))
+            if T_targets is not None and T_targets[i] is not None:
+                target.target_transform.CopyFrom(codec.encode_transform(T_targets[i]))
+        request.grippers.extend(gripper_message(g) for g in grippers)
         response = self._invoke(self._stub.ProposeGrasps, request, timeout, request_id)
-        return _grasp_set(response)
+        return _many_plans(response)
+
+    def best_gripper(
+        self,
+        points: np.ndarray,
+        mask: np.ndarray,
+        grippers: list[str | dict | pb.GripperSpec],
+        T_target: np.ndarray | None = None,
+        **kwargs,
+    ) -> BestGripper:
+        """Which of `grippers` fits this target and move best (the server's choice: the feasible plan with the best
+        top score; see TargetPlans.best_gripper in the proto), with its grasps; one call, one network pass.
+        kwargs: propose_many's."""
+        answer = self.propose_many(points, [mask], grippers, T_target, **kwargs).targets[0]
+        best = answer.best
+        return BestGripper(answer.best_gripper, answer.best_gripper_name, best.grasps if best is not None else None, answer.plans)
 
     def check_collision(
         self,
@@ -343,8 +466,11 @@ def _poses(transforms) -> np.ndarray:
     return np.stack([codec.decode_transform(t, "grasp") for t in transforms])
 
 
-def _grasp_set(response: pb.ProposeGraspsResponse) -> GraspSet:
-    gs = response.grasps
+def _grasp_set(response: pb.ProposeGraspsResponse, plan: pb.GripperPlan | None = None) -> GraspSet:
+    """The GraspSet of the response's top-level grasps, or of one of its plans."""
+    gs = response.grasps if plan is None else plan.grasps
+    rejected = response.rejected if plan is None else plan.rejected
+    timings = response.timings if plan is None else plan.timings
     not_checked = pb.COLLISION_STATUS_NOT_CHECKED
     return GraspSet(
         grasp_poses=_poses([g.grasp_pose for g in gs]),
@@ -364,10 +490,27 @@ def _grasp_set(response: pb.ProposeGraspsResponse) -> GraspSet:
         backend=response.backend,
         collision_checker=response.collision_checker,
         request_id=response.request_id,
-        timings_ms={t.stage: t.milliseconds for t in response.timings},
-        rejected={f.name: getattr(response.rejected, f.name) for f in pb.RejectionCounts.DESCRIPTOR.fields},
+        timings_ms={t.stage: t.milliseconds for t in timings},
+        rejected={f.name: getattr(rejected, f.name) for f in pb.RejectionCounts.DESCRIPTOR.fields},
         flipped=np.array([g.flipped for g in gs], dtype=bool),
         grasp_joint_positions=np.array([list(g.grasp_joint_positions) for g in gs]).reshape(len(gs), len(response.joint_names)),
         goal_joint_positions=np.array([list(g.goal_joint_positions) for g in gs]).reshape(len(gs), len(response.joint_names)),
         joint_names=tuple(response.joint_names),
     )
+
+
+def _many_plans(response: pb.ProposeGraspsResponse) -> ManyPlans:
+    targets = [
+        TargetPlans(
+            plans=[GripperPlan(p.gripper, _grasp_set(response, p), p.summary.grasps_found, p.summary.best_score, p.summary.feasible)
+                   for p in t.plans],
+            best_gripper=t.best_gripper,
+            best_gripper_name=t.best_gripper_name,
+            error_reason=t.error_reason,
+            error_field=t.error_field,
+            error_message=t.error_message,
+        )
+        for t in response.targets
+    ]
+    return ManyPlans(targets, response.backend, response.collision_checker, response.request_id,
+                     {t.stage: t.milliseconds for t in response.timings})

@@ -127,13 +127,40 @@ class LearnedGraspGenerator:
 
     def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
         """Candidates on the scene: prepare the network's input, predict, decode for this gripper."""
-        net_input = self.prepare(scene, rng)
-        return self.decode(scene, net_input, self.predict(net_input), gripper)
+        return self.generate_many([scene], [gripper], rng)[0][0]
 
-    def prepare(self, scene: Scene, rng: np.random.Generator) -> NetworkInput:
+    def generate_many(self, scenes: list[Scene], grippers: list[GripperSpec], rng: np.random.Generator) -> list[list[GraspCandidates]]:
+        """Candidates [t][g] for several targets of one scene (scenes: the same points, one target mask each) and
+        several grippers from one network pass: the input holds every target (prepare), the prediction is decoded
+        for each target and gripper. One target gives exactly generate's candidates for each gripper; with several,
+        each target's input points and prediction points are its share of one input (target_contacts each, as far
+        as num_contacts allows), so its candidates differ from a call for it alone."""
+        masks = [s.target_mask for s in scenes]
+        union = scenes[0] if len(scenes) == 1 else Scene(scenes[0].points_world, scenes[0].camera_position_world, np.logical_or.reduce(masks))
+        net_input = self.prepare(union, rng, masks)
+        pred = self.predict(net_input)
+        out = []
+        for scene in scenes:
+            own_input, own_pred = (net_input, pred) if len(scenes) == 1 else self.for_target(net_input, pred, scene.target_mask)
+            out.append([self.decode(scene, own_input, own_pred, g) for g in grippers])
+        return out
+
+    @staticmethod
+    def for_target(net_input: NetworkInput, pred: Prediction, mask: np.ndarray) -> tuple[NetworkInput, Prediction]:
+        """The input and prediction restricted to the prediction points on one target (mask (N,) bool over the scene)."""
+        rows = mask[net_input.keep[net_input.point[net_input.on_target]]]
+        own = NetworkInput(net_input.R_world_view, net_input.keep, net_input.xyz, net_input.tree, net_input.grouping, net_input.point,
+                           net_input.on_target[rows])
+        index = torch.from_numpy(np.flatnonzero(rows))
+        heads = {k: v.index_select(1, index.to(v.device)) for k, v in pred.heads.items()}
+        return own, Prediction(pred.confidence[rows], pred.baselines_view[rows], pred.approach_probability[rows], pred.depths[rows], heads)
+
+    def prepare(self, scene: Scene, rng: np.random.Generator, masks: list[np.ndarray] | None = None) -> NetworkInput:
         """The network's input for the scene: num_points points (every target point up to half of them, the rest
         from the scene) in the viewing frame, the prediction points (target_contacts farthest-point samples of the
-        target, then of the whole cloud) and their groupings."""
+        target, then of the whole cloud) and their groupings. With several target masks (N,) bool (scene.target_mask
+        their union), each target gets its own farthest-point samples, target_contacts each while they fit in three
+        quarters of num_contacts, an equal share of those otherwise."""
         cfg = self.config
         cam = scene.camera_position_world
         R = viewing_frame(scene.points_world, cam)
@@ -150,15 +177,21 @@ class LearnedGraspGenerator:
             keep = np.concatenate([keep, rng.choice(keep, cfg.num_points - len(keep))])
         xyz = ((scene.points_world[keep].astype(np.float64) - cam) @ R).astype(np.float32)
         on_target = scene.target_mask[keep]
-        t_local = np.flatnonzero(on_target)
-        n_t = min(self.target_contacts, len(t_local))
         seed = int(rng.integers(2**31))
-        contacts = np.concatenate(
-            [
-                t_local[farthest_point_indices(xyz[t_local], n_t, seed)] if n_t else np.zeros(0, np.int64),
-                farthest_point_indices(xyz, cfg.num_contacts - n_t, seed + 1),
-            ]
-        )
+        if masks is None or len(masks) == 1:
+            t_local = np.flatnonzero(on_target)
+            n_t = min(self.target_contacts, len(t_local))
+            on_targets = t_local[farthest_point_indices(xyz[t_local], n_t, seed)] if n_t else np.zeros(0, np.int64)
+        else:
+            each = min(self.target_contacts, (3 * cfg.num_contacts // 4) // len(masks))
+            parts = []
+            for mask in masks:
+                t_local = np.flatnonzero(mask[keep] & ~np.isin(np.arange(len(keep)), np.concatenate(parts) if parts else []))
+                n_t = min(each, len(t_local))
+                if n_t:
+                    parts.append(t_local[farthest_point_indices(xyz[t_local], n_t, seed)])
+            on_targets = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        contacts = np.concatenate([on_targets, farthest_point_indices(xyz, cfg.num_contacts - len(on_targets), seed + 1)])
         tree = kdtree(xyz)  # the input points' tree serves the first ball query and the surface pooling
         centres, groups = group_cloud(xyz, cfg, seed=seed, contacts=contacts, tree=tree)
         point = centres[0]

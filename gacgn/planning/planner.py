@@ -492,22 +492,38 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
                      flipped, q_grasp, q_goal, reach_ms)
 
 
-def plan_grasps(
-    scene: Scene,
-    T_target: np.ndarray,
-    gripper: GripperSpec,
-    generator: GraspGenerator,
-    checker: CollisionChecker | None,
-    options: PlanOptions = PlanOptions(),
-    robot: Robot | None = None,
-) -> PlanResult:
-    """Plan grasps of scene's target for `gripper`, feasible at the start and after T_target (4, 4, world); with a
-    robot, only grasps its arm can execute (gacgn.planning.reach), each with its joint positions at grasp and goal.
+@dataclass(frozen=True)
+class PlanTarget:
+    """One target of a request: mask (N,) bool over the scene's points, and T_target (4, 4) its world-frame move."""
 
-    Raises InvalidInput for a non-rigid T_target or an invalid gripper.
-    """
-    T_target = check_rigid(T_target, "target_transform")
-    gripper.validate("gripper")
+    mask: np.ndarray
+    T_target: np.ndarray
+
+
+@dataclass
+class ManyPlans:
+    """plan_many's answer: plans[t][g] the PlanResult of target t for gripper g (an empty list where the target
+    failed: errors[t], an InvalidInput naming it); timings_ms the stages the targets and grippers share, in order:
+    candidates (the backend, once), encode_wait; each PlanResult's own timings (filter, reach, collision) follow."""
+
+    plans: list[list[PlanResult]]
+    errors: list[InvalidInput | None]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def generate_many(generator: GraspGenerator, scenes: list[Scene], grippers: list[GripperSpec], seed: int) -> list[list[GraspCandidates]]:
+    """Candidates [t][g] for each scene (one per target, the same points) and gripper. A backend with its own
+    generate_many (the learned one: one network pass for every target and gripper) answers at once; any other
+    generates each pair from a fresh generator seeded with `seed`, the same candidates as one call per pair."""
+    own = getattr(generator, "generate_many", None)
+    if own is not None:
+        return own(scenes, grippers, np.random.default_rng(seed))
+    return [[generator.generate(scene, g, np.random.default_rng(seed)) for g in grippers] for scene in scenes]
+
+
+def _validate(grippers: list[GripperSpec], options: PlanOptions) -> None:
+    for i, gripper in enumerate(grippers):
+        gripper.validate("gripper" if len(grippers) == 1 else f"grippers[{i}]")
     if options.max_grasps < 1:
         raise InvalidInput("options.max_grasps", f"must be >= 1, got {options.max_grasps}", "INVALID_VALUE")
     if not 0.0 <= options.approach_distance <= MAX_APPROACH_DISTANCE:
@@ -515,31 +531,15 @@ def plan_grasps(
                            "OUT_OF_RANGE")
     if not 1 <= options.approach_steps <= MAX_APPROACH_STEPS:
         raise InvalidInput("options.approach_steps", f"must lie in [1, {MAX_APPROACH_STEPS}], got {options.approach_steps}", "OUT_OF_RANGE")
-    check_start = options.check_start and checker is not None
-    check_goal = options.check_goal and checker is not None
+
+
+def _plan_one(scene: Scene, T_target: np.ndarray, gripper: GripperSpec, cands: GraspCandidates, models: SceneModels,
+              target_hits_goal: bool, goal_is_start: bool, options: PlanOptions, robot: Robot | None) -> PlanResult:
+    """The pipeline after the candidates, for one target and gripper: filter, rank, pose, select_free. models: the
+    encoded scenes (None where that check is off); goal_is_start: the goal is checked by the start check (no move)."""
     timings: dict[str, float] = {}
     rejected = dict.fromkeys(REJECTION_STAGES, 0)
-
-    # A target left where it is: the goal pose is the start pose, and the goal scene (the start's without the
-    # target) holds nothing the start check did not see, so a start check decides the goal too.
-    goal_is_start = check_start and np.allclose(T_target, np.eye(4), rtol=0.0, atol=1e-9)
-    # The scenes are encoded on a worker thread while the backend proposes candidates: neither needs the
-    # other, and the backends' numpy / scipy stages leave a core that the encoder's torch ops take up.
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gacgn-encode")
-    try:
-        start_future = pool.submit(checker.encode, scene.points_world, scene.camera_position_world) if check_start else None
-        goal_future = pool.submit(_encode_goal, scene, T_target, checker, options) if check_goal and not goal_is_start else None
-        t0 = time.perf_counter()
-        cands = generator.generate(scene, gripper, np.random.default_rng(options.seed))
-        timings["candidates"] = 1e3 * (time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        start_model = start_future.result() if start_future is not None else None
-        goal_model, target_hits_goal = goal_future.result() if goal_future is not None else (None, False)
-        timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
     rejected["candidates"] = len(cands)
-
     t0 = time.perf_counter()
     cands, dropped = filter_candidates(cands, scene, gripper, options)
     rejected.update(dropped)
@@ -552,7 +552,7 @@ def plan_grasps(
     timings["filter"] = 1e3 * (time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    selection = select_free(cands, posed, T_target, gripper, SceneModels(start_model, goal_model), options, robot)
+    selection = select_free(cands, posed, T_target, gripper, models, options, robot)
     for stage, count in selection.rejected.items():
         rejected[stage] += count
     if robot is not None:
@@ -561,6 +561,7 @@ def plan_grasps(
 
     k = selection.kept
     T_world_tcp = np.where(selection.flipped[k, None, None], posed.T_world_tcp[k] @ FLIP, posed.T_world_tcp[k])
+    check_start, check_goal = models.start is not None, models.goal is not None or goal_is_start
     grasps = PlannedGrasps(
         T_world_tcp=T_world_tcp,
         T_world_base=selection.T_world_base[k],
@@ -573,9 +574,95 @@ def plan_grasps(
         scores=cands.scores[k],
         width_verified=cands.width_verified[k],
         start_score=selection.start_score[k],
-        goal_score=selection.start_score[k] if check_goal and goal_is_start else selection.goal_score[k],
+        goal_score=selection.start_score[k] if goal_is_start else selection.goal_score[k],
         flipped=selection.flipped[k],
         q_grasp=selection.q_grasp[k],
         q_goal=selection.q_goal[k],
     )
     return PlanResult(grasps, check_start, check_goal, rejected, timings, robot.arm.joint_names if robot is not None else ())
+
+
+def plan_many(
+    points_world: np.ndarray,
+    camera_position_world: np.ndarray,
+    targets: list[PlanTarget],
+    grippers: list[GripperSpec],
+    generator: GraspGenerator,
+    checker: CollisionChecker | None,
+    options: PlanOptions = PlanOptions(),
+    robot: Robot | None = None,
+) -> ManyPlans:
+    """Plan grasps for several targets of one scene (points_world (N, 3) m and the camera position (3,), world
+    frame) and several grippers at once: the backend runs once for all of them (generate_many), the start scene
+    is encoded once, and each target's goal scene (the start's without it) once for all grippers; then each
+    (target, gripper) pair runs the pipeline of plan_grasps on its own, so its grasps are those of a plan_grasps
+    call with that target and gripper whenever the backend's candidates are (every backend but the learned one with
+    several targets: see gacgn.planning.learned). A target whose mask selects no point gets errors[t] (EMPTY_MASK,
+    naming targets[t].mask) and no plans; the others are answered.
+
+    Raises InvalidInput for a non-rigid T_target, an invalid gripper or options (naming targets[t] / grippers[g]
+    when there are several).
+    """
+    single = len(targets) == 1
+    T_targets = [check_rigid(t.T_target, "target_transform" if single else f"targets[{i}].target_transform") for i, t in enumerate(targets)]
+    _validate(grippers, options)
+    errors: list[InvalidInput | None] = [
+        None if t.mask.any() else InvalidInput("target_mask" if single else f"targets[{i}].mask", "selects no points", "EMPTY_MASK")
+        for i, t in enumerate(targets)
+    ]
+    live = [i for i, e in enumerate(errors) if e is None]
+    scenes = {i: Scene(points_world, camera_position_world, targets[i].mask) for i in live}
+    check_start = options.check_start and checker is not None
+    check_goal = options.check_goal and checker is not None
+    # A target left where it is: the goal pose is the start pose, and the goal scene (the start's without the
+    # target) holds nothing the start check did not see, so a start check decides the goal too.
+    goal_is_start = {i: check_start and np.allclose(T_targets[i], np.eye(4), rtol=0.0, atol=1e-9) for i in live}
+    timings: dict[str, float] = {}
+    # The scenes are encoded on a worker thread while the backend proposes candidates: neither needs the
+    # other, and the backends' numpy / scipy stages leave a core that the encoder's torch ops take up.
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gacgn-encode")
+    try:
+        start_future = pool.submit(checker.encode, points_world, camera_position_world) if check_start and live else None
+        goal_futures = {i: pool.submit(_encode_goal, scenes[i], T_targets[i], checker, options)
+                        for i in live if check_goal and not goal_is_start[i]}
+        t0 = time.perf_counter()
+        cands = generate_many(generator, [scenes[i] for i in live], grippers, options.seed) if live else []
+        timings["candidates"] = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        start_model = start_future.result() if start_future is not None else None
+        goals = {i: f.result() for i, f in goal_futures.items()}
+        timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+    plans: list[list[PlanResult]] = [[] for _ in targets]
+    for row, i in enumerate(live):
+        goal_model, target_hits_goal = goals.get(i, (None, False))
+        models = SceneModels(start_model, goal_model)
+        plans[i] = [_plan_one(scenes[i], T_targets[i], g, cands[row][j], models, target_hits_goal, check_goal and goal_is_start[i],
+                              options, robot) for j, g in enumerate(grippers)]
+    return ManyPlans(plans, errors, timings)
+
+
+def plan_grasps(
+    scene: Scene,
+    T_target: np.ndarray,
+    gripper: GripperSpec,
+    generator: GraspGenerator,
+    checker: CollisionChecker | None,
+    options: PlanOptions = PlanOptions(),
+    robot: Robot | None = None,
+) -> PlanResult:
+    """Plan grasps of scene's target for `gripper`, feasible at the start and after T_target (4, 4, world); with a
+    robot, only grasps its arm can execute (gacgn.planning.reach), each with its joint positions at grasp and goal.
+    Timings: candidates, encode_wait, filter, reach (with a robot), collision.
+
+    Raises InvalidInput for a non-rigid T_target, an invalid gripper or a target mask that selects nothing.
+    """
+    many = plan_many(scene.points_world, scene.camera_position_world, [PlanTarget(scene.target_mask, T_target)], [gripper],
+                     generator, checker, options, robot)
+    if many.errors[0] is not None:
+        raise many.errors[0]
+    result = many.plans[0][0]
+    result.timings_ms = {**many.timings_ms, **result.timings_ms}
+    return result

@@ -169,7 +169,7 @@ class ProposeOptions(_message.Message):
     def __init__(self, max_grasps: _Optional[int] = ..., score_threshold: _Optional[float] = ..., collision_checks: _Optional[_Union[CollisionChecks, str]] = ..., seed: _Optional[int] = ..., collision_checker: _Optional[str] = ..., approach_distance: _Optional[float] = ..., approach_steps: _Optional[int] = ...) -> None: ...
 
 class ProposeGraspsRequest(_message.Message):
-    __slots__ = ("points", "target_mask", "points_frame", "camera_pose", "target_transform", "gripper", "options", "backend", "robot")
+    __slots__ = ("points", "target_mask", "points_frame", "camera_pose", "target_transform", "gripper", "options", "backend", "robot", "grippers", "targets")
     POINTS_FIELD_NUMBER: _ClassVar[int]
     TARGET_MASK_FIELD_NUMBER: _ClassVar[int]
     POINTS_FRAME_FIELD_NUMBER: _ClassVar[int]
@@ -179,6 +179,8 @@ class ProposeGraspsRequest(_message.Message):
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     BACKEND_FIELD_NUMBER: _ClassVar[int]
     ROBOT_FIELD_NUMBER: _ClassVar[int]
+    GRIPPERS_FIELD_NUMBER: _ClassVar[int]
+    TARGETS_FIELD_NUMBER: _ClassVar[int]
     points: Tensor
     target_mask: Tensor
     points_frame: PointsFrame
@@ -188,7 +190,17 @@ class ProposeGraspsRequest(_message.Message):
     options: ProposeOptions
     backend: str
     robot: Robot
-    def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., target_mask: _Optional[_Union[Tensor, _Mapping]] = ..., points_frame: _Optional[_Union[PointsFrame, str]] = ..., camera_pose: _Optional[_Union[Transform, _Mapping]] = ..., target_transform: _Optional[_Union[Transform, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., options: _Optional[_Union[ProposeOptions, _Mapping]] = ..., backend: _Optional[str] = ..., robot: _Optional[_Union[Robot, _Mapping]] = ...) -> None: ...
+    grippers: _containers.RepeatedCompositeFieldContainer[Gripper]
+    targets: _containers.RepeatedCompositeFieldContainer[Target]
+    def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., target_mask: _Optional[_Union[Tensor, _Mapping]] = ..., points_frame: _Optional[_Union[PointsFrame, str]] = ..., camera_pose: _Optional[_Union[Transform, _Mapping]] = ..., target_transform: _Optional[_Union[Transform, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., options: _Optional[_Union[ProposeOptions, _Mapping]] = ..., backend: _Optional[str] = ..., robot: _Optional[_Union[Robot, _Mapping]] = ..., grippers: _Optional[_Iterable[_Union[Gripper, _Mapping]]] = ..., targets: _Optional[_Iterable[_Union[Target, _Mapping]]] = ...) -> None: ...
+
+class Target(_message.Message):
+    __slots__ = ("mask", "target_transform")
+    MASK_FIELD_NUMBER: _ClassVar[int]
+    TARGET_TRANSFORM_FIELD_NUMBER: _ClassVar[int]
+    mask: Tensor
+    target_transform: Transform
+    def __init__(self, mask: _Optional[_Union[Tensor, _Mapping]] = ..., target_transform: _Optional[_Union[Transform, _Mapping]] = ...) -> None: ...
 
 class CollisionResult(_message.Message):
     __slots__ = ("status", "score")
@@ -269,7 +281,7 @@ class RejectionCounts(_message.Message):
     def __init__(self, candidates: _Optional[int] = ..., not_on_target: _Optional[int] = ..., width: _Optional[int] = ..., depth: _Optional[int] = ..., score: _Optional[int] = ..., duplicate: _Optional[int] = ..., start_collision: _Optional[int] = ..., goal_collision: _Optional[int] = ..., truncated: _Optional[int] = ..., unreachable_start: _Optional[int] = ..., unreachable_goal: _Optional[int] = ..., approach_collision: _Optional[int] = ...) -> None: ...
 
 class ProposeGraspsResponse(_message.Message):
-    __slots__ = ("grasps", "timings", "rejected", "backend", "collision_checker", "request_id", "gripper", "joint_names")
+    __slots__ = ("grasps", "timings", "rejected", "backend", "collision_checker", "request_id", "gripper", "joint_names", "targets")
     GRASPS_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     REJECTED_FIELD_NUMBER: _ClassVar[int]
@@ -278,6 +290,7 @@ class ProposeGraspsResponse(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
     JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
+    TARGETS_FIELD_NUMBER: _ClassVar[int]
     grasps: _containers.RepeatedCompositeFieldContainer[Grasp]
     timings: _containers.RepeatedCompositeFieldContainer[StageTiming]
     rejected: RejectionCounts
@@ -286,7 +299,52 @@ class ProposeGraspsResponse(_message.Message):
     request_id: str
     gripper: GripperSpec
     joint_names: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., rejected: _Optional[_Union[RejectionCounts, _Mapping]] = ..., backend: _Optional[str] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., gripper: _Optional[_Union[GripperSpec, _Mapping]] = ..., joint_names: _Optional[_Iterable[str]] = ...) -> None: ...
+    targets: _containers.RepeatedCompositeFieldContainer[TargetPlans]
+    def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., rejected: _Optional[_Union[RejectionCounts, _Mapping]] = ..., backend: _Optional[str] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., gripper: _Optional[_Union[GripperSpec, _Mapping]] = ..., joint_names: _Optional[_Iterable[str]] = ..., targets: _Optional[_Iterable[_Union[TargetPlans, _Mapping]]] = ...) -> None: ...
+
+class TargetPlans(_message.Message):
+    __slots__ = ("plans", "best_gripper", "best_gripper_name", "error_reason", "error_field", "error_message")
+    PLANS_FIELD_NUMBER: _ClassVar[int]
+    BEST_GRIPPER_FIELD_NUMBER: _ClassVar[int]
+    BEST_GRIPPER_NAME_FIELD_NUMBER: _ClassVar[int]
+    ERROR_REASON_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_FIELD_NUMBER: _ClassVar[int]
+    ERROR_MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    plans: _containers.RepeatedCompositeFieldContainer[GripperPlan]
+    best_gripper: int
+    best_gripper_name: str
+    error_reason: str
+    error_field: str
+    error_message: str
+    def __init__(self, plans: _Optional[_Iterable[_Union[GripperPlan, _Mapping]]] = ..., best_gripper: _Optional[int] = ..., best_gripper_name: _Optional[str] = ..., error_reason: _Optional[str] = ..., error_field: _Optional[str] = ..., error_message: _Optional[str] = ...) -> None: ...
+
+class GripperPlan(_message.Message):
+    __slots__ = ("gripper", "grasps", "rejected", "timings", "summary")
+    GRIPPER_FIELD_NUMBER: _ClassVar[int]
+    GRASPS_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    SUMMARY_FIELD_NUMBER: _ClassVar[int]
+    gripper: GripperSpec
+    grasps: _containers.RepeatedCompositeFieldContainer[Grasp]
+    rejected: RejectionCounts
+    timings: _containers.RepeatedCompositeFieldContainer[StageTiming]
+    summary: PlanSummary
+    def __init__(self, gripper: _Optional[_Union[GripperSpec, _Mapping]] = ..., grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., rejected: _Optional[_Union[RejectionCounts, _Mapping]] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., summary: _Optional[_Union[PlanSummary, _Mapping]] = ...) -> None: ...
+
+class PlanSummary(_message.Message):
+    __slots__ = ("grasps_found", "best_score", "best_start_collision", "best_goal_collision", "feasible")
+    GRASPS_FOUND_FIELD_NUMBER: _ClassVar[int]
+    BEST_SCORE_FIELD_NUMBER: _ClassVar[int]
+    BEST_START_COLLISION_FIELD_NUMBER: _ClassVar[int]
+    BEST_GOAL_COLLISION_FIELD_NUMBER: _ClassVar[int]
+    FEASIBLE_FIELD_NUMBER: _ClassVar[int]
+    grasps_found: int
+    best_score: float
+    best_start_collision: CollisionResult
+    best_goal_collision: CollisionResult
+    feasible: bool
+    def __init__(self, grasps_found: _Optional[int] = ..., best_score: _Optional[float] = ..., best_start_collision: _Optional[_Union[CollisionResult, _Mapping]] = ..., best_goal_collision: _Optional[_Union[CollisionResult, _Mapping]] = ..., feasible: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionRequest(_message.Message):
     __slots__ = ("points", "ignore_mask", "points_frame", "camera_pose", "gripper", "poses", "opening_width", "collision_checker", "opening_widths", "max_opening")
@@ -369,16 +427,20 @@ class RobotPreset(_message.Message):
     def __init__(self, name: _Optional[str] = ..., description: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., lower_limits: _Optional[_Iterable[float]] = ..., upper_limits: _Optional[_Iterable[float]] = ..., home_positions: _Optional[_Iterable[float]] = ..., flange_to_gripper: _Optional[_Union[Transform, _Mapping]] = ...) -> None: ...
 
 class Limits(_message.Message):
-    __slots__ = ("max_points", "max_poses", "max_grasps", "max_message_bytes")
+    __slots__ = ("max_points", "max_poses", "max_grasps", "max_message_bytes", "max_grippers", "max_targets")
     MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
     MAX_POSES_FIELD_NUMBER: _ClassVar[int]
     MAX_GRASPS_FIELD_NUMBER: _ClassVar[int]
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_GRIPPERS_FIELD_NUMBER: _ClassVar[int]
+    MAX_TARGETS_FIELD_NUMBER: _ClassVar[int]
     max_points: int
     max_poses: int
     max_grasps: int
     max_message_bytes: int
-    def __init__(self, max_points: _Optional[int] = ..., max_poses: _Optional[int] = ..., max_grasps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ...) -> None: ...
+    max_grippers: int
+    max_targets: int
+    def __init__(self, max_points: _Optional[int] = ..., max_poses: _Optional[int] = ..., max_grasps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_grippers: _Optional[int] = ..., max_targets: _Optional[int] = ...) -> None: ...
 
 class GetServerInfoResponse(_message.Message):
     __slots__ = ("version", "backends", "collision_checkers", "models", "gripper_presets", "limits", "robot_presets")
