@@ -77,3 +77,14 @@ with GraspPlannerClient(target, timeout=30.0) as client:
     if len(grasps):
         q = np.round(grasps.grasp_joint_positions[0], 2)  # rad, in grasps.joint_names order: seed the arm's planner with it
         print(f"  best grasp: flipped {bool(grasps.flipped[0])}, joints at grasp {q.tolist()}")
+
+# A tool changer carries several grippers: ask once which of them fits this box and this move. One network pass
+# serves all three; each gripper gets its own ranked, checked grasps, and the server names the best one.
+with GraspPlannerClient(target, timeout=30.0) as client:
+    choice = client.best_gripper(
+        points_world, mask, ["panda", "panda_large", "robotiq_2f_140"], T_target, camera_pose=T_world_camera,
+        points_in_world=True, max_grasps=10,
+    )
+    for plan in choice.plans:
+        print(f"  {plan.gripper_name}: {plan.grasps_found} grasps, best score {plan.best_score:.2f}")
+    print(f"best gripper: {choice.name}" + (f", its best grasp {choice.grasps.widths[0]:.3f} m wide" if choice.grasps else ""))

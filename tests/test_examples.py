@@ -19,6 +19,8 @@ def test_python_client_example_runs(running_server):
     assert "in collision: True" not in out.stdout, "returned grasps pass the same collision check"
     reach = next(line for line in lines if line.startswith("panda on a Panda arm: "))
     assert int(reach.split()[5]) > 0 and "joints at grasp [" in out.stdout
+    best = next(line for line in lines if line.startswith("best gripper: "))
+    assert best.split()[2].rstrip(",") in ("panda", "panda_large", "robotiq_2f_140") and "  panda_large: " in out.stdout
     readme = (ROOT / "README.md").read_text()
     assert "examples/python_client.py" in readme
 
@@ -51,6 +53,8 @@ def test_node_client_example_runs(running_server):
     assert "in collision: true" not in out.stdout
     reach = next(line for line in lines if line.startswith("panda on a Panda arm: "))
     assert int(reach.split()[5]) > 0 and "joints panda_joint1," in out.stdout
+    best = next(line for line in lines if line.startswith("best gripper: "))
+    assert best.split()[2] in ("panda", "panda_large", "robotiq_2f_140") and "  robotiq_2f_140: " in out.stdout
 
 
 def test_proto_is_buf_clean_and_not_breaking():
@@ -81,3 +85,31 @@ def test_grpcurl_explores_the_api_through_reflection(running_server):
     info = run("-d", "{}", address, "gacgn.v1.GraspPlannerService/GetServerInfo")
     assert '"backends"' in info and "panda" in info
     assert "SERVING" in run(address, "grpc.health.v1.Health/Check")
+
+
+def test_grpcurl_calls_with_several_grippers_targets_and_openings(running_server):
+    """The README's grpcurl calls of ProposeGrasps (grippers, targets, x-request-id) and CheckCollision (opening_widths)."""
+    import json
+
+    grpcurl = pathlib.Path(sys.executable).parent / "grpcurl"
+    address = f"127.0.0.1:{running_server.port}"
+
+    def call(kind: str, method: str, *headers: str) -> dict:
+        request = subprocess.run([sys.executable, str(ROOT / "examples" / "grpcurl_request.py"), kind], capture_output=True,
+                                 text=True, check=True, timeout=60).stdout
+        out = subprocess.run([str(grpcurl), "-plaintext", *headers, "-d", "@", address, f"gacgn.v1.GraspPlannerService/{method}"],
+                             input=request, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)
+
+    reply = call("propose", "ProposeGrasps", "-H", "x-request-id: demo-1")
+    assert reply["request_id"] == "demo-1" and len(reply["targets"]) == 2
+    box, patch = reply["targets"]
+    names = [p["gripper"]["name"] for p in box["plans"]]
+    assert names == ["panda", "panda_large", "robotiq_2f_140"] and box["best_gripper_name"] in names
+    assert all(p["summary"]["grasps_found"] > 0 for p in box["plans"])
+    assert patch.get("best_gripper") == -1, "no gripper takes a patch of table"
+    check = call("check", "CheckCollision")
+    assert check["in_collision"] == [False, True], "25 cm above the box is free, 12 cm is in it"
+    readme = (ROOT / "README.md").read_text()
+    assert "examples/grpcurl_request.py propose" in readme and "examples/grpcurl_request.py check" in readme

@@ -169,6 +169,19 @@ async function main() {
     const q = reachable.grasps[0].grasp_joint_positions.map((v) => v.toFixed(2));
     console.log(`  best grasp: flipped ${reachable.grasps[0].flipped}, joints ${reachable.joint_names.join(",")} = ${q.join(",")}`);
   }
+
+  // Several grippers in one call (a tool changer): `grippers` instead of `gripper`. One network pass serves them
+  // all; reply.targets[0].plans holds each gripper's own grasps and summary, and best_gripper names the one to use.
+  const { gripper, ...rest } = proposeRequest("panda");
+  const many = await call("ProposeGrasps", {
+    ...rest,
+    grippers: ["panda", "panda_large", "robotiq_2f_140"].map((preset) => ({ preset })),
+  });
+  const answer = many.targets[0];
+  for (const plan of answer.plans) {
+    console.log(`  ${plan.gripper.name}: ${plan.summary.grasps_found} grasps, best score ${plan.summary.best_score.toFixed(2)}`);
+  }
+  console.log(`best gripper: ${answer.best_gripper_name} (index ${answer.best_gripper})`);
 }
 
 main()

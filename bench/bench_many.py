@@ -1,0 +1,121 @@
+"""Several grippers and several targets in one ProposeGrasps call against one question per call, side by side.
+
+Usage: python bench/bench_many.py [--points 20000] [--repeats 15] [--backend gacgn] [--out FILE]
+
+Starts `gacgn-server` on loopback and, interleaving the paths so that machine noise hits them alike, times
+over gRPC (the Python client, same scene and seed as bench/bench_service.py: the four objects of
+gacgn.data.synthetic.table_scene(seed=0), 20,000 points):
+
+  1 gripper          the Panda hand, target 0 (the 12 x 5 x 5 cm box) moved by dx -0.15 m, dy -0.15 m and 30 deg
+  3 grippers         Panda, double-size hand and Robotiq 2F-140 in one call (propose_many), the same target
+  3 calls            the same three as one call each (what a client paid before)
+  1 target           the Panda on target 0 with its move (the 1-gripper row)
+  4 targets          the Panda on all four objects in one call, each moved by the same planar move about its own centre
+  4 calls            the same four as one call each
+
+and prints p50 / p95 with the ratios the API's issue sets (3 grippers / 1 gripper, 4 targets / 1 target).
+It also prints, per target, what the shared network pass costs in grasps: grasps found and best score in
+the 4-target call against that target's own call (the learned backend gives each target its share of one
+input; see gacgn.planning.learned.LearnedGraspGenerator.generate_many). Writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+from gacgn_client import GraspPlannerClient
+
+from gacgn.core.files import write_text_atomic
+from gacgn.data import synthetic
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from bench_service import percentiles, planar_move, start_server  # noqa: E402
+
+GRIPPERS = ["panda", "panda_large", "robotiq_2f_140"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=15, help="timed calls per path")
+    parser.add_argument("--backend", default="gacgn")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/many.json"))
+    args = parser.parse_args(argv)
+
+    sc = synthetic.table_scene(seed=0, resolution=(200, 150))
+    keep = np.sort(np.random.default_rng(0).choice(len(sc.points_world), args.points, replace=False))
+    points = sc.points_camera[keep]
+    masks = [sc.mask(i)[keep] for i in range(len(sc.meshes))]
+    moves = [planar_move(m.centroid, -0.15, -0.15, 30) for m in sc.meshes]
+    common = dict(camera_pose=sc.T_world_camera, seed=0, backend=args.backend, max_grasps=20)
+
+    proc, port = start_server(args.backend)
+    try:
+        with GraspPlannerClient(f"127.0.0.1:{port}", timeout=300) as client:
+            paths = {
+                "1 gripper": lambda: client.propose_grasps(points, masks[0], moves[0], gripper="panda", **common),
+                "3 grippers": lambda: client.propose_many(points, [masks[0]], GRIPPERS, moves[0], **common),
+                "3 calls": lambda: [client.propose_grasps(points, masks[0], moves[0], gripper=g, **common) for g in GRIPPERS],
+                "4 targets": lambda: client.propose_many(points, masks, ["panda"], T_targets=moves, **common),
+                "4 calls": lambda: [client.propose_grasps(points, m, T, gripper="panda", **common) for m, T in zip(masks, moves, strict=True)],
+            }
+            for fn in paths.values():  # warm-up
+                fn()
+            times: dict[str, list[float]] = {name: [] for name in paths}
+            last: dict[str, object] = {}
+            for _ in range(args.repeats):
+                for name, fn in paths.items():
+                    t0 = time.perf_counter()
+                    last[name] = fn()
+                    times[name].append(time.perf_counter() - t0)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+    stats = {name: percentiles(t) for name, t in times.items()}
+    one = stats["1 gripper"]["p50_ms"]
+    ratios = {
+        "3_grippers_over_1": stats["3 grippers"]["p50_ms"] / one,
+        "3_calls_over_1": stats["3 calls"]["p50_ms"] / one,
+        "4_targets_over_1": stats["4 targets"]["p50_ms"] / one,
+        "4_calls_over_1": stats["4 calls"]["p50_ms"] / one,
+    }
+    many_targets, singles = last["4 targets"].targets, last["4 calls"]
+    per_target = [
+        {"target": i, "one_call_grasps": len(s), "one_call_best_score": float(s.scores.max()) if len(s) else 0.0,
+         "shared_grasps": t.plans[0].grasps_found, "shared_best_score": t.plans[0].best_score}
+        for i, (t, s) in enumerate(zip(many_targets, singles, strict=True))
+    ]
+    per_gripper = [{"gripper": p.gripper_name, "grasps": p.grasps_found, "best_score": p.best_score, "feasible": p.feasible}
+                   for p in last["3 grippers"].targets[0].plans]
+    result = {
+        "benchmark": "ProposeGrasps, several grippers / targets per call",
+        "backend": args.backend, "points": args.points, "repeats": args.repeats,
+        "paths": stats, "ratios_p50": ratios, "per_target": per_target, "per_gripper": per_gripper,
+        "best_gripper": last["3 grippers"].targets[0].best_gripper_name,
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+    }
+    print(f"ProposeGrasps over gRPC, backend {args.backend}, {args.points} points, {args.repeats} calls per path (interleaved)")
+    print(f"{'path':14s}{'p50 ms':>9s}{'p95 ms':>9s}{'x 1 gripper':>13s}")
+    for name, s in stats.items():
+        print(f"{name:14s}{s['p50_ms']:9.1f}{s['p95_ms']:9.1f}{s['p50_ms'] / one:13.2f}")
+    print(f"best gripper for target 0: {result['best_gripper']}; " + ", ".join(
+        f"{g['gripper']} {g['grasps']} grasps best {g['best_score']:.3f}" for g in per_gripper))
+    print(f"{'target':8s}{'own call: grasps':>18s}{'best':>7s}{'4-target call: grasps':>23s}{'best':>7s}")
+    for t in per_target:
+        print(f"{t['target']:<8d}{t['one_call_grasps']:18d}{t['one_call_best_score']:7.3f}{t['shared_grasps']:23d}{t['shared_best_score']:7.3f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out, json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
