@@ -1,12 +1,14 @@
-"""The README's picture: grasps the server's default backend and checker plan for two grippers on one scene.
+"""The README's picture: one scene answered for three grippers in one call, and the gripper that fits best.
 
 A scene of held-out objects (the library's test split) is settled in PyBullet and ray-cast from one
-camera; the cereal box is the target. The planner runs in-process with the default registry (the
-bundled GACGN model and collision checker), once for the Panda hand and once for the Robotiq 2F-140.
-Each panel shows the single-view cloud near the target (target orange, other objects blue, table grey) and the top grasps as gripper wireframes at
-their opening, drawn from the requested GripperSpec.
+camera; the cereal box is the target, to be moved 15 cm. The planner runs in-process with the default
+registry (the bundled GACGN model and collision checker) as the server answers a request with several
+grippers (gacgn.planning.planner.plan_many: one network pass, one scene encoding), for the Panda hand, the
+double-size hand and the Robotiq 2F-140; gacgn.planning.choice names the best gripper. Each panel shows the
+single-view cloud near the target (target orange, other objects blue, table grey) and the top grasps as
+gripper wireframes at their opening, drawn from the requested GripperSpec.
 
-Usage: python scripts/figure_grippers.py [--out docs/figures/grasps_two_grippers.png] [--seed 3]
+Usage: python scripts/figure_grippers.py [--out docs/figures/grasps_three_grippers.png] [--seed 3]
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from gacgn.data.objects import build_with_mass, library
 from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, render
 from gacgn.data.synthetic import look_at
 from gacgn.planning.backends import default_registry
-from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
+from gacgn.planning.choice import best_gripper, summarize
+from gacgn.planning.planner import PlanOptions, PlanTarget, Scene, plan_many
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -51,7 +54,7 @@ def draw_gripper(ax, gripper: GripperSpec, T_world_base: np.ndarray, opening: fl
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("docs/figures/grasps_two_grippers.png"))
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("docs/figures/grasps_three_grippers.png"))
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--grasps", type=int, default=4)
     args = parser.parse_args(argv)
@@ -74,14 +77,20 @@ def main(argv: list[str] | None = None) -> int:
     backend, checker = registry.default_backend, registry.default_checker
     T_target = np.eye(4)
     T_target[:3, 3] = (0.0, 0.15, 0.0)
-    fig = plt.figure(figsize=(11, 5.2))
-    summary = {"backend": backend, "collision_checker": checker, "objects": list(OBJECTS), "grippers": {}}
-    for k, name in enumerate(("panda", "robotiq_2f_140")):
-        gripper = PRESETS[name]
-        result = plan_grasps(scene, T_target, gripper, registry.backends[backend], registry.checkers[checker], PlanOptions(max_grasps=args.grasps))
+    names = ("panda", "panda_large", "robotiq_2f_140")
+    grippers = [PRESETS[n] for n in names]
+    many = plan_many(scene.points_world, scene.camera_position_world, [PlanTarget(scene.target_mask, T_target)], grippers,
+                     registry.backends[backend], registry.checkers[checker], PlanOptions(max_grasps=args.grasps))
+    summaries = [summarize(r) for r in many.plans[0]]
+    best = best_gripper(summaries)
+    fig = plt.figure(figsize=(15, 5.4))
+    summary = {"backend": backend, "collision_checker": checker, "objects": list(OBJECTS), "best_gripper": names[best] if best >= 0 else "",
+               "grippers": {}}
+    for k, (name, gripper, result) in enumerate(zip(names, grippers, many.plans[0], strict=True)):
         g = result.grasps
-        summary["grippers"][name] = {"grasps": len(g), "widths_m": [round(float(w), 3) for w in g.widths]}
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        summary["grippers"][name] = {"grasps": len(g), "best_score": round(summaries[k].best_score, 3),
+                                     "widths_m": [round(float(w), 3) for w in g.widths]}
+        ax = fig.add_subplot(1, 3, k + 1, projection="3d")
         centre = points[scene.target_mask].mean(axis=0)
         near = np.flatnonzero(np.abs(points - centre).max(axis=1) < HALF_VIEW)
         table, target = labels[near] == 0, scene.target_mask[near]
@@ -92,14 +101,17 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(len(g)):
             draw_gripper(ax, gripper, g.T_world_base[i], float(g.openings[i]), colours[i])
         widths = ", ".join(f"{100 * w:.1f}" for w in g.widths)
-        ax.set_title(f"{name}: max width {100 * gripper.max_width:.1f} cm\ngrasp widths (cm): {widths}", fontsize=9)
+        mark = " (best gripper)" if k == best else ""
+        ax.set_title(f"{name}{mark}: max width {100 * gripper.max_width:.1f} cm\n"
+                     f"best score {summaries[k].best_score:.2f}, grasp widths (cm): {widths}", fontsize=9)
         for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre, strict=True):
             setter(c - HALF_VIEW, c + HALF_VIEW)
         ax.view_init(elev=32, azim=-55)
         ax.set_box_aspect((1, 1, 1))
         ax.set_axis_off()
-    fig.suptitle(f"Same scene, same model ({backend} + {checker} checker), two grippers", fontsize=11)
-    fig.tight_layout()
+    fig.suptitle(f"One request, three grippers ({backend} + {checker} checker, one network pass): "
+                 f"best gripper {summary['best_gripper'] or 'none'}", fontsize=11)
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.93))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
     args.out.with_suffix(".json").write_text(json.dumps(summary, indent=2))
