@@ -635,12 +635,15 @@ def plan_many(
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
 
+    def one(row: int, j: int) -> PlanResult:
+        i = live[row]
+        goal_model, target_hits_goal = goals.get(i, (None, False))
+        return _plan_one(scenes[i], T_targets[i], grippers[j], cands[row][j], SceneModels(start_model, goal_model), target_hits_goal,
+                         check_goal and goal_is_start[i], options, robot)
+
     plans: list[list[PlanResult]] = [[] for _ in targets]
     for row, i in enumerate(live):
-        goal_model, target_hits_goal = goals.get(i, (None, False))
-        models = SceneModels(start_model, goal_model)
-        plans[i] = [_plan_one(scenes[i], T_targets[i], g, cands[row][j], models, target_hits_goal, check_goal and goal_is_start[i],
-                              options, robot) for j, g in enumerate(grippers)]
+        plans[i] = [one(row, j) for j in range(len(grippers))]
     return ManyPlans(plans, errors, timings)
 
 
