@@ -16,8 +16,10 @@ from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import PRESETS
-from gacgn.planning.backends import Registry, default_registry
+from gacgn.nets.weights import ModelIntegrityError
+from gacgn.planning.backends import MissingModel, Registry, default_registry
 from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
 from gacgn_server.config import ServerConfig, parse_args
 from gacgn_server.servicer import GraspPlannerServicer
@@ -67,15 +69,16 @@ def create_server(config: ServerConfig, registry: Registry | None = None, ready:
     caller does that via `mark_ready`.
     """
     if registry is None:
-        registry = default_registry(config.backend, config.collision_checker, config.weights)
+        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback)
     servicer = GraspPlannerServicer(registry, config)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="gacgn-rpc"),
         options=[
             ("grpc.max_receive_message_length", config.max_message_bytes),
             ("grpc.max_send_message_length", config.max_message_bytes),
+            ("grpc.so_reuseport", 0),  # a second server on a taken port fails to bind instead of sharing it
         ],
-        maximum_concurrent_rpcs=None,
+        maximum_concurrent_rpcs=config.max_concurrent_calls,
     )
     pb_grpc.add_GraspPlannerServiceServicer_to_server(servicer, server)
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
@@ -108,7 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point `gacgn-server`."""
     config = parse_args(argv)
     logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    running = create_server(config, ready=False)
+    try:
+        running = create_server(config, ready=False)
+    except (MissingModel, ModelIntegrityError, InvalidInput, RuntimeError) as e:
+        log.error("not starting: %s", e)
+        return 2
     registry = running.servicer.registry
     log.info("listening on %s:%d (backend=%s, checker=%s)", config.host, running.port, registry.default_backend, registry.default_checker)
     stopped = threading.Event()

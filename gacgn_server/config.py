@@ -31,6 +31,12 @@ class ServerConfig:
     """Most grippers per ProposeGrasps (ProposeGraspsRequest.grippers)."""
     max_targets: int = 16
     """Most targets per ProposeGrasps (ProposeGraspsRequest.targets)."""
+    max_concurrent_calls: int = 16
+    """Most calls in flight (running on the workers or queued for one, health and reflection included); one
+    more is refused at once with RESOURCE_EXHAUSTED instead of queueing without bound."""
+    max_call_s: float = 0.0
+    """Server-side time budget of a planner call, seconds: it stops with DEADLINE_EXCEEDED once the budget or the
+    client's own deadline, whichever is sooner, has passed; 0: the client's deadline only."""
     backend: str = ""
     """Default planner backend; empty: `gacgn` when its weights are found, else `geometric`."""
     collision_checker: str = ""
@@ -43,6 +49,9 @@ class ServerConfig:
     """Python logging level."""
     warmup: bool = True
     """Run one request per backend before reporting SERVING."""
+    allow_fallback: bool = False
+    """Serve without a default model whose weights are missing (the geometric backend, the point-cloud checker)
+    instead of refusing to start."""
 
     @property
     def max_message_bytes(self) -> int:
@@ -72,6 +81,8 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("max_grasps", "most grasps per ProposeGrasps"),
         ("max_grippers", "most grippers per ProposeGrasps"),
         ("max_targets", "most targets per ProposeGrasps"),
+        ("max_concurrent_calls", "most calls in flight; more get RESOURCE_EXHAUSTED"),
+        ("max_call_s", "server-side time budget per planner call in seconds (0 = the client's deadline only)"),
         ("backend", "default planner backend"),
         ("collision_checker", "default collision checker"),
         ("weights", "folder of model weights (default: bundled)"),
@@ -91,6 +102,12 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         action="store_false",
         default=_env_default("warmup", True),
         help=f"skip the warm-up request (env {ENV_PREFIX}WARMUP=0)",
+    )
+    parser.add_argument(
+        "--allow-fallback",
+        action="store_true",
+        default=_env_default("allow_fallback", False),
+        help=f"serve without a default model whose weights are missing instead of refusing to start (env {ENV_PREFIX}ALLOW_FALLBACK=1)",
     )
     args = parser.parse_args(argv)
     return ServerConfig(**vars(args))

@@ -15,6 +15,8 @@ from gacgn_client.errors import FIELD_KEY, REASON_KEY, REQUEST_ID_KEY, FieldErro
 from google.protobuf import any_pb2
 from google.rpc import code_pb2, error_details_pb2, status_pb2
 
+from gacgn.core.deadline import DEADLINE_EXCEEDED, Stopped
+
 DOMAIN = "gacgn.v1"
 
 
@@ -33,11 +35,15 @@ STATUS_CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
     (FieldError, grpc.StatusCode.INVALID_ARGUMENT),  # the codec's CodecError and the library's InvalidInput
     (NotReady, grpc.StatusCode.UNAVAILABLE),
 )
-"""Error class -> status code, the first match wins (subclasses first); anything else is INTERNAL."""
+"""Error class -> status code, the first match wins (subclasses first); gacgn.core.deadline.Stopped maps to
+DEADLINE_EXCEEDED or CANCELLED by its reason; anything else is INTERNAL."""
 
 
 def status_for(error: Exception, request_id: str) -> grpc.Status | None:
     """The status a failed call answers with, or None for an error not in STATUS_CODES (a bug: INTERNAL)."""
+    if isinstance(error, Stopped):
+        code = grpc.StatusCode.DEADLINE_EXCEEDED if error.reason == DEADLINE_EXCEEDED else grpc.StatusCode.CANCELLED
+        return build_status(code, str(error), error.reason, request_id)
     for cls, code in STATUS_CODES:
         if isinstance(error, cls):
             if isinstance(error, FieldError):
@@ -58,6 +64,8 @@ _CODES = {
     grpc.StatusCode.RESOURCE_EXHAUSTED: code_pb2.RESOURCE_EXHAUSTED,
     grpc.StatusCode.UNAVAILABLE: code_pb2.UNAVAILABLE,
     grpc.StatusCode.INTERNAL: code_pb2.INTERNAL,
+    grpc.StatusCode.DEADLINE_EXCEEDED: code_pb2.DEADLINE_EXCEEDED,
+    grpc.StatusCode.CANCELLED: code_pb2.CANCELLED,
 }
 
 

@@ -15,6 +15,7 @@ from gacgn_client.pb import grasp_planner_pb2 as pb
 from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 
 import gacgn
+from gacgn.core.deadline import Deadline
 from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import PRESETS
 from gacgn.planning.backends import Registry
@@ -51,6 +52,14 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
         self.registry = registry
         self.config = config
         self.ready = threading.Event()
+
+    def deadline(self, context: grpc.ServicerContext) -> Deadline:
+        """The call's Deadline: the client's deadline or the server's budget (max_call_s), whichever is sooner, and
+        the client's cancellation."""
+        remaining = context.time_remaining()
+        budget = self.config.max_call_s or None
+        limits = [t for t in (remaining, budget) if t is not None]
+        return Deadline.within(min(limits) if limits else None, lambda: not context.is_active())
 
     def _call(self, method: str, context: grpc.ServicerContext, body: Callable[[str], Response]) -> Response:
         request_id = uuid.uuid4().hex[:16]
@@ -90,7 +99,7 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
             checker = self.registry.checker(call.collision_checker, "options.collision_checker") if checks else None
             decode_ms = 1e3 * (time.perf_counter() - t0)
             many = plan_many(call.points_world, call.camera_position_world, call.targets, call.grippers, generator, checker,
-                             call.options, call.robot)
+                             call.options, call.robot, self.deadline(context))
             t0 = time.perf_counter()
             response = convert.encode_propose(many, call, generator.name, checker.name if checker else "", request_id,
                                               {"decode": decode_ms, **many.timings_ms})
@@ -102,10 +111,13 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
     def CheckCollision(self, request: pb.CheckCollisionRequest, context: grpc.ServicerContext) -> pb.CheckCollisionResponse:
         def body(request_id: str) -> pb.CheckCollisionResponse:
             t0 = time.perf_counter()
+            deadline = self.deadline(context)
             call = convert.decode_check(request, self.config)
             checker = self.registry.checker(call.collision_checker, "collision_checker")
             t1 = time.perf_counter()
+            deadline.check("encode_scene")
             model = checker.encode(call.points_world, call.camera_position_world)
+            deadline.check("check")
             t2 = time.perf_counter()
             result = model.check(call.T_world_base, call.gripper, call.opening)
             t3 = time.perf_counter()

@@ -8,6 +8,7 @@ meaning (rigid transforms, masks over points) is checked by the library.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -78,7 +79,7 @@ def decode_tensor(
             want = "(" + ", ".join("N" if e is None else str(e) for e in shape) + ")"
             raise CodecError(field, f"shape {tuple(dims)} does not match {want}", "BAD_SHAPE")
     wire = _TO_NUMPY[tensor.dtype]
-    count = int(np.prod(dims, dtype=np.int64)) if dims else 1
+    count = math.prod(int(d) for d in dims)  # Python ints: a shape whose product overflows int64 is just too large
     expected = count * wire.itemsize
     if len(tensor.data) != expected:
         raise CodecError(

@@ -45,12 +45,20 @@ OCCUPANCY_WEIGHTS = "gacgn_occupancy"
 """Weights file stem of the learned collision checker `occupancy`."""
 
 
-def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "") -> Registry:
+class MissingModel(RuntimeError):
+    """A model the registry was told to serve (or the default one) has no weights file."""
+
+
+def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True) -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
     backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
     weights are found, else `pointcloud`. weights_dir: where to look for
-    the learned models' weights (default: those bundled in the package).
+    the learned models' weights (default: those bundled in the package). Every weights file found is checked
+    against its pinned sha256 (gacgn.nets.weights.verified_weights: ModelIntegrityError on a mismatch). With
+    allow_fallback False (the server's default), a weights_dir that does not exist, or a default backend or
+    checker whose weights are missing, raises MissingModel naming the file instead of falling back to the
+    geometric backend or the point-cloud checker.
     """
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.learned import LearnedGraspGenerator
@@ -59,6 +67,16 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     pointcloud = PointCloudCollisionChecker()
     backends: dict[str, GraspGenerator] = {geometric.name: geometric}
     folder = pathlib.Path(weights_dir) if weights_dir else None
+    if folder is not None and not folder.is_dir() and not allow_fallback:
+        raise MissingModel(f"weights folder {folder} does not exist")
+    if not allow_fallback:
+        from gacgn.nets.weights import WEIGHTS_DIR
+
+        wanted = [LEARNED_BACKENDS.get(backend or "gacgn"), OCCUPANCY_WEIGHTS if checker in ("", "occupancy") else None]
+        for stem in filter(None, wanted):
+            path = (folder or WEIGHTS_DIR) / f"{stem}.pt"
+            if not path.exists():
+                raise MissingModel(f"{path} not found (the server serves it by default; --allow-fallback serves without it)")
     for name, stem in LEARNED_BACKENDS.items():
         path = bundled_weights(stem, folder)
         if path is not None:

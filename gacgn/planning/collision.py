@@ -77,6 +77,19 @@ class CollisionChecker(Protocol):
         ...
 
 
+class EmptyScene:
+    """A scene with no points (the target was the whole cloud, or every point was ignored): nothing to hit, so every
+    pose and every moved body is free, score 0. What every checker answers for it (the occupancy network cannot
+    encode an empty cloud; the point-cloud test finds no point inside)."""
+
+    def check(self, T_world_base: np.ndarray, gripper: GripperSpec, opening: np.ndarray | float) -> CollisionResult:
+        K = len(np.asarray(T_world_base).reshape(-1, 4, 4))
+        return CollisionResult(in_collision=np.zeros(K, dtype=bool), score=np.zeros(K, dtype=np.float32))
+
+    def points_in_collision(self, points_world: np.ndarray) -> tuple[bool, float]:
+        return False, 0.0
+
+
 class PointCloudScene:
     """Observed points in a KD-tree, tested against the gripper's boxes."""
 

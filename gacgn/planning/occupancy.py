@@ -24,7 +24,7 @@ import torch
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
-from gacgn.planning.collision import BOX_SIDES, CollisionResult, PointCloudScene
+from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
 
 
 @functools.lru_cache(maxsize=64)
@@ -190,5 +190,8 @@ class OccupancyCollisionChecker:
         digest = sha256_of(self.weights)
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
-    def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> OccupancyScene:
+    def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> OccupancyScene | EmptyScene:
+        """The encoded scene of an (M, 3) world-frame cloud; an EmptyScene (everything free) for M = 0."""
+        if len(points_world) == 0:
+            return EmptyScene()
         return OccupancyScene(self, points_world, camera_position_world)

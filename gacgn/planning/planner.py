@@ -31,6 +31,7 @@ from typing import Protocol
 
 import numpy as np
 
+from gacgn.core.deadline import NO_DEADLINE, Deadline
 from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import CONTACT_FRACTIONS, GripperSpec
 from gacgn.core.pointcloud import check_mask, check_points, kdtree
@@ -385,13 +386,14 @@ def _approach_blocked(model: SceneCollisionModel, T_world_base: np.ndarray, grip
 def first_free_insertion(
     T_world_tcp: np.ndarray, T_world_base: np.ndarray, T_world_base_goal: np.ndarray, depths: np.ndarray, openings: np.ndarray,
     T_target: np.ndarray, gripper: GripperSpec, models: SceneModels, robot: Robot | None = None,
-    options: PlanOptions = PlanOptions(),
+    options: PlanOptions = PlanOptions(), deadline: Deadline = NO_DEADLINE,
 ) -> Insertion:
     """Check M candidates (grasp poses T_world_tcp, their base poses at the first insertion at start and goal
     (M, 4, 4) as pose_grasps gives them; depths and openings (M,) m) at each insertion of CONTACT_FRACTIONS in
     turn; each keeps the first one the robot (if any) reaches and that is free at start and goal (and, with
     options.approach_distance, along its approach at both). Reach comes first, so the collision checks spend no
-    time on grasps the arm cannot execute. The inputs are not changed."""
+    time on grasps the arm cannot execute. The inputs are not changed. deadline is checked before each insertion
+    (raises gacgn.core.deadline.Stopped)."""
     M = len(T_world_tcp)
     J = robot.arm.dof if robot is not None else 0
     T_world_base, T_world_base_goal = T_world_base.copy(), T_world_base_goal.copy()
@@ -404,6 +406,7 @@ def first_free_insertion(
     # 5: approach collision
     reach_ms = 0.0
     for fraction in CONTACT_FRACTIONS if M else ():
+        deadline.check("collision")
         rows = np.flatnonzero(pending)
         if fraction != CONTACT_FRACTIONS[0]:
             T_world_base[rows] = base_poses(T_world_tcp[rows], gripper, depths[rows], fraction)
@@ -443,7 +446,7 @@ def first_free_insertion(
 
 
 def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels,
-                options: PlanOptions, robot: Robot | None = None) -> Selection:
+                options: PlanOptions, robot: Robot | None = None, deadline: Deadline = NO_DEADLINE) -> Selection:
     """Walk the ranked candidates in batches (collision_batch, doubling), dropping near-duplicates of those kept and
     checking the rest (first_free_insertion: reach, then collisions), until max_grasps are kept or the candidates
     run out. Only kept grasps (reachable and free) suppress their neighbours, so a grasp the arm cannot execute
@@ -468,7 +471,7 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
         idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(idx)
         checked = first_free_insertion(posed.T_world_tcp[idx], posed.T_world_base[idx], posed.T_world_base_goal[idx],
-                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot, options)
+                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot, options, deadline)
         T_world_base[idx], T_world_base_goal[idx] = checked.T_world_base, checked.T_world_base_goal
         start_score[idx], goal_score[idx] = checked.start_score, checked.goal_score
         flipped[idx], q_grasp[idx], q_goal[idx] = checked.flipped, checked.q_grasp, checked.q_goal
@@ -534,7 +537,8 @@ def _validate(grippers: list[GripperSpec], options: PlanOptions) -> None:
 
 
 def _plan_one(scene: Scene, T_target: np.ndarray, gripper: GripperSpec, cands: GraspCandidates, models: SceneModels,
-              target_hits_goal: bool, goal_is_start: bool, options: PlanOptions, robot: Robot | None) -> PlanResult:
+              target_hits_goal: bool, goal_is_start: bool, options: PlanOptions, robot: Robot | None,
+              deadline: Deadline = NO_DEADLINE) -> PlanResult:
     """The pipeline after the candidates, for one target and gripper: filter, rank, pose, select_free. models: the
     encoded scenes (None where that check is off); goal_is_start: the goal is checked by the start check (no move)."""
     timings: dict[str, float] = {}
@@ -552,7 +556,7 @@ def _plan_one(scene: Scene, T_target: np.ndarray, gripper: GripperSpec, cands: G
     timings["filter"] = 1e3 * (time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    selection = select_free(cands, posed, T_target, gripper, models, options, robot)
+    selection = select_free(cands, posed, T_target, gripper, models, options, robot, deadline)
     for stage, count in selection.rejected.items():
         rejected[stage] += count
     if robot is not None:
@@ -591,6 +595,7 @@ def plan_many(
     checker: CollisionChecker | None,
     options: PlanOptions = PlanOptions(),
     robot: Robot | None = None,
+    deadline: Deadline = NO_DEADLINE,
 ) -> ManyPlans:
     """Plan grasps for several targets of one scene (points_world (N, 3) m and the camera position (3,), world
     frame) and several grippers at once: the backend runs once for all of them (generate_many), the start scene
@@ -601,7 +606,8 @@ def plan_many(
     naming targets[t].mask) and no plans; the others are answered.
 
     Raises InvalidInput for a non-rigid T_target, an invalid gripper or options (naming targets[t] / grippers[g]
-    when there are several).
+    when there are several); gacgn.core.deadline.Stopped when `deadline` fires (checked before the candidates,
+    after them, before each pair and inside each collision walk).
     """
     single = len(targets) == 1
     T_targets = [check_rigid(t.T_target, "target_transform" if single else f"targets[{i}].target_transform") for i, t in enumerate(targets)]
@@ -625,6 +631,7 @@ def plan_many(
         start_future = pool.submit(checker.encode, points_world, camera_position_world) if check_start and live else None
         goal_futures = {i: pool.submit(_encode_goal, scenes[i], T_targets[i], checker, options)
                         for i in live if check_goal and not goal_is_start[i]}
+        deadline.check("candidates")
         t0 = time.perf_counter()
         cands = generate_many(generator, [scenes[i] for i in live], grippers, options.seed) if live else []
         timings["candidates"] = 1e3 * (time.perf_counter() - t0)
@@ -636,10 +643,11 @@ def plan_many(
         pool.shutdown(wait=False, cancel_futures=True)
 
     def one(row: int, j: int) -> PlanResult:
+        deadline.check("filter")
         i = live[row]
         goal_model, target_hits_goal = goals.get(i, (None, False))
         return _plan_one(scenes[i], T_targets[i], grippers[j], cands[row][j], SceneModels(start_model, goal_model), target_hits_goal,
-                         check_goal and goal_is_start[i], options, robot)
+                         check_goal and goal_is_start[i], options, robot, deadline)
 
     plans: list[list[PlanResult]] = [[] for _ in targets]
     for row, i in enumerate(live):
@@ -655,6 +663,7 @@ def plan_grasps(
     checker: CollisionChecker | None,
     options: PlanOptions = PlanOptions(),
     robot: Robot | None = None,
+    deadline: Deadline = NO_DEADLINE,
 ) -> PlanResult:
     """Plan grasps of scene's target for `gripper`, feasible at the start and after T_target (4, 4, world); with a
     robot, only grasps its arm can execute (gacgn.planning.reach), each with its joint positions at grasp and goal.
@@ -663,7 +672,7 @@ def plan_grasps(
     Raises InvalidInput for a non-rigid T_target, an invalid gripper or a target mask that selects nothing.
     """
     many = plan_many(scene.points_world, scene.camera_position_world, [PlanTarget(scene.target_mask, T_target)], [gripper],
-                     generator, checker, options, robot)
+                     generator, checker, options, robot, deadline)
     if many.errors[0] is not None:
         raise many.errors[0]
     result = many.plans[0][0]

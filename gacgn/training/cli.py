@@ -26,7 +26,7 @@ from gacgn.core.files import copy_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.nets.grasp_network import NetworkConfig, parameter_count
 from gacgn.nets.occupancy_network import OccupancyConfig
-from gacgn.nets.weights import WEIGHTS_DIR, sha256_of
+from gacgn.nets.weights import WEIGHTS_DIR, pin_checksum, sha256_of
 from gacgn.training.grasp import TrainConfig, train
 from gacgn.training.occupancy import OccupancyTrainConfig
 
@@ -107,6 +107,7 @@ def _bundle(args: argparse.Namespace, argv: list[str] | None) -> tuple[pathlib.P
     WEIGHTS_DIR.mkdir(exist_ok=True)
     target = WEIGHTS_DIR / f"{args.bundle}.pt"
     copy_atomic(args.out / "weights.pt", target)
+    pin_checksum(target)
     return target, "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
 
 
