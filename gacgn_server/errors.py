@@ -16,6 +16,7 @@ from google.protobuf import any_pb2
 from google.rpc import code_pb2, error_details_pb2, status_pb2
 
 from gacgn.core.deadline import DEADLINE_EXCEEDED, Stopped
+from gacgn.core.errors import CostExceeded
 
 DOMAIN = "gacgn.v1"
 
@@ -32,6 +33,7 @@ class NotReady(Exception):
 
 STATUS_CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
     (LimitExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (CostExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),  # before FieldError: it is an InvalidInput too
     (FieldError, grpc.StatusCode.INVALID_ARGUMENT),  # the codec's CodecError and the library's InvalidInput
     (NotReady, grpc.StatusCode.UNAVAILABLE),
 )

@@ -17,8 +17,10 @@ from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 import gacgn
 from gacgn.core.deadline import Deadline
 from gacgn.core.errors import InvalidInput
+from gacgn.core.gripper_mesh import MAX_FACES, MAX_VERTICES
 from gacgn.core.grippers import PRESETS
 from gacgn.planning.backends import Registry
+from gacgn.planning.occupancy import MAX_QUERY_POINTS_PER_CALL, MAX_QUERY_POINTS_PER_POSE
 from gacgn.planning.planner import plan_many
 from gacgn_server import convert
 from gacgn_server.config import ServerConfig
@@ -114,6 +116,8 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
             deadline = self.deadline(context)
             call = convert.decode_check(request, self.config)
             checker = self.registry.checker(call.collision_checker, "collision_checker")
+            if hasattr(checker, "check_cost"):
+                checker.check_cost(call.gripper, len(call.T_world_base))
             t1 = time.perf_counter()
             deadline.check("encode_scene")
             model = checker.encode(call.points_world, call.camera_position_world)
@@ -153,6 +157,10 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
                     max_message_bytes=self.config.max_message_bytes,
                     max_grippers=self.config.max_grippers,
                     max_targets=self.config.max_targets,
+                    max_query_points_per_pose=MAX_QUERY_POINTS_PER_POSE,
+                    max_query_points_per_call=MAX_QUERY_POINTS_PER_CALL,
+                    max_mesh_vertices=MAX_VERTICES,
+                    max_mesh_triangles=MAX_FACES,
                 ),
             )
 

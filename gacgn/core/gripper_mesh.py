@@ -17,12 +17,14 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from gacgn.core.errors import InvalidInput
+from gacgn.core.errors import CostExceeded, InvalidInput
 
 MAX_FACES = 20_000
 """Most triangles a body mesh may have (the inside tests' cost grows with it)."""
 MAX_EXTENT = 2.0
 """Largest |coordinate| (m) of a vertex in the base frame."""
+MAX_VERTICES = 3 * MAX_FACES
+"""Most vertices a body mesh may have (a closed mesh of MAX_FACES triangles needs about half as many)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,6 +45,8 @@ class BodyMesh:
             raise InvalidInput(f"{field}.vertices", f"need at least 4 vertices of 3 values, got shape {v.shape}", "BAD_SHAPE")
         if not np.isfinite(v).all():
             raise InvalidInput(f"{field}.vertices", "must be finite", "NON_FINITE")
+        if len(v) > MAX_VERTICES:
+            raise CostExceeded(f"{field}.vertices", f"{len(v)} vertices is more than the {MAX_VERTICES} allowed", "TOO_MANY_VERTICES")
         if np.abs(v).max() > MAX_EXTENT:
             raise InvalidInput(f"{field}.vertices", f"a vertex lies {np.abs(v).max():.3f} m from the base (> {MAX_EXTENT} m): metres?", "SIZE_TOO_LARGE")
         if f.ndim != 2 or f.shape[1] != 3 or len(f) < 4:

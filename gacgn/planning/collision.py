@@ -18,14 +18,25 @@ from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import kdtree
 
 
+MAX_CELLS_PER_BOX = 64
+"""Most cells box_cells splits one box into: a box far thinner than it is long (a 1 um finger) gets longer cells
+instead of millions of queries (the count stays exact, each query lists more points)."""
+
+
 def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Split boxes (B, 2, 3) = [min, max] x xyz (m) into a grid of cells at most max_aspect times the
-    box's shortest side long: (box index, box min, box max, cell min, cell max) per cell, each (3,). The
-    cells tile their box, so half-open cells [min, max) give each point of the box to exactly one cell."""
+    box's shortest side long (longer where that would make more than MAX_CELLS_PER_BOX cells): (box index,
+    box min, box max, cell min, cell max) per cell, each (3,). The cells tile their box, so half-open cells
+    [min, max) give each point of the box to exactly one cell."""
     out = []
     for b, (lo, hi) in enumerate(np.asarray(boxes, dtype=np.float64)):
         size = hi - lo
-        n = np.maximum(1, np.ceil(size / (max_aspect * max(float(size.min()), 1e-6)) - 1e-9)).astype(int)
+        aspect = max_aspect
+        while True:
+            n = np.maximum(1, np.ceil(size / (aspect * max(float(size.min()), 1e-6)) - 1e-9)).astype(int)
+            if int(np.prod(n)) <= MAX_CELLS_PER_BOX:
+                break
+            aspect *= 2.0
         step = size / n
         for ijk in np.ndindex(*n):
             index = np.asarray(ijk)
@@ -74,6 +85,11 @@ class CollisionChecker(Protocol):
 
     def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> SceneCollisionModel:
         """Encode an (M, 3) world-frame cloud seen from camera_position_world (3,)."""
+        ...
+
+    def check_cost(self, gripper: GripperSpec, poses: int, field: str = "gripper") -> None:
+        """Raise gacgn.core.errors.CostExceeded (naming `field`, or "poses") when checking `poses` poses of this
+        gripper would exceed the checker's bounds; called before any work starts."""
         ...
 
 
@@ -247,3 +263,6 @@ class PointCloudCollisionChecker:
 
     def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> PointCloudScene:
         return PointCloudScene(points_world, self.min_points, self.score_points)
+
+    def check_cost(self, gripper: GripperSpec, poses: int, field: str = "gripper") -> None:
+        """No bound beyond the server's pose limit: a box's queries are at most MAX_CELLS_PER_BOX whatever its shape."""

@@ -21,10 +21,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
+
+
+MAX_QUERY_POINTS_PER_POSE = 20_000
+"""Most occupancy query points one gripper pose may need (the presets need 600-816 at the default spacing)."""
+MAX_QUERY_POINTS_PER_CALL = 40_000_000
+"""Most query points one CheckCollision call may ask to decode (poses x points per pose; about 4 s here)."""
+DECODE_CHUNK_POINTS = 1_000_000
+"""Query points decoded per network call: poses are taken in chunks so that memory stays bounded."""
 
 
 @functools.lru_cache(maxsize=64)
@@ -131,7 +140,11 @@ class OccupancyScene:
         offsets = (T[todo, :3, 3] @ A + b).astype(np.float32)
         q, side = gripper_query_template(gripper, self.checker.spacing)
         half_shift = (0.5 * (openings[todo] - gripper.max_width)).astype(np.float32)
-        score[todo] = self._max_occupancy(q.astype(np.float32), side.astype(np.float32), half_shift, rotations, offsets)
+        chunk = max(1, DECODE_CHUNK_POINTS // max(1, len(q)))
+        for start in range(0, len(todo), chunk):
+            part = slice(start, start + chunk)
+            score[todo[part]] = self._max_occupancy(q.astype(np.float32), side.astype(np.float32), half_shift[part], rotations[part],
+                                                    offsets[part])
         return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
 
     def _max_occupancy(
@@ -189,6 +202,22 @@ class OccupancyCollisionChecker:
             self.threshold = stored
         digest = sha256_of(self.weights)
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
+
+    def query_points_per_pose(self, gripper: GripperSpec) -> int:
+        """Query points the network decodes at most per pose of this gripper (gripper_query_template)."""
+        return len(gripper_query_template(gripper, self.spacing)[0])
+
+    def check_cost(self, gripper: GripperSpec, poses: int, field: str = "gripper") -> None:
+        """CostExceeded when one pose needs more than MAX_QUERY_POINTS_PER_POSE query points (`field`: the gripper is
+        far larger than a hand at this spacing), or `poses` poses more than MAX_QUERY_POINTS_PER_CALL ("poses")."""
+        q = self.query_points_per_pose(gripper)
+        if q > MAX_QUERY_POINTS_PER_POSE:
+            raise CostExceeded(field, f"this gripper needs {q} occupancy query points per pose at {self.spacing} m spacing, more "
+                                      f"than the {MAX_QUERY_POINTS_PER_POSE} allowed (its boxes or body mesh are too large)",
+                               "TOO_MANY_QUERY_POINTS")
+        if poses * q > MAX_QUERY_POINTS_PER_CALL:
+            raise CostExceeded("poses", f"{poses} poses x {q} query points is more than the {MAX_QUERY_POINTS_PER_CALL} allowed "
+                                        "per call; send fewer poses per call", "TOO_MANY_QUERY_POINTS")
 
     def encode(self, points_world: np.ndarray, camera_position_world: np.ndarray) -> OccupancyScene | EmptyScene:
         """The encoded scene of an (M, 3) world-frame cloud; an EmptyScene (everything free) for M = 0."""

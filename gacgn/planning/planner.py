@@ -524,9 +524,14 @@ def generate_many(generator: GraspGenerator, scenes: list[Scene], grippers: list
     return [[generator.generate(scene, g, np.random.default_rng(seed)) for g in grippers] for scene in scenes]
 
 
-def _validate(grippers: list[GripperSpec], options: PlanOptions) -> None:
+def _validate(grippers: list[GripperSpec], options: PlanOptions, checker: CollisionChecker | None) -> None:
+    """Every gripper valid and within the checker's cost bounds (CostExceeded), the options in range."""
     for i, gripper in enumerate(grippers):
-        gripper.validate("gripper" if len(grippers) == 1 else f"grippers[{i}]")
+        field = "gripper" if len(grippers) == 1 else f"grippers[{i}]"
+        gripper.validate(field)
+        check_cost = getattr(checker, "check_cost", None)  # a checker of the user's own may have no bounds
+        if check_cost is not None and (options.check_start or options.check_goal):
+            check_cost(gripper, 1, field)
     if options.max_grasps < 1:
         raise InvalidInput("options.max_grasps", f"must be >= 1, got {options.max_grasps}", "INVALID_VALUE")
     if not 0.0 <= options.approach_distance <= MAX_APPROACH_DISTANCE:
@@ -611,7 +616,7 @@ def plan_many(
     """
     single = len(targets) == 1
     T_targets = [check_rigid(t.T_target, "target_transform" if single else f"targets[{i}].target_transform") for i, t in enumerate(targets)]
-    _validate(grippers, options)
+    _validate(grippers, options, checker)
     errors: list[InvalidInput | None] = [
         None if t.mask.any() else InvalidInput("target_mask" if single else f"targets[{i}].mask", "selects no points", "EMPTY_MASK")
         for i, t in enumerate(targets)

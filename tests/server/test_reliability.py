@@ -179,3 +179,61 @@ def test_a_mask_shape_whose_size_overflows_is_a_clear_error(running_server):
     err = call_error(running_server, "ProposeGrasps", request)
     assert_error(err, INVALID, "target_mask", "BYTE_LENGTH_MISMATCH")
     assert str(2**124) in err.details(), "the bytes the shape needs, not an overflowed count"
+
+
+def test_a_huge_gripper_is_refused_before_any_work(running_server, client):
+    """A 2 m palm would need 2.46 M occupancy query points per pose: RESOURCE_EXHAUSTED naming the gripper and the bound."""
+    from gacgn_client.pb import grasp_planner_pb2 as pb
+
+    from tests.server.test_errors import assert_error, call_error, propose_request
+
+    spec = pb.GripperSpec(**{**PRESETS["panda"].as_dict(), "name": "huge", "palm_width": 2.0, "palm_depth": 2.0, "palm_height": 2.0})
+    err = call_error(running_server, "ProposeGrasps", propose_request(gripper=pb.Gripper(spec=spec)))
+    assert_error(err, grpc.StatusCode.RESOURCE_EXHAUSTED, "gripper", "TOO_MANY_QUERY_POINTS")
+    assert "20000" in err.details()
+    limits = client.server_info().limits
+    assert limits.max_query_points_per_pose == 20_000 and limits.max_query_points_per_call > 0 and limits.max_mesh_vertices > 0
+
+
+def test_a_thin_finger_costs_what_a_normal_one_does(client, table_scene):
+    """A 1 um finger used to mean millions of point-cloud cells per box; now a box has at most MAX_CELLS_PER_BOX."""
+    from gacgn.planning.collision import MAX_CELLS_PER_BOX, box_cells
+
+    thin = {**PRESETS["panda"].as_dict(), "name": "thin", "finger_thickness": 1e-6}
+    assert len(box_cells(dataclasses.replace(PRESETS["panda"], finger_thickness=1e-6).boxes(0.08))) <= 3 * MAX_CELLS_PER_BOX
+    poses = np.repeat(np.eye(4)[None], 50, axis=0)
+    poses[:, :3, 3] = table_scene.points_world[table_scene.mask(0)][:50]
+    t0 = time.perf_counter()
+    check = client.check_collision(table_scene.points_world, poses, thin, collision_checker="pointcloud", points_in_world=True,
+                                   camera_pose=table_scene.T_world_camera)
+    assert len(check.in_collision) == 50 and time.perf_counter() - t0 < 30
+
+
+def test_too_many_query_points_in_one_check(eval_server):
+    """4,000 poses of a 60 cm gripper (12,500 query points each) under the default limits: 5e7 points, over the bound."""
+    from gacgn_client import codec
+    from gacgn_client.pb import grasp_planner_pb2 as pb
+
+    from tests.server.test_errors import assert_error, call_error, check_request
+
+    request = check_request(np.repeat(np.eye(4)[None], 3, axis=0))
+    spec = pb.GripperSpec(**{**PRESETS["panda"].as_dict(), "name": "big", "palm_width": 0.6, "palm_depth": 0.3, "palm_height": 0.2})
+    request.gripper.CopyFrom(pb.Gripper(spec=spec))
+    request.poses.CopyFrom(codec.encode_tensor(np.repeat(np.eye(4)[None], 4000, axis=0)))
+    err = call_error(eval_server, "CheckCollision", request)
+    assert_error(err, grpc.StatusCode.RESOURCE_EXHAUSTED, "poses", "TOO_MANY_QUERY_POINTS")
+
+
+def test_a_mesh_with_too_many_vertices(running_server):
+    import trimesh
+    from gacgn_client import codec
+    from gacgn_client.pb import grasp_planner_pb2 as pb
+
+    from gacgn.core.gripper_mesh import MAX_VERTICES
+    from tests.server.test_errors import assert_error, call_error, propose_request
+
+    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    vertices = np.concatenate([box.vertices, np.zeros((MAX_VERTICES, 3))])  # unreferenced padding
+    spec = pb.GripperSpec(**{**PRESETS["panda"].as_dict(), "name": "padded"}, body_mesh=codec.encode_mesh(vertices, box.faces))
+    err = call_error(running_server, "ProposeGrasps", propose_request(gripper=pb.Gripper(spec=spec)))
+    assert_error(err, grpc.StatusCode.RESOURCE_EXHAUSTED, "gripper.spec.body_mesh.vertices", "TOO_MANY_VERTICES")

@@ -427,20 +427,28 @@ class RobotPreset(_message.Message):
     def __init__(self, name: _Optional[str] = ..., description: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., lower_limits: _Optional[_Iterable[float]] = ..., upper_limits: _Optional[_Iterable[float]] = ..., home_positions: _Optional[_Iterable[float]] = ..., flange_to_gripper: _Optional[_Union[Transform, _Mapping]] = ...) -> None: ...
 
 class Limits(_message.Message):
-    __slots__ = ("max_points", "max_poses", "max_grasps", "max_message_bytes", "max_grippers", "max_targets")
+    __slots__ = ("max_points", "max_poses", "max_grasps", "max_message_bytes", "max_grippers", "max_targets", "max_query_points_per_pose", "max_query_points_per_call", "max_mesh_vertices", "max_mesh_triangles")
     MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
     MAX_POSES_FIELD_NUMBER: _ClassVar[int]
     MAX_GRASPS_FIELD_NUMBER: _ClassVar[int]
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_GRIPPERS_FIELD_NUMBER: _ClassVar[int]
     MAX_TARGETS_FIELD_NUMBER: _ClassVar[int]
+    MAX_QUERY_POINTS_PER_POSE_FIELD_NUMBER: _ClassVar[int]
+    MAX_QUERY_POINTS_PER_CALL_FIELD_NUMBER: _ClassVar[int]
+    MAX_MESH_VERTICES_FIELD_NUMBER: _ClassVar[int]
+    MAX_MESH_TRIANGLES_FIELD_NUMBER: _ClassVar[int]
     max_points: int
     max_poses: int
     max_grasps: int
     max_message_bytes: int
     max_grippers: int
     max_targets: int
-    def __init__(self, max_points: _Optional[int] = ..., max_poses: _Optional[int] = ..., max_grasps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_grippers: _Optional[int] = ..., max_targets: _Optional[int] = ...) -> None: ...
+    max_query_points_per_pose: int
+    max_query_points_per_call: int
+    max_mesh_vertices: int
+    max_mesh_triangles: int
+    def __init__(self, max_points: _Optional[int] = ..., max_poses: _Optional[int] = ..., max_grasps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_grippers: _Optional[int] = ..., max_targets: _Optional[int] = ..., max_query_points_per_pose: _Optional[int] = ..., max_query_points_per_call: _Optional[int] = ..., max_mesh_vertices: _Optional[int] = ..., max_mesh_triangles: _Optional[int] = ...) -> None: ...
 
 class GetServerInfoResponse(_message.Message):
     __slots__ = ("version", "backends", "collision_checkers", "models", "gripper_presets", "limits", "robot_presets")
