@@ -17,7 +17,6 @@ import numpy as np
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import kdtree
 
-
 MAX_CELLS_PER_BOX = 64
 """Most cells box_cells splits one box into: a box far thinner than it is long (a 1 um finger) gets longer cells
 instead of millions of queries (the count stays exact, each query lists more points)."""

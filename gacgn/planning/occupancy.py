@@ -27,7 +27,6 @@ from gacgn.core.pointcloud import DepthBuffer, viewing_frame
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
 
-
 MAX_QUERY_POINTS_PER_POSE = 20_000
 """Most occupancy query points one gripper pose may need (the presets need 600-816 at the default spacing)."""
 MAX_QUERY_POINTS_PER_CALL = 40_000_000
