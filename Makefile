@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PORT ?= 50051
 STAMP := $(VENV)/.installed
 
-.PHONY: venv serve test bench proto proto-lint lint image clean
+.PHONY: venv serve test bench fuzz proto proto-lint lint image clean
 
 venv: $(STAMP)
 
@@ -23,6 +23,10 @@ test: $(STAMP)
 	$(PY) -m ruff check .
 	$(VENV)/bin/hadolint Dockerfile
 	$(PY) -m pytest -q
+
+# The long fuzz: 20,000 decoded requests of each kind and 1,000 planned (make test runs 2,000 and 150).
+fuzz: $(STAMP)
+	GACGN_FUZZ=long $(PY) -m pytest -q tests/server/test_fuzz.py
 
 bench: $(STAMP)
 	$(PY) bench/bench_service.py --out runs/bench/service.json
