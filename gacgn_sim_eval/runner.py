@@ -33,7 +33,7 @@ import pybullet as p
 from gacgn_client import GraspPlannerClient
 from scipy.spatial import cKDTree
 
-from gacgn.core.files import write_text_atomic
+from gacgn.core.files import end_torn_line, read_jsonl, write_text_atomic
 from gacgn.core.grippers import PRESETS, GripperSpec
 from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
@@ -254,20 +254,8 @@ def _run_task(task: tuple[int, str, list[str]]) -> list[dict]:
 
 
 def read_records(path: pathlib.Path) -> list[dict]:
-    """The records of a trials.jsonl; a torn last line (an interrupted write) is skipped."""
-    if not path.exists():
-        return []
-    out = []
-    lines = path.read_text().splitlines()
-    for k, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            if k != len(lines) - 1:
-                raise
-    return out
+    """The records of a trials.jsonl; a torn line (an interrupted write) is skipped with a warning."""
+    return read_jsonl(path)
 
 
 def _schedule(records: list[dict], config: BenchmarkConfig, methods: list[str]) -> list[tuple[int, str, list[str]]]:
@@ -333,7 +321,7 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
     workers = config.workers or os.cpu_count() or 1
     # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
     ctx = mp.get_context("spawn")
-    _end_torn_line(path)
+    end_torn_line(path)
     initargs = (server, config, str(out / "cache"), prov["id"], specs)
     with ctx.Pool(workers, initializer=_init, initargs=initargs) as pool, path.open("a") as f:
         # Rounds: a failed scene found in one round is replaced by a further index in the next.
@@ -357,16 +345,6 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
     with (out / "runs.jsonl").open("a") as f:
         f.write(json.dumps(entry) + "\n")
     return read_records(path)
-
-
-def _end_torn_line(path: pathlib.Path) -> None:
-    """End a torn last line (an interrupted write) so that new records start on a line of their own."""
-    if not path.exists() or path.stat().st_size == 0:
-        return
-    with path.open("rb+") as f:
-        f.seek(-1, os.SEEK_END)
-        if f.read(1) != b"\n":
-            f.write(b"\n")
 
 
 def watch_trial(server: str, out: pathlib.Path, config: BenchmarkConfig, index: int, gripper: str, method: str,

@@ -42,3 +42,59 @@ def copy_atomic(source: pathlib.Path, destination: pathlib.Path) -> None:
     """Copy `source` to `destination` atomically (atomic_path): a reader never sees a half-copied file."""
     with atomic_path(destination) as tmp:
         shutil.copyfile(source, tmp)
+
+
+def is_temporary(path: pathlib.Path) -> bool:
+    """Whether `path` is a temporary_sibling (a write that never finished when its process died)."""
+    name = pathlib.Path(path).name
+    return name.startswith(".") and ".tmp" in name
+
+
+def remove_stale_temporaries(root: pathlib.Path) -> list[pathlib.Path]:
+    """Delete the temporary siblings left under `root` by writers that were killed; returns them. Call it only
+    when no other writer works in `root` (a job's start)."""
+    stale = [p for p in pathlib.Path(root).rglob(".*") if p.is_file() and is_temporary(p)]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
+def read_jsonl(path: pathlib.Path) -> list[dict]:
+    """The records of a JSON-lines file ([] when it does not exist). A line that is not JSON (a write torn by a
+    kill, ended by end_torn_line so that later records start on their own line) is skipped with a warning."""
+    import json
+    import warnings
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        return []
+    out = []
+    for k, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            warnings.warn(f"{path}:{k}: skipped a torn line ({len(line)} characters)", stacklevel=2)
+    return out
+
+
+def end_torn_line(path: pathlib.Path) -> None:
+    """End a torn last line (an interrupted write) so that appended records start on a line of their own."""
+    path = pathlib.Path(path)
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with path.open("rb+") as f:
+        f.seek(-1, os.SEEK_END)
+        if f.read(1) != b"\n":
+            f.write(b"\n")
+
+
+def append_jsonl(path: pathlib.Path, records: list[dict]) -> None:
+    """Append records to a JSON-lines file, flushed and fsynced (a kill loses at most the line being written)."""
+    import json
+
+    with pathlib.Path(path).open("a") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in records))
+        f.flush()
+        os.fsync(f.fileno())

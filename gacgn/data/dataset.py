@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gacgn.core.files import atomic_path, write_text_atomic
+from gacgn.core.files import atomic_path, is_temporary, remove_stale_temporaries, write_text_atomic
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
 from gacgn.data.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library, split_of
 from gacgn.data.samples import Sample, save_sample
@@ -280,6 +280,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         previous = json.loads(manifest_path.read_text())
         if previous.get("config") != json.loads(json.dumps(config.as_dict())):
             raise ValueError(f"{root} holds a dataset made with another configuration; use a new folder")
+    remove_stale_temporaries(root)  # half-written files of a killed run: never read, never counted
     _atomic_json(manifest_path, {"version": VERSION, "config": config.as_dict(), "status": "in progress"})
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
@@ -318,7 +319,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         "skipped_views": sum(" view " in f for r in scenes for f in r.get("failures", [])),
         "labelled_points": sum(v["labelled_points"] for r in scenes for v in r["views"]),
         "seconds": {"objects": round(t_objects, 1), "total": round(time.perf_counter() - t0, 1)},
-        "bytes": sum(p.stat().st_size for p in root.rglob("*.npz")),
+        "bytes": sum(p.stat().st_size for p in root.rglob("*.npz") if not is_temporary(p)),
     }
     _atomic_json(manifest_path, manifest)
     return manifest

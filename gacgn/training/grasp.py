@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from gacgn.core.files import write_text_atomic
+from gacgn.core.files import read_jsonl, write_text_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.core.transforms import approach_directions
 from gacgn.data.labels import rebin_approaches
@@ -376,7 +376,7 @@ def plot_losses(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    rows = read_jsonl(metrics_path)
     if not rows:
         return
     steps = np.array([r["step"] for r in rows])

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gacgn.core.files import atomic_path
+from gacgn.core.files import append_jsonl, atomic_path, read_jsonl, write_text_atomic
 
 
 @dataclass(frozen=True)
@@ -89,6 +89,7 @@ def run(
     rng = np.random.default_rng([config.seed, step])
     budget = config.minutes * 60.0
     metrics_path = out / "metrics.jsonl"
+    _truncate_metrics(metrics_path, step)
     bar = tqdm(total=config.max_steps, initial=step, desc=config.desc, disable=not progress)
     t_start = time.perf_counter() - elapsed
     while step < config.max_steps and (time.perf_counter() - t_start) < budget:
@@ -105,10 +106,18 @@ def run(
         record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, **{k: float(v.detach()) for k, v in parts.items()}}
         if step % config.validate_every == 0 and validate is not None:
             record["val"] = validate(model, device)
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
+        append_jsonl(metrics_path, [record])
         if step % config.checkpoint_every == 0:
             save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
     bar.close()
     save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
     return step, t_start
+
+
+def _truncate_metrics(path: pathlib.Path, step: int) -> None:
+    """Keep the metrics records up to the checkpoint's `step` (a killed run wrote some beyond it, which the resumed
+    run writes again) and drop torn lines, so that a resumed run's metrics.jsonl is an uninterrupted run's."""
+    if not path.exists():
+        return
+    kept = [r for r in read_jsonl(path) if r.get("step", 0) <= step]
+    write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in kept))

@@ -29,3 +29,30 @@ def test_suffix_and_copy(tmp_path):
     copy_atomic(tmp_path / "x.npz", tmp_path / "y.npz")
     assert (tmp_path / "y.npz").read_bytes() == (tmp_path / "x.npz").read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.npz", "y.npz"]
+
+
+def test_jsonl_survives_a_torn_write_and_temporaries_are_swept(tmp_path):
+    import json
+    import warnings
+
+    from gacgn.core.files import append_jsonl, end_torn_line, is_temporary, read_jsonl, remove_stale_temporaries, temporary_sibling
+
+    path = tmp_path / "records.jsonl"
+    append_jsonl(path, [{"a": 1}])
+    with path.open("a") as f:
+        f.write('{"a": 2, "b"')  # killed mid-write
+    end_torn_line(path)
+    append_jsonl(path, [{"a": 3}])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert read_jsonl(path) == [{"a": 1}, {"a": 3}]
+    assert len(caught) == 1 and "torn line" in str(caught[0].message)
+    assert json.loads(path.read_text().splitlines()[-1]) == {"a": 3}
+    assert read_jsonl(tmp_path / "none.jsonl") == []
+    (tmp_path / "samples").mkdir()
+    keep = tmp_path / "samples" / "s00000_v00.npz"
+    keep.write_bytes(b"x")
+    stale = temporary_sibling(keep, ".npz")
+    stale.write_bytes(b"half")
+    assert is_temporary(stale) and not is_temporary(keep)
+    assert remove_stale_temporaries(tmp_path) == [stale] and keep.exists() and not stale.exists()

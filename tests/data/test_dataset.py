@@ -64,8 +64,13 @@ def test_resume_keeps_finished_work(tiny):
     root, manifest = tiny
     before = {p: p.stat().st_mtime_ns for p in root.glob("samples/*/*.npz")}
     (root / "scenes" / "s00001.json").unlink()
+    split = next(p.parent for p in before)
+    stale = split / ".s00001_v00.npz.123.abcd1234.tmp.npz"  # what a worker killed mid-write leaves
+    stale.write_bytes(b"\0" * 4096)
     again = generate(root, TINY, workers=1, progress=False)
     assert again["samples"] == manifest["samples"]
+    assert not stale.exists(), "swept at the start"
+    assert again["bytes"] == sum(p.stat().st_size for p in root.rglob("*.npz")), "and never counted"
     after = {p: p.stat().st_mtime_ns for p in root.glob("samples/*/*.npz")}
     untouched = [p for p in before if "s00001" not in p.name]
     assert all(before[p] == after[p] for p in untouched), "only the unfinished scene was redone"

@@ -4,7 +4,7 @@ import pytest
 
 
 def test_current_records_and_torn_lines(tmp_path):
-    """A rerun's record replaces an error record of the same cell; a torn last line is skipped, not fatal."""
+    """A rerun's record replaces an error record of the same cell; a torn line is skipped with a warning, not fatal."""
     from gacgn_sim_eval.metrics import current
     from gacgn_sim_eval.runner import read_records
 
@@ -17,8 +17,8 @@ def test_current_records_and_torn_lines(tmp_path):
     path.write_text(json.dumps(ok) + "\n" + json.dumps(err)[:20])
     assert read_records(path) == [ok]
     path.write_text(json.dumps(ok)[:20] + "\n" + json.dumps(ok) + "\n")
-    with pytest.raises(json.JSONDecodeError):
-        read_records(path)  # damage before the last line is not an interrupted write: it is reported
+    with pytest.warns(UserWarning, match="torn line"):  # a resumed run ended the torn line and appended after it
+        assert read_records(path) == [ok]
 
 
 def test_success_criteria_from_recorded_errors():

@@ -36,7 +36,11 @@ def test_training_writes_its_artifacts(trained):
 
 
 def test_training_resumes(trained):
+    """As after a kill: a record past the checkpoint (step 3) and a torn line; the resumed run's metrics are an
+    uninterrupted run's."""
     root, out, config, _ = trained
+    with (out / "metrics.jsonl").open("a") as f:
+        f.write(json.dumps({"step": 4, "total": 9.0}) + "\n" + '{"step": 5, "tot')
     summary = train(root, out, SMALL, dataclasses.replace(config, max_steps=5), progress=False)
     assert summary["steps"] == 5
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
