@@ -35,7 +35,14 @@ def test_jsonl_survives_a_torn_write_and_temporaries_are_swept(tmp_path):
     import json
     import warnings
 
-    from gacgn.core.files import append_jsonl, end_torn_line, is_temporary, read_jsonl, remove_stale_temporaries, temporary_sibling
+    from gacgn.core.files import (
+        append_jsonl,
+        end_torn_line,
+        is_temporary,
+        read_jsonl,
+        remove_stale_temporaries,
+        temporary_sibling,
+    )
 
     path = tmp_path / "records.jsonl"
     append_jsonl(path, [{"a": 1}])
