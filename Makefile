@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PORT ?= 50051
 STAMP := $(VENV)/.installed
 
-.PHONY: venv serve test bench fuzz proto proto-lint lint image clean
+.PHONY: venv serve test bench fuzz soak proto proto-lint lint image clean
 
 venv: $(STAMP)
 
@@ -27,6 +27,10 @@ test: $(STAMP)
 # The long fuzz: 20,000 decoded requests of each kind and 1,000 planned (make test runs 2,000 and 150).
 fuzz: $(STAMP)
 	GACGN_FUZZ=long $(PY) -m pytest -q tests/server/test_fuzz.py
+
+# 8 clients on the default backend for 10 minutes: latency, throughput, errors, the server's memory.
+soak: $(STAMP)
+	$(PY) bench/soak.py --clients 8 --seconds 600 --out runs/bench/soak.json
 
 bench: $(STAMP)
 	$(PY) bench/bench_service.py --out runs/bench/service.json

@@ -237,3 +237,45 @@ def test_a_mesh_with_too_many_vertices(running_server):
     spec = pb.GripperSpec(**{**PRESETS["panda"].as_dict(), "name": "padded"}, body_mesh=codec.encode_mesh(vertices, box.faces))
     err = call_error(running_server, "ProposeGrasps", propose_request(gripper=pb.Gripper(spec=spec)))
     assert_error(err, grpc.StatusCode.RESOURCE_EXHAUSTED, "gripper.spec.body_mesh.vertices", "TOO_MANY_VERTICES")
+
+
+def test_client_rides_out_a_killed_and_restarted_server(table_scene):
+    """SIGKILL mid-call: that call fails UNAVAILABLE; the next, retried with backoff while the server restarts on the
+    same port, succeeds."""
+    import signal
+
+    from gacgn_server.launch import free_port, serve_until_ready
+
+    port = free_port()
+    proc, target = serve_until_ready("--no-warmup", port=port)
+    restarted = []
+    try:
+        kwargs = dict(points=table_scene.points_world, mask=table_scene.mask(0), camera_pose=table_scene.T_world_camera,
+                      points_in_world=True, gripper="panda")
+        with GraspPlannerClient(target, retries=0, timeout=60) as client:
+            errors = []
+            call = threading.Thread(target=lambda: errors.append(_call_code(client, kwargs)))
+            call.start()
+            time.sleep(0.05)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            call.join()
+            assert errors == ["UNAVAILABLE"], errors  # a gacgn call takes 200 ms and more; the kill lands 50 ms in
+        restart = threading.Thread(target=lambda: restarted.append(serve_until_ready("--no-warmup", port=port)[0]))
+        restart.start()
+        with GraspPlannerClient(target, retries=10, backoff_s=0.25, timeout=60) as client:
+            assert len(client.propose_grasps(**kwargs, max_grasps=2)) >= 0
+        restart.join()
+    finally:
+        for p in [proc, *restarted]:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(30)
+
+
+def _call_code(client, kwargs) -> str:
+    try:
+        client.propose_grasps(**kwargs)
+        return "OK"
+    except GraspPlannerError as e:
+        return e.code.name
