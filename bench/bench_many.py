@@ -22,7 +22,6 @@ input; see gacgn.planning.learned.LearnedGraspGenerator.generate_many). Writes J
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import platform
@@ -32,7 +31,7 @@ import time
 import numpy as np
 from gacgn_client import GraspPlannerClient
 
-from gacgn.core.files import write_text_atomic
+from gacgn.core.files import write_json_atomic
 from gacgn.data import synthetic
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -111,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'target':8s}{'own call: grasps':>18s}{'best':>7s}{'4-target call: grasps':>23s}{'best':>7s}")
     for t in per_target:
         print(f"{t['target']:<8d}{t['one_call_grasps']:18d}{t['one_call_best_score']:7.3f}{t['shared_grasps']:23d}{t['shared_best_score']:7.3f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out, json.dumps(result, indent=2))
+    write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0
 

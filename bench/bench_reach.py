@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import pathlib
 import platform
@@ -37,7 +36,7 @@ import time
 import numpy as np
 import pybullet_data
 
-from gacgn.core.files import write_text_atomic
+from gacgn.core.files import write_json_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.data import synthetic
 from gacgn.planning.arm import ArmModel
@@ -160,8 +159,7 @@ def main(argv: list[str] | None = None) -> int:
           f"grasp poses only; one FK + Jacobian of the {t['chain_poses']} chain poses: {t['one_iteration_ms_for_chain_poses']:.1f} ms")
     print(f"{'pinocchio':16s}{pin['ms']:10.1f}{pin['candidates']:12d}{100 * pin['reachable_share']:10.1f}%  "
           f"{pin['ms_per_candidate']:.1f} ms per candidate; agrees with the closed form on {100 * pin['agrees_with_closed_form']:.1f}%")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out, json.dumps(result, indent=2))
+    write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0
 

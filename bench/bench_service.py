@@ -16,7 +16,6 @@ candidates each stage rejected, and writes them as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import platform
@@ -29,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from gacgn_client import GraspPlannerClient
 
-from gacgn.core.files import write_text_atomic
+from gacgn.core.files import write_json_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.data import synthetic
 from gacgn.planning.backends import default_registry
@@ -219,8 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'backend':12s}  candidates rejected by stage (last call)")
     for backend, r in results.items():
         print(f"{backend:12s}  " + "  ".join(f"{k} {v}" for k, v in r["rejected_last"].items()))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out, json.dumps(result, indent=2))
+    write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0
 

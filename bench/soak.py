@@ -14,7 +14,6 @@ after the warm-up (the first --warmup seconds). Prints the figures and writes JS
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import platform
@@ -26,7 +25,7 @@ from collections import Counter
 import numpy as np
 from gacgn_client import GraspPlannerClient, GraspPlannerError
 
-from gacgn.core.files import write_text_atomic
+from gacgn.core.files import write_json_atomic
 from gacgn.data import synthetic
 from gacgn_server.launch import serve_until_ready
 
@@ -107,8 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     r = result["rss_mb"]
     print(f"server RSS MB: {r['after_warmup_first_tenth']:.0f} after warm-up -> {r['last_tenth']:.0f} at the end "
           f"({100 * r['growth']:+.1f} %), peak {r['peak']:.0f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out, json.dumps(result, indent=2))
+    write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0
 

@@ -98,3 +98,12 @@ def append_jsonl(path: pathlib.Path, records: list[dict]) -> None:
         f.write("".join(json.dumps(r) + "\n" for r in records))
         f.flush()
         os.fsync(f.fileno())
+
+
+def write_json_atomic(path: pathlib.Path, obj: object) -> None:
+    """Write `obj` as indented JSON to `path` atomically, making its folder first (a benchmark's result file)."""
+    import json
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, json.dumps(obj, indent=2))
