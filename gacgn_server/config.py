@@ -34,6 +34,9 @@ class ServerConfig:
     max_concurrent_calls: int = 16
     """Most calls in flight (running on the workers or queued for one, health and reflection included); one
     more is refused at once with RESOURCE_EXHAUSTED instead of queueing without bound."""
+    workspace_radius: float = 10.0
+    """Metres: points farther than this from the camera are left out of a request (stray returns of a depth camera,
+    an outlier 1,000 km away), counted in the response's cropped_points."""
     max_call_s: float = 0.0
     """Server-side time budget of a planner call, seconds: it stops with DEADLINE_EXCEEDED once the budget or the
     client's own deadline, whichever is sooner, has passed; 0: the client's deadline only."""
@@ -82,6 +85,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("max_grippers", "most grippers per ProposeGrasps"),
         ("max_targets", "most targets per ProposeGrasps"),
         ("max_concurrent_calls", "most calls in flight; more get RESOURCE_EXHAUSTED"),
+        ("workspace_radius", "metres from the camera beyond which points are cropped"),
         ("max_call_s", "server-side time budget per planner call in seconds (0 = the client's deadline only)"),
         ("backend", "default planner backend"),
         ("collision_checker", "default collision checker"),

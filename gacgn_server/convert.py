@@ -44,6 +44,8 @@ class ProposeCall:
     collision_checker: str
     robot: Robot | None = None
     single: bool = True
+    cropped: int = 0
+    """Points left out as outside the workspace (decode_cloud)."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,8 @@ class CollisionCall:
     opening: np.ndarray
     """(K,) finger opening per pose, m."""
     collision_checker: str
+    cropped: int = 0
+    """Points left out as outside the workspace (decode_cloud)."""
 
 
 def _require(message, name: str) -> None:
@@ -118,8 +122,14 @@ def encode_gripper(gripper: GripperSpec) -> pb.GripperSpec:
     return message
 
 
-def _decode_cloud(request, config: ServerConfig) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame points (N, 3) float32 and camera position (3,) from points / points_frame / camera_pose."""
+BEHIND_CAMERA = 0.01
+"""Metres: a point this far behind the camera's image plane (z < -0.01 in the camera frame) cannot have been seen."""
+
+
+def _decode_cloud(request, config: ServerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-frame points (M, 3) float32 within the workspace, the camera position (3,), and keep (N,) bool: which of
+    the request's N points those are (points farther than config.workspace_radius from the camera are cropped).
+    Refuses (CAMERA_BEHIND) a cloud most of whose points lie behind the camera: that camera cannot have seen it."""
     _require(request, "points")
     shape = list(request.points.shape)
     if len(shape) == 2 and shape[0] > config.max_points:
@@ -135,13 +145,25 @@ def _decode_cloud(request, config: ServerConfig) -> tuple[np.ndarray, np.ndarray
         if T_world_camera is None:
             raise InvalidInput("camera_pose", "is required when points_frame is POINTS_FRAME_WORLD", "MISSING_FIELD")
         points_world = points.astype(np.float32)
+        points_camera = transform_points(np.linalg.inv(T_world_camera), points.astype(np.float64))
     elif frame in (pb.POINTS_FRAME_UNSPECIFIED, pb.POINTS_FRAME_CAMERA):
         if T_world_camera is None:
             T_world_camera = np.eye(4)
-        points_world = transform_points(T_world_camera, points.astype(np.float64)).astype(np.float32)
+        points_camera = points.astype(np.float64)
+        points_world = transform_points(T_world_camera, points_camera).astype(np.float32)
     else:
         raise InvalidInput("points_frame", f"unknown value {frame}", "INVALID_ENUM")
-    return points_world, T_world_camera[:3, 3].copy()
+    keep = np.linalg.norm(points_camera, axis=1) <= config.workspace_radius
+    if not keep.any():
+        raise InvalidInput("points", f"every point lies farther than the workspace radius ({config.workspace_radius} m) from the camera",
+                           "EMPTY_CLOUD")
+    behind = float(np.mean(points_camera[keep, 2] < -BEHIND_CAMERA))
+    if behind > 0.5:
+        field = "camera_pose" if request.HasField("camera_pose") else "points"
+        raise InvalidInput(field, f"{100 * behind:.0f} % of the points lie behind the camera (z < 0 in its frame), which cannot "
+                                  "have seen them: is camera_pose T_world_camera (not its inverse), and points_frame right?",
+                           "CAMERA_BEHIND")
+    return points_world[keep], T_world_camera[:3, 3].copy(), keep
 
 
 def _decode_mask(tensor: pb.Tensor, field: str, num_points: int) -> np.ndarray:
@@ -171,14 +193,16 @@ def _one_of(request, single: str, many: str) -> None:
         raise InvalidInput(single, f"is required (or {many})", "MISSING_FIELD")
 
 
-def _decode_targets(request: pb.ProposeGraspsRequest, num_points: int, config: ServerConfig) -> list[PlanTarget]:
-    """The request's targets: target_mask (which must select a point) with target_transform, or each of targets."""
+def _decode_targets(request: pb.ProposeGraspsRequest, keep: np.ndarray, config: ServerConfig) -> list[PlanTarget]:
+    """The request's targets: target_mask (which must select a point) with target_transform, or each of targets;
+    masks over the request's N points, cropped to those kept (keep (N,) bool)."""
+    num_points = len(keep)
     _one_of(request, "target_mask", "targets")
     T_shared = np.eye(4)
     if request.HasField("target_transform"):
         T_shared = check_rigid(codec.decode_transform(request.target_transform, "target_transform"), "target_transform")
     if request.HasField("target_mask"):
-        mask = _decode_mask(request.target_mask, "target_mask", num_points)
+        mask = _decode_mask(request.target_mask, "target_mask", num_points)[keep]
         if not mask.any():
             raise InvalidInput("target_mask", "selects no points", "EMPTY_MASK")
         return [PlanTarget(mask, T_shared)]
@@ -188,7 +212,7 @@ def _decode_targets(request: pb.ProposeGraspsRequest, num_points: int, config: S
     for i, t in enumerate(request.targets):
         if not t.HasField("mask"):
             raise InvalidInput(f"targets[{i}].mask", "is required", "MISSING_FIELD")
-        mask = _decode_mask(t.mask, f"targets[{i}].mask", num_points)
+        mask = _decode_mask(t.mask, f"targets[{i}].mask", num_points)[keep]
         T = T_shared
         if t.HasField("target_transform"):
             field = f"targets[{i}].target_transform"
@@ -209,8 +233,8 @@ def _decode_grippers(request: pb.ProposeGraspsRequest, config: ServerConfig) -> 
 
 def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> ProposeCall:
     """Validate and decode a ProposeGraspsRequest. Raises InvalidInput, codec.CodecError or LimitExceeded."""
-    points_world, camera_position = _decode_cloud(request, config)
-    targets = _decode_targets(request, len(points_world), config)
+    points_world, camera_position, keep = _decode_cloud(request, config)
+    targets = _decode_targets(request, keep, config)
     grippers = _decode_grippers(request, config)
     opts = request.options
     max_grasps = opts.max_grasps or DEFAULT_MAX_GRASPS
@@ -242,14 +266,15 @@ def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> Pr
         collision_checker=opts.collision_checker,
         robot=decode_robot(request.robot) if request.HasField("robot") else None,
         single=request.HasField("target_mask") and request.HasField("gripper"),
+        cropped=int((~keep).sum()),
     )
 
 
 def decode_check(request: pb.CheckCollisionRequest, config: ServerConfig) -> CollisionCall:
     """Validate and decode a CheckCollisionRequest."""
-    points_world, camera_position = _decode_cloud(request, config)
+    points_world, camera_position, keep = _decode_cloud(request, config)
     if request.HasField("ignore_mask"):
-        points_world = points_world[~_decode_mask(request.ignore_mask, "ignore_mask", len(points_world))]
+        points_world = points_world[~_decode_mask(request.ignore_mask, "ignore_mask", len(keep))[keep]]
     _require(request, "gripper")
     gripper = decode_gripper(request.gripper)
     _require(request, "poses")
@@ -259,7 +284,7 @@ def decode_check(request: pb.CheckCollisionRequest, config: ServerConfig) -> Col
     poses = codec.decode_tensor(request.poses, "poses", shape=(None, 4, 4), dtypes=_POINT_DTYPES, finite=True)
     poses = check_rigid_batch(poses, "poses")
     return CollisionCall(points_world, camera_position, gripper, poses, _decode_openings(request, gripper, len(poses)),
-                         request.collision_checker)
+                         request.collision_checker, int((~keep).sum()))
 
 
 def _decode_openings(request: pb.CheckCollisionRequest, gripper: GripperSpec, count: int) -> np.ndarray:
@@ -351,6 +376,7 @@ def encode_propose(many: ManyPlans, call: ProposeCall, backend: str, checker: st
         collision_checker=checker if (call.options.check_start or call.options.check_goal) and checker else "",
         request_id=request_id,
         joint_names=list(call.robot.arm.joint_names) if call.robot is not None else [],
+        cropped_points=call.cropped,
     )
     if call.single:
         result = many.plans[0][0]
@@ -362,8 +388,9 @@ def encode_propose(many: ManyPlans, call: ProposeCall, backend: str, checker: st
     return response
 
 
-def encode_check(result: CollisionResult, checker: str, request_id: str, timings: dict[str, float]) -> pb.CheckCollisionResponse:
+def encode_check(result: CollisionResult, checker: str, request_id: str, timings: dict[str, float], cropped: int = 0) -> pb.CheckCollisionResponse:
     return pb.CheckCollisionResponse(
+        cropped_points=cropped,
         in_collision=result.in_collision.tolist(),
         scores=result.score.tolist(),
         collision_checker=checker,

@@ -126,7 +126,7 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
             result = model.check(call.T_world_base, call.gripper, call.opening)
             t3 = time.perf_counter()
             timings = {"decode": 1e3 * (t1 - t0), "encode_scene": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)}
-            return convert.encode_check(result, checker.name, request_id, timings)
+            return convert.encode_check(result, checker.name, request_id, timings, call.cropped)
 
         return self._call("CheckCollision", context, body)
 
@@ -161,6 +161,7 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
                     max_query_points_per_call=MAX_QUERY_POINTS_PER_CALL,
                     max_mesh_vertices=MAX_VERTICES,
                     max_mesh_triangles=MAX_FACES,
+                    workspace_radius=self.config.workspace_radius,
                 ),
             )
 

@@ -61,6 +61,8 @@ class GraspSet:
     grasp_joint_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     goal_joint_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     joint_names: tuple[str, ...] = ()
+    cropped_points: int = 0
+    """Points the server left out as outside its workspace radius (masks cropped with them)."""
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -112,6 +114,7 @@ class ManyPlans:
     collision_checker: str
     request_id: str
     timings_ms: dict[str, float] = field(default_factory=dict)
+    cropped_points: int = 0
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,8 @@ class CollisionCheck:
     collision_checker: str
     request_id: str
     timings_ms: dict[str, float] = field(default_factory=dict)
+    cropped_points: int = 0
+    """Points the server left out as outside its workspace radius."""
 
 
 def gripper_message(gripper: str | dict | pb.GripperSpec | pb.Gripper) -> pb.Gripper:
@@ -453,6 +458,7 @@ class GraspPlannerClient:
             collision_checker=response.collision_checker,
             request_id=response.request_id,
             timings_ms={t.stage: t.milliseconds for t in response.timings},
+            cropped_points=response.cropped_points,
         )
 
     def server_info(self, timeout: float | None = None) -> pb.GetServerInfoResponse:
@@ -496,6 +502,7 @@ def _grasp_set(response: pb.ProposeGraspsResponse, plan: pb.GripperPlan | None =
         grasp_joint_positions=np.array([list(g.grasp_joint_positions) for g in gs]).reshape(len(gs), len(response.joint_names)),
         goal_joint_positions=np.array([list(g.goal_joint_positions) for g in gs]).reshape(len(gs), len(response.joint_names)),
         joint_names=tuple(response.joint_names),
+        cropped_points=response.cropped_points,
     )
 
 
@@ -513,4 +520,4 @@ def _many_plans(response: pb.ProposeGraspsResponse) -> ManyPlans:
         for t in response.targets
     ]
     return ManyPlans(targets, response.backend, response.collision_checker, response.request_id,
-                     {t.stage: t.milliseconds for t in response.timings})
+                     {t.stage: t.milliseconds for t in response.timings}, response.cropped_points)

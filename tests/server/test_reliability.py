@@ -279,3 +279,31 @@ def _call_code(client, kwargs) -> str:
         return "OK"
     except GraspPlannerError as e:
         return e.code.name
+
+
+def test_a_far_outlier_is_cropped_and_counted(client, table_scene):
+    """One point 1,000 km away used to leave the learned backend with no grasps and no word why."""
+    kwargs = dict(camera_pose=table_scene.T_world_camera, points_in_world=True, gripper="panda", max_grasps=5)
+    points = np.concatenate([table_scene.points_world, [[1e6, 0.0, 0.0]]]).astype(np.float32)
+    mask = np.concatenate([table_scene.mask(0), [True]])
+    far = client.propose_grasps(points, mask, **kwargs)
+    near = client.propose_grasps(table_scene.points_world, table_scene.mask(0), **kwargs)
+    assert far.cropped_points == 1 and near.cropped_points == 0
+    assert len(far) == len(near) > 0
+    check = client.check_collision(points, far.base_poses, "panda", camera_pose=table_scene.T_world_camera, points_in_world=True)
+    assert check.cropped_points == 1 and not check.in_collision.any()
+    assert client.server_info().limits.workspace_radius == 10.0
+
+
+def test_a_camera_that_cannot_have_seen_the_cloud(running_server, table_scene):
+    from gacgn_client import codec
+    from gacgn_client.pb import grasp_planner_pb2 as pb
+
+    from tests.server.test_errors import INVALID, assert_error, call_error, propose_request
+
+    flipped = table_scene.T_world_camera.copy()
+    flipped[:3, :3] = flipped[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # the camera turned to look away from the table
+    request = propose_request(points=codec.encode_tensor(table_scene.points_world.astype(np.float32)),
+                              target_mask=codec.encode_tensor(table_scene.mask(0)), camera_pose=codec.encode_transform(flipped))
+    request.points_frame = pb.POINTS_FRAME_WORLD
+    assert_error(call_error(running_server, "ProposeGrasps", request), INVALID, "camera_pose", "CAMERA_BEHIND")

@@ -281,7 +281,7 @@ class RejectionCounts(_message.Message):
     def __init__(self, candidates: _Optional[int] = ..., not_on_target: _Optional[int] = ..., width: _Optional[int] = ..., depth: _Optional[int] = ..., score: _Optional[int] = ..., duplicate: _Optional[int] = ..., start_collision: _Optional[int] = ..., goal_collision: _Optional[int] = ..., truncated: _Optional[int] = ..., unreachable_start: _Optional[int] = ..., unreachable_goal: _Optional[int] = ..., approach_collision: _Optional[int] = ...) -> None: ...
 
 class ProposeGraspsResponse(_message.Message):
-    __slots__ = ("grasps", "timings", "rejected", "backend", "collision_checker", "request_id", "gripper", "joint_names", "targets")
+    __slots__ = ("grasps", "timings", "rejected", "backend", "collision_checker", "request_id", "gripper", "joint_names", "targets", "cropped_points")
     GRASPS_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     REJECTED_FIELD_NUMBER: _ClassVar[int]
@@ -291,6 +291,7 @@ class ProposeGraspsResponse(_message.Message):
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
     JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
     TARGETS_FIELD_NUMBER: _ClassVar[int]
+    CROPPED_POINTS_FIELD_NUMBER: _ClassVar[int]
     grasps: _containers.RepeatedCompositeFieldContainer[Grasp]
     timings: _containers.RepeatedCompositeFieldContainer[StageTiming]
     rejected: RejectionCounts
@@ -300,7 +301,8 @@ class ProposeGraspsResponse(_message.Message):
     gripper: GripperSpec
     joint_names: _containers.RepeatedScalarFieldContainer[str]
     targets: _containers.RepeatedCompositeFieldContainer[TargetPlans]
-    def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., rejected: _Optional[_Union[RejectionCounts, _Mapping]] = ..., backend: _Optional[str] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., gripper: _Optional[_Union[GripperSpec, _Mapping]] = ..., joint_names: _Optional[_Iterable[str]] = ..., targets: _Optional[_Iterable[_Union[TargetPlans, _Mapping]]] = ...) -> None: ...
+    cropped_points: int
+    def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., rejected: _Optional[_Union[RejectionCounts, _Mapping]] = ..., backend: _Optional[str] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., gripper: _Optional[_Union[GripperSpec, _Mapping]] = ..., joint_names: _Optional[_Iterable[str]] = ..., targets: _Optional[_Iterable[_Union[TargetPlans, _Mapping]]] = ..., cropped_points: _Optional[int] = ...) -> None: ...
 
 class TargetPlans(_message.Message):
     __slots__ = ("plans", "best_gripper", "best_gripper_name", "error_reason", "error_field", "error_message")
@@ -371,18 +373,20 @@ class CheckCollisionRequest(_message.Message):
     def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., ignore_mask: _Optional[_Union[Tensor, _Mapping]] = ..., points_frame: _Optional[_Union[PointsFrame, str]] = ..., camera_pose: _Optional[_Union[Transform, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., poses: _Optional[_Union[Tensor, _Mapping]] = ..., opening_width: _Optional[float] = ..., collision_checker: _Optional[str] = ..., opening_widths: _Optional[_Union[Tensor, _Mapping]] = ..., max_opening: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionResponse(_message.Message):
-    __slots__ = ("in_collision", "scores", "collision_checker", "request_id", "timings")
+    __slots__ = ("in_collision", "scores", "collision_checker", "request_id", "timings", "cropped_points")
     IN_COLLISION_FIELD_NUMBER: _ClassVar[int]
     SCORES_FIELD_NUMBER: _ClassVar[int]
     COLLISION_CHECKER_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    CROPPED_POINTS_FIELD_NUMBER: _ClassVar[int]
     in_collision: _containers.RepeatedScalarFieldContainer[bool]
     scores: _containers.RepeatedScalarFieldContainer[float]
     collision_checker: str
     request_id: str
     timings: _containers.RepeatedCompositeFieldContainer[StageTiming]
-    def __init__(self, in_collision: _Optional[_Iterable[bool]] = ..., scores: _Optional[_Iterable[float]] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ...) -> None: ...
+    cropped_points: int
+    def __init__(self, in_collision: _Optional[_Iterable[bool]] = ..., scores: _Optional[_Iterable[float]] = ..., collision_checker: _Optional[str] = ..., request_id: _Optional[str] = ..., timings: _Optional[_Iterable[_Union[StageTiming, _Mapping]]] = ..., cropped_points: _Optional[int] = ...) -> None: ...
 
 class GetServerInfoRequest(_message.Message):
     __slots__ = ()
@@ -427,7 +431,7 @@ class RobotPreset(_message.Message):
     def __init__(self, name: _Optional[str] = ..., description: _Optional[str] = ..., joint_names: _Optional[_Iterable[str]] = ..., lower_limits: _Optional[_Iterable[float]] = ..., upper_limits: _Optional[_Iterable[float]] = ..., home_positions: _Optional[_Iterable[float]] = ..., flange_to_gripper: _Optional[_Union[Transform, _Mapping]] = ...) -> None: ...
 
 class Limits(_message.Message):
-    __slots__ = ("max_points", "max_poses", "max_grasps", "max_message_bytes", "max_grippers", "max_targets", "max_query_points_per_pose", "max_query_points_per_call", "max_mesh_vertices", "max_mesh_triangles")
+    __slots__ = ("max_points", "max_poses", "max_grasps", "max_message_bytes", "max_grippers", "max_targets", "max_query_points_per_pose", "max_query_points_per_call", "max_mesh_vertices", "max_mesh_triangles", "workspace_radius")
     MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
     MAX_POSES_FIELD_NUMBER: _ClassVar[int]
     MAX_GRASPS_FIELD_NUMBER: _ClassVar[int]
@@ -438,6 +442,7 @@ class Limits(_message.Message):
     MAX_QUERY_POINTS_PER_CALL_FIELD_NUMBER: _ClassVar[int]
     MAX_MESH_VERTICES_FIELD_NUMBER: _ClassVar[int]
     MAX_MESH_TRIANGLES_FIELD_NUMBER: _ClassVar[int]
+    WORKSPACE_RADIUS_FIELD_NUMBER: _ClassVar[int]
     max_points: int
     max_poses: int
     max_grasps: int
@@ -448,7 +453,8 @@ class Limits(_message.Message):
     max_query_points_per_call: int
     max_mesh_vertices: int
     max_mesh_triangles: int
-    def __init__(self, max_points: _Optional[int] = ..., max_poses: _Optional[int] = ..., max_grasps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_grippers: _Optional[int] = ..., max_targets: _Optional[int] = ..., max_query_points_per_pose: _Optional[int] = ..., max_query_points_per_call: _Optional[int] = ..., max_mesh_vertices: _Optional[int] = ..., max_mesh_triangles: _Optional[int] = ...) -> None: ...
+    workspace_radius: float
+    def __init__(self, max_points: _Optional[int] = ..., max_poses: _Optional[int] = ..., max_grasps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_grippers: _Optional[int] = ..., max_targets: _Optional[int] = ..., max_query_points_per_pose: _Optional[int] = ..., max_query_points_per_call: _Optional[int] = ..., max_mesh_vertices: _Optional[int] = ..., max_mesh_triangles: _Optional[int] = ..., workspace_radius: _Optional[float] = ...) -> None: ...
 
 class GetServerInfoResponse(_message.Message):
     __slots__ = ("version", "backends", "collision_checkers", "models", "gripper_presets", "limits", "robot_presets")
