@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import pathlib
 import signal
 import threading
 import time
@@ -61,6 +62,18 @@ def warm_up(registry: Registry) -> None:
             plan_grasps(scene, np.eye(4), PRESETS["panda"], generator, checker, PlanOptions(max_grasps=4))
 
 
+def server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
+    """TLS credentials from config.tls_cert / tls_key (and tls_client_ca: mutual TLS), or None to serve plaintext."""
+    if not (config.tls_cert or config.tls_key or config.tls_client_ca):
+        return None
+    if not (config.tls_cert and config.tls_key):
+        raise ValueError("TLS needs both --tls-cert and --tls-key")
+    read = lambda path: pathlib.Path(path).read_bytes()  # noqa: E731
+    ca = read(config.tls_client_ca) if config.tls_client_ca else None
+    return grpc.ssl_server_credentials([(read(config.tls_key), read(config.tls_cert))], root_certificates=ca,
+                                       require_client_auth=ca is not None)
+
+
 def create_server(config: ServerConfig, registry: Registry | None = None, ready: bool = True) -> RunningServer:
     """Build and start a server on config.host:config.port.
 
@@ -86,7 +99,8 @@ def create_server(config: ServerConfig, registry: Registry | None = None, ready:
     reflection.enable_server_reflection(
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
     )
-    port = server.add_insecure_port(f"{config.host}:{config.port}")
+    credentials, address = server_credentials(config), f"{config.host}:{config.port}"
+    port = server.add_secure_port(address, credentials) if credentials else server.add_insecure_port(address)
     if port == 0:
         raise RuntimeError(f"could not bind {config.host}:{config.port}")
     running = RunningServer(server, port, servicer, health_servicer)
@@ -113,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     try:
         running = create_server(config, ready=False)
-    except (MissingModel, ModelIntegrityError, InvalidInput, RuntimeError) as e:
+    except (MissingModel, ModelIntegrityError, InvalidInput, RuntimeError, ValueError, OSError) as e:
         log.error("not starting: %s", e)
         return 2
     registry = running.servicer.registry

@@ -52,6 +52,15 @@ class ServerConfig:
     """Python logging level."""
     warmup: bool = True
     """Run one request per backend before reporting SERVING."""
+    tls_cert: str = ""
+    """PEM certificate chain of the server; with tls_key the server speaks TLS only."""
+    tls_key: str = ""
+    """PEM private key of tls_cert."""
+    tls_client_ca: str = ""
+    """PEM CA bundle: with it, clients must present a certificate it signed (mutual TLS)."""
+    auth_token_file: str = ""
+    """A file of bearer tokens, one per line: planner calls must carry `authorization: Bearer <token>` metadata with
+    one of them (health and reflection stay open for probes)."""
     allow_fallback: bool = False
     """Serve without a default model whose weights are missing (the geometric backend, the point-cloud checker)
     instead of refusing to start."""
@@ -86,6 +95,10 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("max_targets", "most targets per ProposeGrasps"),
         ("max_concurrent_calls", "most calls in flight; more get RESOURCE_EXHAUSTED"),
         ("workspace_radius", "metres from the camera beyond which points are cropped"),
+        ("tls_cert", "PEM certificate chain: serve TLS (with --tls-key)"),
+        ("tls_key", "PEM private key of --tls-cert"),
+        ("tls_client_ca", "PEM CA bundle: require client certificates it signed (mutual TLS)"),
+        ("auth_token_file", "file of bearer tokens, one per line, required on planner calls"),
         ("max_call_s", "server-side time budget per planner call in seconds (0 = the client's deadline only)"),
         ("backend", "default planner backend"),
         ("collision_checker", "default collision checker"),

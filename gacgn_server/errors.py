@@ -31,11 +31,21 @@ class NotReady(Exception):
     """The server is still loading or warming up (UNAVAILABLE)."""
 
 
+class Unauthenticated(Exception):
+    """A planner call without a bearer token where the server requires one (UNAUTHENTICATED)."""
+
+
+class PermissionDenied(Exception):
+    """A planner call whose bearer token is not one of the server's (PERMISSION_DENIED)."""
+
+
 STATUS_CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
     (LimitExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),
     (CostExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),  # before FieldError: it is an InvalidInput too
     (FieldError, grpc.StatusCode.INVALID_ARGUMENT),  # the codec's CodecError and the library's InvalidInput
     (NotReady, grpc.StatusCode.UNAVAILABLE),
+    (Unauthenticated, grpc.StatusCode.UNAUTHENTICATED),
+    (PermissionDenied, grpc.StatusCode.PERMISSION_DENIED),
 )
 """Error class -> status code, the first match wins (subclasses first); gacgn.core.deadline.Stopped maps to
 DEADLINE_EXCEEDED or CANCELLED by its reason; anything else is INTERNAL."""
@@ -50,7 +60,9 @@ def status_for(error: Exception, request_id: str) -> grpc.Status | None:
         if isinstance(error, cls):
             if isinstance(error, FieldError):
                 return build_status(code, str(error), error.reason, request_id, error.field)
-            return build_status(code, str(error), "NOT_READY", request_id)
+            reason = {grpc.StatusCode.UNAVAILABLE: "NOT_READY", grpc.StatusCode.UNAUTHENTICATED: "UNAUTHENTICATED",
+                      grpc.StatusCode.PERMISSION_DENIED: "PERMISSION_DENIED"}[code]
+            return build_status(code, str(error), reason, request_id)
     return None
 
 
@@ -68,6 +80,8 @@ _CODES = {
     grpc.StatusCode.INTERNAL: code_pb2.INTERNAL,
     grpc.StatusCode.DEADLINE_EXCEEDED: code_pb2.DEADLINE_EXCEEDED,
     grpc.StatusCode.CANCELLED: code_pb2.CANCELLED,
+    grpc.StatusCode.UNAUTHENTICATED: code_pb2.UNAUTHENTICATED,
+    grpc.StatusCode.PERMISSION_DENIED: code_pb2.PERMISSION_DENIED,
 }
 
 

@@ -1,7 +1,9 @@
 """`gacgn-healthcheck`: exit 0 when the server's gRPC health service reports SERVING, else 1.
 
 For container HEALTHCHECKs and Kubernetes exec probes. Address: --address, else GACGN_HEALTH_ADDRESS,
-else localhost:$GACGN_PORT (default 50051). Service: "" (the whole server) unless --service is given.
+else localhost:$GACGN_PORT (default 50051). Service: "" (the whole server) unless --service is given. A server
+on TLS: --tls-ca (and for mutual TLS --tls-cert, --tls-key), or GACGN_HEALTH_TLS_CA / _CERT / _KEY. The health
+service needs no token.
 """
 
 from __future__ import annotations
@@ -14,9 +16,17 @@ import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 
-def check(address: str, service: str = "", timeout: float = 3.0) -> str:
+def _channel(address: str, tls_ca: str = "", tls_cert: str = "", tls_key: str = "") -> grpc.Channel:
+    """A channel to `address`: TLS when a CA file is given (mutual TLS with a client certificate and key)."""
+    if not tls_ca:
+        return grpc.insecure_channel(address)
+    read = lambda path: open(path, "rb").read() if path else None  # noqa: E731, SIM115
+    return grpc.secure_channel(address, grpc.ssl_channel_credentials(read(tls_ca), read(tls_key), read(tls_cert)))
+
+
+def check(address: str, service: str = "", timeout: float = 3.0, tls_ca: str = "", tls_cert: str = "", tls_key: str = "") -> str:
     """The health status name (SERVING, NOT_SERVING, ...) of `service` at `address`, or the gRPC error code name."""
-    with grpc.insecure_channel(address) as channel:
+    with _channel(address, tls_ca, tls_cert, tls_key) as channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout)
         except grpc.RpcError as err:
@@ -30,8 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--address", default=default, help=f"host:port (default {default})")
     parser.add_argument("--service", default="", help="service name; empty = the whole server")
     parser.add_argument("--timeout", type=float, default=3.0, help="seconds")
+    for name in ("tls_ca", "tls_cert", "tls_key"):
+        env = f"GACGN_HEALTH_{name.upper()}"
+        parser.add_argument("--" + name.replace("_", "-"), default=os.environ.get(env, ""), help=f"PEM file for TLS (env {env})")
     args = parser.parse_args(argv)
-    status = check(args.address, args.service, args.timeout)
+    status = check(args.address, args.service, args.timeout, args.tls_ca, args.tls_cert, args.tls_key)
     print(f"{args.address} {args.service or '(server)'}: {status}")
     return 0 if status == "SERVING" else 1
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 import logging
 import re
 import threading
@@ -24,7 +25,7 @@ from gacgn.planning.occupancy import MAX_QUERY_POINTS_PER_CALL, MAX_QUERY_POINTS
 from gacgn.planning.planner import plan_many
 from gacgn_server import convert
 from gacgn_server.config import ServerConfig
-from gacgn_server.errors import NotReady, build_status, status_for
+from gacgn_server.errors import NotReady, PermissionDenied, Unauthenticated, build_status, status_for
 
 log = logging.getLogger("gacgn.server")
 Response = TypeVar("Response")
@@ -47,6 +48,25 @@ def caller_request_id(context: grpc.ServicerContext) -> str:
     return ""
 
 
+def read_tokens(path: str) -> frozenset[str]:
+    """The bearer tokens of a token file: one per line, blank lines and # comments skipped; at least one."""
+    tokens = frozenset(line.strip() for line in open(path, encoding="utf-8") if line.strip() and not line.startswith("#"))
+    if not tokens:
+        raise ValueError(f"auth token file {path} holds no token")
+    return tokens
+
+
+def authorize(context: grpc.ServicerContext, tokens: frozenset[str]) -> None:
+    """Raise Unauthenticated without `authorization: Bearer <token>` metadata, PermissionDenied when the token is
+    not one of `tokens` (compared in constant time)."""
+    given = next((v for k, v in context.invocation_metadata() or () if k == "authorization"), None)
+    if not given or not isinstance(given, str) or not given.startswith("Bearer "):
+        raise Unauthenticated("this server needs `authorization: Bearer <token>` metadata")
+    token = given[len("Bearer "):].encode()
+    if not any(hmac.compare_digest(token, t.encode()) for t in tokens):
+        raise PermissionDenied("the bearer token is not one this server accepts")
+
+
 class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
     """The gRPC servicer. `ready` is set once models are loaded and warmed up."""
 
@@ -54,6 +74,7 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
         self.registry = registry
         self.config = config
         self.ready = threading.Event()
+        self.tokens = read_tokens(config.auth_token_file) if config.auth_token_file else frozenset()
 
     def deadline(self, context: grpc.ServicerContext) -> Deadline:
         """The call's Deadline: the client's deadline or the server's budget (max_call_s), whichever is sooner, and
@@ -71,6 +92,8 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
         try:
             request_id = caller_request_id(context) or request_id
             log.debug("%s request_id=%s started peer=%s", method, request_id, context.peer())
+            if self.tokens:
+                authorize(context, self.tokens)
             if not self.ready.is_set():
                 raise NotReady("the server is loading its models; retry shortly")
             response = body(request_id)

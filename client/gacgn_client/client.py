@@ -224,7 +224,10 @@ class GraspPlannerClient:
     """Client of GraspPlannerService. Use as a context manager or call close().
 
     target: "host:port". timeout: default deadline per call, seconds. retries: extra attempts
-    on UNAVAILABLE only, with exponential backoff starting at backoff_s.
+    on UNAVAILABLE only, with exponential backoff starting at backoff_s. TLS: tls_ca (PEM bytes or a path: the CA
+    that signed the server's certificate; None with tls=True: the system's roots), and for mutual TLS tls_cert and
+    tls_key (the client's certificate chain and key). token: a bearer token sent as `authorization` metadata on
+    every call (for a server started with --auth-token-file).
     """
 
     def __init__(
@@ -234,15 +237,25 @@ class GraspPlannerClient:
         retries: int = 3,
         backoff_s: float = 0.2,
         max_message_mb: int = 64,
+        *,
+        tls: bool = False,
+        tls_ca: bytes | str | None = None,
+        tls_cert: bytes | str | None = None,
+        tls_key: bytes | str | None = None,
+        token: str | None = None,
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retries = retries
         self.backoff_s = backoff_s
+        self._auth = (("authorization", f"Bearer {token}"),) if token else ()
         size = max_message_mb * 1024 * 1024
-        self._channel = grpc.insecure_channel(
-            target, options=[("grpc.max_receive_message_length", size), ("grpc.max_send_message_length", size)]
-        )
+        options = [("grpc.max_receive_message_length", size), ("grpc.max_send_message_length", size)]
+        if tls or tls_ca is not None or tls_cert is not None:
+            credentials = grpc.ssl_channel_credentials(_pem(tls_ca), _pem(tls_key), _pem(tls_cert))
+            self._channel = grpc.secure_channel(target, credentials, options=options)
+        else:
+            self._channel = grpc.insecure_channel(target, options=options)
         self._stub = pb_grpc.GraspPlannerServiceStub(self._channel)
 
     def __enter__(self) -> GraspPlannerClient:
@@ -256,7 +269,7 @@ class GraspPlannerClient:
 
     def _invoke(self, method, request, timeout: float | None, request_id: str = ""):
         deadline = self.timeout if timeout is None else timeout
-        metadata = (("x-request-id", request_id),) if request_id else None
+        metadata = ((("x-request-id", request_id),) if request_id else ()) + self._auth or None
         for attempt in range(self.retries + 1):
             try:
                 return method(request, timeout=deadline, metadata=metadata)
@@ -271,7 +284,8 @@ class GraspPlannerClient:
         end = time.monotonic() + timeout
         while True:
             try:
-                self._stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=max(0.1, min(5.0, end - time.monotonic())))
+                self._stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=max(0.1, min(5.0, end - time.monotonic())),
+                                         metadata=self._auth or None)
                 return
             except grpc.RpcError as e:
                 if e.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
@@ -464,6 +478,14 @@ class GraspPlannerClient:
     def server_info(self, timeout: float | None = None) -> pb.GetServerInfoResponse:
         """Backends, checkers, models, gripper and robot presets and limits of the server."""
         return self._invoke(self._stub.GetServerInfo, pb.GetServerInfoRequest(), timeout)
+
+
+def _pem(value: bytes | str | None) -> bytes | None:
+    """PEM bytes from bytes or a file path (None stays None)."""
+    if value is None or isinstance(value, bytes):
+        return value
+    with open(value, "rb") as f:
+        return f.read()
 
 
 def _poses(transforms) -> np.ndarray:
