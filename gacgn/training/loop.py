@@ -86,7 +86,6 @@ def run(
     step, elapsed = resume(ckpt_path, model, optimizer, device)
     if step == 0 and start_fresh is not None:
         start_fresh(model)
-    rng = np.random.default_rng([config.seed, step])
     budget = config.minutes * 60.0
     metrics_path = out / "metrics.jsonl"
     _truncate_metrics(metrics_path, step)
@@ -94,6 +93,9 @@ def run(
     t_start = time.perf_counter() - elapsed
     while step < config.max_steps and (time.perf_counter() - t_start) < budget:
         lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
+        # Per step: a resumed run draws the batches, augmentations and dropout masks an uninterrupted one does.
+        rng = np.random.default_rng([config.seed, step])
+        torch.manual_seed(int(rng.integers(2**62)))
         parts = step_losses(model, rng, device)
         optimizer.zero_grad()
         parts["total"].backward()

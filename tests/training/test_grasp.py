@@ -3,11 +3,13 @@ and the learned backend serving the resulting weights."""
 
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
 import torch
 
+from gacgn.core.files import read_jsonl
 from gacgn.core.grippers import PRESETS
 from gacgn.data import synthetic
 from gacgn.nets.grasp_network import (
@@ -18,7 +20,7 @@ from gacgn.nets.grasp_network import (
 from gacgn.planning.collision import PointCloudCollisionChecker
 from gacgn.planning.learned import LearnedGraspGenerator
 from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
-from gacgn.training.grasp import initialise_from, restrict_to_gripper, train
+from gacgn.training.grasp import TrainConfig, initialise_from, restrict_to_gripper, train
 from tests.training.conftest import SMALL
 
 
@@ -219,3 +221,34 @@ def test_hardest_points_are_the_mispredicted_ones_not_the_soft_targets():
     loss = confidence_loss(logit + wrong * 8.0, target, topk=1)
     loss.backward()
     assert logit.grad[0, 4] > 0 and torch.allclose(logit.grad[0, :3], torch.zeros(3), atol=1e-3)
+
+
+def test_a_killed_training_resumes_to_the_uninterrupted_result(trained, tmp_path):
+    """SIGKILL mid-way (after a checkpoint, steps left to run), then resume: the same weights and metrics
+    as a run that was never interrupted (batches drawn per step, the learning rate by step when time is ample)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root, _, _, _ = trained
+    config = TrainConfig(max_steps=8, minutes=1000, validate_every=100, val_samples=1, checkpoint_every=2)
+    whole = train(root, tmp_path / "whole", SMALL, config, progress=False)
+    killed = tmp_path / "killed"
+    code = ("import pathlib; from gacgn.training.grasp import TrainConfig, train; from tests.training.conftest import SMALL; "
+            f"train(pathlib.Path({str(root)!r}), pathlib.Path({str(killed)!r}), SMALL, TrainConfig(max_steps=8, minutes=1000, "
+            "validate_every=100, val_samples=1, checkpoint_every=2), progress=False)")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(pathlib.Path(__file__).resolve().parents[2]))
+    metrics = killed / "metrics.jsonl"
+    end = time.monotonic() + 300
+    while time.monotonic() < end and not (metrics.exists() and len(metrics.read_text().splitlines()) >= 3):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (killed / "checkpoint.pt").exists() and not (killed / "weights.pt").exists()
+    resumed = train(root, killed, SMALL, config, progress=False)
+    assert resumed["steps"] == whole["steps"] == 8
+    a, b = (torch.load(d / "weights.pt", weights_only=True)["state_dict"] for d in (tmp_path / "whole", killed))
+    assert all(torch.equal(a[k], b[k]) for k in a), "the same weights"
+    rows = [[(r["step"], r["total"]) for r in read_jsonl(d / "metrics.jsonl")] for d in (tmp_path / "whole", killed)]
+    assert rows[0] == rows[1] and [s for s, _ in rows[0]] == list(range(1, 9))
