@@ -3,10 +3,13 @@
 //   make serve                      # in another shell (or docker run -p 50051:50051 gacgn-server)
 //   cd examples/node && npm ci && node client.js
 //
-// GACGN_TARGET overrides the address (default localhost:50051). Frames and units: world frame, metres;
+// GACGN_TARGET overrides the address (default localhost:50051). A server on TLS: GACGN_TLS_CA (the CA's PEM file;
+// with GACGN_TLS_CERT and GACGN_TLS_KEY for mutual TLS); one started with --auth-token-file: GACGN_TOKEN (sent as
+// `authorization: Bearer ...` metadata). Frames and units: world frame, metres;
 // poses are 4x4 row-major T_world_child (see proto/gacgn/v1/grasp_planner.proto).
 "use strict";
 
+const fs = require("fs");
 const path = require("path");
 const grpc = require("@grpc/grpc-js");
 const protoLoader = require("@grpc/proto-loader");
@@ -104,14 +107,20 @@ const targetTransform = [1, 0, 0, 0, 0, 1, 0, 0.2, 0, 0, 1, 0, 0, 0, 0, 1];
 
 // --- Calls ------------------------------------------------------------------------------------
 const address = process.env.GACGN_TARGET || "localhost:50051";
-const client = new gacgn.GraspPlannerService(address, grpc.credentials.createInsecure(), {
+const readPem = (name) => (process.env[name] ? fs.readFileSync(process.env[name]) : null);
+const credentials = process.env.GACGN_TLS_CA
+  ? grpc.credentials.createSsl(readPem("GACGN_TLS_CA"), readPem("GACGN_TLS_KEY"), readPem("GACGN_TLS_CERT"))
+  : grpc.credentials.createInsecure();
+const metadata = new grpc.Metadata();
+if (process.env.GACGN_TOKEN) metadata.set("authorization", `Bearer ${process.env.GACGN_TOKEN}`);
+const client = new gacgn.GraspPlannerService(address, credentials, {
   "grpc.max_receive_message_length": 64 * 1024 * 1024,
   "grpc.max_send_message_length": 64 * 1024 * 1024,
 });
 const deadline = () => new Date(Date.now() + 30000);
 const call = (method, request) =>
   new Promise((resolve, reject) =>
-    client[method](request, { deadline: deadline() }, (err, reply) => (err ? reject(err) : resolve(reply))),
+    client[method](request, metadata, { deadline: deadline() }, (err, reply) => (err ? reject(err) : resolve(reply))),
   );
 
 // The pick-and-place request for a gripper preset; `extra` adds fields (e.g. the robot).

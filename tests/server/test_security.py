@@ -117,3 +117,30 @@ def test_half_a_tls_configuration_refuses_to_start(server_config, pki, tmp_path)
     (tmp_path / "empty").write_text("\n# nothing\n")
     with pytest.raises(ValueError, match="no token"):
         create_server(dataclasses.replace(server_config, port=0, auth_token_file=str(tmp_path / "empty")), ready=False)
+
+
+def test_node_example_speaks_mutual_tls_and_tokens(server_config, pki, tmp_path):
+    """examples/node/client.js against a server with mutual TLS and a token file (GACGN_TLS_* and GACGN_TOKEN)."""
+    import os
+    import subprocess
+
+    from tests.test_examples import ROOT, _npm_ci, _require_node
+
+    _require_node()
+    folder = ROOT / "examples" / "node"
+    _npm_ci(folder)
+    tokens = tmp_path / "tokens"
+    tokens.write_text("node-token\n")
+    running = create_server(dataclasses.replace(server_config, port=0, tls_cert=str(pki / "server.pem"), tls_key=str(pki / "server.key"),
+                                                tls_client_ca=str(pki / "ca.pem"), auth_token_file=str(tokens)))
+    try:
+        env = {**os.environ, "GACGN_TARGET": f"localhost:{running.port}", "GACGN_TLS_CA": str(pki / "ca.pem"),
+               "GACGN_TLS_CERT": str(pki / "client.pem"), "GACGN_TLS_KEY": str(pki / "client.key")}
+        out = subprocess.run(["node", "client.js"], cwd=folder, capture_output=True, text=True, env=env, timeout=120)
+        assert out.returncode != 0 and "UNAUTHENTICATED" in out.stderr, "no token: refused"
+        out = subprocess.run(["node", "client.js"], cwd=folder, capture_output=True, text=True, env={**env, "GACGN_TOKEN": "node-token"},
+                             timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.startswith("panda: ") and "best gripper: " in out.stdout
+    finally:
+        running.stop(0).wait()
