@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -138,3 +139,33 @@ def test_samples_read_without_the_simulator():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_a_killed_generation_resumes_to_the_uninterrupted_dataset(tiny, tmp_path):
+    """SIGKILL a generation once its first sample is written, then resume: the same samples as a run never
+    interrupted (the `tiny` fixture's), no temporaries left, the manifest complete."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root, manifest = tiny
+    killed = tmp_path / "killed"
+    code = ("import pathlib; from gacgn.data.dataset import generate; from tests.data.test_dataset import TINY; "
+            f"generate(pathlib.Path({str(killed)!r}), TINY, workers=2, progress=False)")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(pathlib.Path(__file__).resolve().parents[2]))
+    end = time.monotonic() + 600
+    while time.monotonic() < end and not list(killed.glob("samples/*/s*_v*.npz")) and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "still running when killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    again = generate(killed, TINY, workers=2, progress=False)
+    assert again["status"] == "complete" and again["samples"] == manifest["samples"]
+    assert not [p for p in killed.rglob(".*") if p.is_file() and ".tmp" in p.name]
+    names = sorted(p.relative_to(root) for p in root.glob("samples/*/*.npz"))
+    assert names == sorted(p.relative_to(killed) for p in killed.glob("samples/*/*.npz"))
+    for name in names:
+        x, y = load_sample(root / name), load_sample(killed / name)
+        np.testing.assert_array_equal(x.points, y.points)
+        np.testing.assert_array_equal(x.grasp_index, y.grasp_index)
