@@ -13,20 +13,13 @@ import os
 import sys
 
 import grpc
+from gacgn_client.client import open_channel
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-
-
-def _channel(address: str, tls_ca: str = "", tls_cert: str = "", tls_key: str = "") -> grpc.Channel:
-    """A channel to `address`: TLS when a CA file is given (mutual TLS with a client certificate and key)."""
-    if not tls_ca:
-        return grpc.insecure_channel(address)
-    read = lambda path: open(path, "rb").read() if path else None  # noqa: E731, SIM115
-    return grpc.secure_channel(address, grpc.ssl_channel_credentials(read(tls_ca), read(tls_key), read(tls_cert)))
 
 
 def check(address: str, service: str = "", timeout: float = 3.0, tls_ca: str = "", tls_cert: str = "", tls_key: str = "") -> str:
     """The health status name (SERVING, NOT_SERVING, ...) of `service` at `address`, or the gRPC error code name."""
-    with _channel(address, tls_ca, tls_cert, tls_key) as channel:
+    with open_channel(address, tls_ca=tls_ca or None, tls_cert=tls_cert or None, tls_key=tls_key or None) as channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout)
         except grpc.RpcError as err:

@@ -33,7 +33,7 @@ import pybullet as p
 from gacgn_client import GraspPlannerClient
 from scipy.spatial import cKDTree
 
-from gacgn.core.files import end_torn_line, read_jsonl, write_text_atomic
+from gacgn.core.files import append_jsonl, end_torn_line, read_jsonl, write_text_atomic
 from gacgn.core.grippers import PRESETS, GripperSpec
 from gacgn.core.transforms import pose_from_pq
 from gacgn.data.objects import ObjectSpec, build_with_mass, library
@@ -323,16 +323,13 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
     ctx = mp.get_context("spawn")
     end_torn_line(path)
     initargs = (server, config, str(out / "cache"), prov["id"], specs)
-    with ctx.Pool(workers, initializer=_init, initargs=initargs) as pool, path.open("a") as f:
+    with ctx.Pool(workers, initializer=_init, initargs=initargs) as pool:
         # Rounds: a failed scene found in one round is replaced by a further index in the next.
         records = [r for r in records if r["status"] != "error"]
         while tasks := _schedule(records, config, methods):
             finished = 0
             for new in tqdm(pool.imap_unordered(_run_task, tasks), total=len(tasks), desc="trials", disable=not progress):
-                for r in new:
-                    f.write(json.dumps(r) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
+                append_jsonl(path, new)
                 written += new
                 kept = [r for r in new if r["status"] != "error"]
                 records += kept

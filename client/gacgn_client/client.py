@@ -251,11 +251,7 @@ class GraspPlannerClient:
         self._auth = (("authorization", f"Bearer {token}"),) if token else ()
         size = max_message_mb * 1024 * 1024
         options = [("grpc.max_receive_message_length", size), ("grpc.max_send_message_length", size)]
-        if tls or tls_ca is not None or tls_cert is not None:
-            credentials = grpc.ssl_channel_credentials(_pem(tls_ca), _pem(tls_key), _pem(tls_cert))
-            self._channel = grpc.secure_channel(target, credentials, options=options)
-        else:
-            self._channel = grpc.insecure_channel(target, options=options)
+        self._channel = open_channel(target, tls=tls, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, options=options)
         self._stub = pb_grpc.GraspPlannerServiceStub(self._channel)
 
     def __enter__(self) -> GraspPlannerClient:
@@ -478,6 +474,15 @@ class GraspPlannerClient:
     def server_info(self, timeout: float | None = None) -> pb.GetServerInfoResponse:
         """Backends, checkers, models, gripper and robot presets and limits of the server."""
         return self._invoke(self._stub.GetServerInfo, pb.GetServerInfoRequest(), timeout)
+
+
+def open_channel(target: str, *, tls: bool = False, tls_ca: bytes | str | None = None, tls_cert: bytes | str | None = None,
+                 tls_key: bytes | str | None = None, options: list | None = None) -> grpc.Channel:
+    """A channel to target: TLS when tls or any PEM is given (tls_ca None: the system's roots; tls_cert and tls_key
+    for mutual TLS; PEM bytes or file paths), plaintext otherwise."""
+    if tls or tls_ca or tls_cert:
+        return grpc.secure_channel(target, grpc.ssl_channel_credentials(_pem(tls_ca), _pem(tls_key), _pem(tls_cert)), options=options)
+    return grpc.insecure_channel(target, options=options)
 
 
 def _pem(value: bytes | str | None) -> bytes | None:

@@ -184,12 +184,13 @@ class LearnedGraspGenerator:
             on_targets = t_local[farthest_point_indices(xyz[t_local], n_t, seed)] if n_t else np.zeros(0, np.int64)
         else:
             each = min(self.target_contacts, (3 * cfg.num_contacts // 4) // len(masks))
-            parts = []
+            parts, taken = [], np.zeros(len(keep), dtype=bool)  # an input point is one target's prediction point at most
             for mask in masks:
-                t_local = np.flatnonzero(mask[keep] & ~np.isin(np.arange(len(keep)), np.concatenate(parts) if parts else []))
+                t_local = np.flatnonzero(mask[keep] & ~taken)
                 n_t = min(each, len(t_local))
                 if n_t:
                     parts.append(t_local[farthest_point_indices(xyz[t_local], n_t, seed)])
+                    taken[parts[-1]] = True
             on_targets = np.concatenate(parts) if parts else np.zeros(0, np.int64)
         contacts = np.concatenate([on_targets, farthest_point_indices(xyz, cfg.num_contacts - len(on_targets), seed + 1)])
         tree = kdtree(xyz)  # the input points' tree serves the first ball query and the surface pooling
