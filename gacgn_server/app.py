@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import pathlib
 import signal
@@ -74,6 +75,17 @@ def server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
                                        require_client_auth=ca is not None)
 
 
+def is_loopback(host: str) -> bool:
+    """Whether `host` (a name or an IPv4/IPv6 address, as given to --host) only reaches this machine."""
+    name = host.strip("[]")
+    if name == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
 def create_server(config: ServerConfig, registry: Registry | None = None, ready: bool = True) -> RunningServer:
     """Build and start a server on config.host:config.port.
 
@@ -96,13 +108,17 @@ def create_server(config: ServerConfig, registry: Registry | None = None, ready:
     pb_grpc.add_GraspPlannerServiceServicer_to_server(servicer, server)
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
-    )
+    if config.reflection:
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+        )
     credentials, address = server_credentials(config), f"{config.host}:{config.port}"
     port = server.add_secure_port(address, credentials) if credentials else server.add_insecure_port(address)
     if port == 0:
         raise RuntimeError(f"could not bind {config.host}:{config.port}")
+    if not credentials and not config.auth_token_file and not is_loopback(config.host):
+        log.warning("serving %s:%d in plaintext to any caller: on a shared network use --tls-cert/--tls-key and "
+                    "--auth-token-file, or bind --host 127.0.0.1", config.host, port)
     running = RunningServer(server, port, servicer, health_servicer)
     running.set_serving(False)
     server.start()

@@ -52,6 +52,9 @@ class ServerConfig:
     """Python logging level."""
     warmup: bool = True
     """Run one request per backend before reporting SERVING."""
+    reflection: bool = True
+    """Serve gRPC server reflection (grpcurl and other tools list and call the services without the proto files);
+    off, a client needs the proto (or the released descriptor) to call."""
     tls_cert: str = ""
     """PEM certificate chain of the server; with tls_key the server speaks TLS only."""
     tls_key: str = ""
@@ -113,13 +116,12 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
             default=_env_default(name, default),
             help=f"{help_text} (env {ENV_PREFIX}{name.upper()}, default {default!r})",
         )
-    parser.add_argument(
-        "--no-warmup",
-        dest="warmup",
-        action="store_false",
-        default=_env_default("warmup", True),
-        help=f"skip the warm-up request (env {ENV_PREFIX}WARMUP=0)",
-    )
+    for flag, name, help_text in (
+        ("--no-warmup", "warmup", "skip the warm-up request"),
+        ("--no-reflection", "reflection", "do not serve gRPC server reflection"),
+    ):
+        parser.add_argument(flag, dest=name, action="store_false", default=_env_default(name, True),
+                            help=f"{help_text} (env {ENV_PREFIX}{name.upper()}=0)")
     parser.add_argument(
         "--allow-fallback",
         action="store_true",

@@ -144,3 +144,40 @@ def test_node_example_speaks_mutual_tls_and_tokens(server_config, pki, tmp_path)
         assert out.stdout.startswith("panda: ") and "best gripper: " in out.stdout
     finally:
         running.stop(0).wait()
+
+
+def test_reflection_can_be_turned_off_and_an_open_bind_is_warned_of(server_config, caplog):
+    """Reflection lists the services unless --no-reflection; binding every interface in plaintext without tokens
+    logs a warning naming the flags that close it, while loopback or TLS binds do not."""
+    import logging
+
+    from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+
+    from gacgn_server.app import is_loopback
+    from gacgn_server.config import parse_args
+
+    assert parse_args(["--no-reflection"]).reflection is False and parse_args([]).reflection is True
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("[::1]")
+    assert not is_loopback("0.0.0.0") and not is_loopback("::") and not is_loopback("robot-cell.local")
+    for enabled in (True, False):
+        with caplog.at_level(logging.WARNING, logger="gacgn.server"):
+            caplog.clear()
+            running = create_server(dataclasses.replace(server_config, host="0.0.0.0", port=0, reflection=enabled))
+        try:
+            assert "plaintext to any caller" in caplog.text and "--auth-token-file" in caplog.text
+            with grpc.insecure_channel(f"127.0.0.1:{running.port}") as channel:
+                database = ProtoReflectionDescriptorDatabase(channel)
+                if enabled:
+                    assert "gacgn.v1.GraspPlannerService" in database.get_services()
+                else:
+                    with pytest.raises(grpc.RpcError) as e:
+                        database.get_services()
+                    assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED
+                assert check(f"127.0.0.1:{running.port}") == "SERVING", "health answers either way"
+        finally:
+            running.stop(0).wait()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="gacgn.server"):
+        running = create_server(dataclasses.replace(server_config, host="127.0.0.1", port=0))
+    running.stop(0).wait()
+    assert "plaintext" not in caplog.text

@@ -149,3 +149,54 @@ def test_gui_without_a_display_fails_clearly():
     env = {k: v for k, v in __import__("os").environ.items() if k != "DISPLAY"}
     out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "trial", "--gui"], capture_output=True, text=True, env=env, timeout=60)
     assert out.returncode == 2 and "--gui needs a display" in out.stderr
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_to_the_records_of_an_uninterrupted_one(eval_server, tmp_path):
+    """SIGKILL a benchmark run (the CLI and its worker processes) once its first record is written, tear its
+    last line as a kill mid-write would, and rerun the same command: every cell recorded once, the same
+    records as a run never interrupted (apart from measured latencies)."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from gacgn_sim_eval.runner import read_records
+
+    def command(out):
+        return [sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--server", f"127.0.0.1:{eval_server.port}", "--out", str(out),
+                "--trials", "4", "--grippers", "panda", "--methods", "geometric", "--workers", "1", "--quiet"]
+
+    def cells(path):
+        records = [dict(r) for r in read_records(path)]
+        for r in records:
+            r.pop("latency_ms", None)
+        keys = [(r["trial"], r["gripper"], r["method"]) for r in records]
+        assert len(keys) == len(set(keys)), "a cell recorded twice"
+        return dict(zip(keys, records, strict=True))
+
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    proc = subprocess.Popen(command(killed), start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    records = killed / "trials.jsonl"
+    end = time.monotonic() + 600
+    while time.monotonic() < end and proc.poll() is None and not (records.exists() and records.read_text().count("\n") >= 1):
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it was killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = records.read_text().count("\n")
+    with records.open("a") as f:
+        f.write('{"trial": 99, "gripper": "panda", "meth')  # a record torn by the kill
+    done = subprocess.run(command(killed), capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert subprocess.run(command(whole), capture_output=True, text=True, timeout=900).returncode == 0
+    with pytest.warns(UserWarning, match="torn line"):
+        resumed = cells(records)
+    uninterrupted = cells(whole / "trials.jsonl")
+    assert 1 <= before < len(uninterrupted), "killed mid-way"
+    assert resumed == uninterrupted
+    assert sum(r["status"] == "ok" for r in resumed.values()) == 4
+    logged = [json.loads(line) for line in (killed / "runs.jsonl").read_text().splitlines()]
+    assert len(logged) == 1 and logged[0]["new_records"] == len(uninterrupted) - before, "the killed run logged nothing"
