@@ -56,9 +56,9 @@ def synthetic_targets(scenes: int):
 
 def dataset_targets(data: pathlib.Path, split: str, samples: int):
     """(index, Scene, mesh) for every visible object of the first `samples` views of a dataset split."""
-    from gacgn.data.samples import load_sample
+    from gacgn.data.samples import load_sample, sample_paths
 
-    paths = sorted((data / "samples" / split).glob("*.npz"))[:samples]
+    paths = sample_paths(data, split)[:samples]  # never a killed writer's temporary
     if not paths:
         raise SystemExit(f"--data: no samples in {data / 'samples' / split}")
     for k, path in enumerate(paths):

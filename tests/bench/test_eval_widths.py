@@ -42,3 +42,21 @@ def test_fit_threshold_sweep_trades_precision_for_recall(tmp_path):
         eval_widths.main(["--scenes", "1", "--fit-thresholds", "0,0.5", "--out", str(out)])
     with pytest.raises(SystemExit):
         eval_widths.main(["--scenes", "1", "--weights-dir", str(tmp_path / "none"), "--out", str(out)])
+
+
+def test_a_killed_writers_temporary_is_not_read_as_a_sample(tmp_path):
+    """--data: the half-written temporaries a killed generation leaves are not samples."""
+    import sys
+
+    import pytest
+
+    sys.path.insert(0, str(WEIGHTS_DIR.parents[1] / "bench"))
+    import eval_widths
+
+    from gacgn.core.files import temporary_sibling
+
+    folder = tmp_path / "samples" / "test"
+    folder.mkdir(parents=True)
+    temporary_sibling(folder / "s00000_v00.npz", suffix=".npz").write_bytes(b"PK\x03\x04 torn")
+    with pytest.raises(SystemExit, match="no samples"):
+        list(eval_widths.dataset_targets(tmp_path, "test", 10))

@@ -113,6 +113,8 @@ def test_failed_scenes_are_replaced_by_further_indices():
 
     records = [rec(i, "panda", m, "scene_failed" if i == 1 else "ok") for i in range(3) for m in methods]
     records += [rec(0, "robotiq_2f_140", "geometric")]
+    errored = records + [rec(0, "robotiq_2f_140", "gacgn", "error")]
+    assert _schedule(errored, config, methods)[0] == (0, "robotiq_2f_140", ["gacgn"]), "an error record is retried"
     tasks = _schedule(records, config, methods)
     assert tasks == [(0, "robotiq_2f_140", ["gacgn"]), (1, "robotiq_2f_140", methods), (2, "robotiq_2f_140", methods), (3, "panda", methods)]
     records += [rec(i, g, m) for i, g, todo in tasks for m in todo] + [rec(4, "panda", m) for m in methods]
