@@ -43,10 +43,23 @@ def test_training_resumes(trained):
     root, out, config, _ = trained
     with (out / "metrics.jsonl").open("a") as f:
         f.write(json.dumps({"step": 4, "total": 9.0}) + "\n" + '{"step": 5, "tot')
-    summary = train(root, out, SMALL, dataclasses.replace(config, max_steps=5), progress=False)
+    with pytest.warns(UserWarning, match="torn line"):
+        summary = train(root, out, SMALL, dataclasses.replace(config, max_steps=5), progress=False)
     assert summary["steps"] == 5
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5]
+
+
+def test_loss_plot_skips_a_torn_line(trained, tmp_path):
+    """The loss curves of a metrics.jsonl that a kill tore (its last line half-written) are drawn from the rest."""
+    from gacgn.training.grasp import plot_losses
+
+    _, out, _, _ = trained
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text((out / "metrics.jsonl").read_text() + '{"step": 9, "tot')
+    with pytest.warns(UserWarning, match="torn line"):
+        plot_losses(metrics, tmp_path / "loss.png")
+    assert (tmp_path / "loss.png").stat().st_size > 5000
 
 
 def test_weights_load_with_weights_only(trained):
