@@ -128,6 +128,18 @@ def approach_flags(client: GraspPlannerClient, obs: Observation, gripper: Grippe
     return blocked
 
 
+@dataclass
+class TrialSetup:
+    """One trial's scene as every method sees it: the settled world (with its ground-truth checker), the
+    observation (cloud, mask, camera, T_target, and for oracles the target's true model and pose), the target's
+    index in world.objects, and the object models."""
+
+    world: TrialWorld
+    observation: Observation
+    target: int
+    models: list
+
+
 class Worker:
     """One process's benchmark state: its client, simulator and methods, made on the first trial."""
 
@@ -142,15 +154,22 @@ class Worker:
         self._specs = specs
 
     def connect(self, gui: bool = False) -> None:
+        """The client of the server and the simulator, made once."""
         if self.client is None:
             self.client = GraspPlannerClient(self.server, timeout=600)
+        self.connect_sim(gui)
+
+    def connect_sim(self, gui: bool = False) -> None:
+        """The simulator alone (what `setup` needs), made once."""
+        if self.sim is None:
             self.sim = Simulator(self.cache / "objects", self.config.trial.scene, gui=gui)
 
     def close(self) -> None:
         if self.client is not None:
             self.client.close()
+        if self.sim is not None:
             self.sim.close()
-            self.client = self.sim = None
+        self.client = self.sim = None
 
     def specs(self) -> list[ObjectSpec]:
         if self._specs is None:
@@ -179,31 +198,46 @@ class Worker:
             return [{"trial": index, "gripper": gripper_name, "method": m, "status": "error", "version": self.version,
                      "reason": f"{type(e).__name__}: {e}"} for m in method_names]
 
-    def _run_cell(self, index: int, gripper_name: str, method_names: list[str]) -> list[dict]:
+    def setup(self, index: int, gripper_name: str) -> tuple[TrialSetup | None, dict]:
+        """Trial `index`'s scene for `gripper_name`, as every method sees it: (the setup, the record fields every
+        method's record shares), or (None, those fields with the scene's `status` "scene_failed" and `reason`)
+        when the scene is not usable (objects still moving, no free-standing target, the target hidden or no
+        free goal). Depends only on the seed and the index."""
         config = self.config
-        self.connect()
-        client, sim = self.client, self.sim
-        gripper = PRESETS[gripper_name]
+        self.connect_sim()
+        sim = self.sim
         specs = self.specs()
         rng = np.random.default_rng([config.seed, index])
         n = int(rng.integers(config.trial.scene.min_objects, config.trial.scene.max_objects + 1))
         models = [self.build(specs[i]) for i in rng.choice(len(specs), min(n, len(specs)), replace=False)]
         base = {"trial": index, "gripper": gripper_name, "objects": [m.spec.object_id for m in models], "version": self.version}
         try:
-            world = TrialWorld(sim, models, gripper, rng, config.trial)
+            world = TrialWorld(sim, models, PRESETS[gripper_name], rng, config.trial)
         except UnstableScene as e:
-            return [{**base, "method": m, "status": "scene_failed", "reason": str(e)} for m in method_names]
+            return None, {**base, "status": "scene_failed", "reason": str(e)}
         base["object_poses"] = [T.reshape(-1).tolist() for T in world.settled.poses]
         alone = world.resting_alone()
         if not alone:
-            return [{**base, "method": m, "status": "scene_failed", "reason": "no free-standing object"} for m in method_names]
+            return None, {**base, "status": "scene_failed", "reason": "no free-standing object"}
         target = alone[int(rng.integers(len(alone)))]
         obs = world.observe(target, rng)
         if obs is None:
-            return [{**base, "method": m, "status": "scene_failed", "reason": "target hidden or no free goal"} for m in method_names]
+            return None, {**base, "status": "scene_failed", "reason": "target hidden or no free goal"}
         body = world.objects[target]
         T_obj = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
         obs.max_grasps, obs.seed, obs.target_model, obs.T_world_object = config.proposals, index, models[target], T_obj
+        return TrialSetup(world, obs, target, models), base
+
+    def _run_cell(self, index: int, gripper_name: str, method_names: list[str]) -> list[dict]:
+        config = self.config
+        self.connect()
+        client, gripper = self.client, PRESETS[gripper_name]
+        trial, base = self.setup(index, gripper_name)
+        if trial is None:
+            shared = {k: v for k, v in base.items() if k not in ("status", "reason")}
+            return [{**shared, "method": m, "status": base["status"], "reason": base["reason"]} for m in method_names]
+        world, obs, target, models = trial.world, trial.observation, trial.target, trial.models
+        T_obj = obs.T_world_object
         labels = object_labels(models[target], self.cache / "labels")
         label_contacts = labels.directed()[0] @ T_obj[:3, :3].T + T_obj[:3, 3]
         base.update(
