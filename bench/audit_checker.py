@@ -12,8 +12,9 @@ and `goal_feasible`), and compares the server's occupancy checker verdicts on th
 - `observed`: observed points inside the gripper (the checker's exact test of what the camera saw);
 - the moved target's check at the goal (the same for every grasp of a trial).
 
-Variants (each a column of the tables): the opening margin (the planner's width_margin: each finger this far
-from the label's contacts), the network's threshold, and a start check that leaves the target out of the
+Variants (each a row of the tables), on the same sampled grasps: the opening (w + 2 x margin, capped at the
+gripper's max_width; the planner opens w + 1 cm today; a label's w is its contacts' distance, so fingers that
+close only 5 mm outside the contacts can touch a target that bulges beyond them), the network's threshold, and a start check that leaves the target out of the
 network's scene (its observed points still checked): how many feasible grasps the target's own blurred
 occupancy costs. Grasps are checked at the default insertion only (the planner also tries deeper ones); label
 grasps whose hand reaches into the table (a box corner below its top) are counted and left out of the sample.
@@ -35,7 +36,9 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-MARGINS = (0.005, 0.01, 0.02)
+MARGINS = (0.005, 0.01, 0.02, 1.0)
+"""Opening margins per side, m: each finger this far from its contact (the planner's width_margin is 5 mm), capped at
+the gripper's max_width (1.0: fully open)."""
 THRESHOLDS = (0.45, 0.6, 0.75, 0.9)
 
 
@@ -73,33 +76,38 @@ def _trial_rows(worker, index: int, gripper_name: str, samples: int, checker, ma
     start_others = checker.encode(obs.points_world[~obs.mask], cam)
     goal, target_hits_goal = _encode_goal(scene, obs.T_target, checker, PlanOptions())
     seen_all = PointCloudScene(obs.points_world, min_points=1, score_points=1)
-    seen_others = PointCloudScene(obs.points_world[~obs.mask], min_points=1, score_points=1)
     out = {"trial": index, "target": trial.models[trial.target].spec.object_id, "target_hits_goal": bool(target_hits_goal), "margins": {}}
     rng = np.random.default_rng([index, 7])
     table_top = p.getAABB(world.sim.table, physicsClientId=world.client)[1][2]
-    for margin in margins:
-        T_base, openings, *_ = label_candidates(labels, obs.T_world_object, gripper, margin)
-        low = _below(T_base, openings, gripper, table_top + 0.002)
-        out["margins_below_table"] = out.get("margins_below_table", {}) | {str(margin): [int(low.sum()), len(low)]}
-        T_base, openings = T_base[~low], openings[~low]
-        if len(T_base) > samples:
-            keep = np.sort(rng.choice(len(T_base), samples, replace=False))
-            T_base, openings = T_base[keep], openings[keep]
+    T_base, _, widths, *_ = label_candidates(labels, obs.T_world_object, gripper)  # the planner's width filter
+    variants = {m: np.minimum(gripper.max_width, widths + 2.0 * m) for m in margins}
+    low = np.zeros(len(T_base), dtype=bool)
+    for openings in variants.values():
+        low |= _below(T_base, openings, gripper, table_top + 0.002)
+    out["label_grasps"], out["below_table"] = len(T_base), int(low.sum())
+    keep = np.flatnonzero(~low)
+    if len(keep) > samples:
+        keep = np.sort(rng.choice(keep, samples, replace=False))
+    T_base, T_goal = T_base[keep], obs.T_target @ T_base[keep]
+    for margin, openings in variants.items():
+        openings = openings[keep]
         if not len(T_base):
             out["margins"][str(margin)] = {}
             continue
         gt = [world.checker.check(T, float(o), world.obstacles, body, obs.T_target) for T, o in zip(T_base, openings, strict=True)]
-        T_goal = obs.T_target @ T_base
         out["margins"][str(margin)] = {
             "gt_start": [f.start for f in gt],
             "gt_goal": [f.goal for f in gt],
             "net_start": start_all.check(T_base, gripper, openings).score.tolist(),
             "net_start_without_target": start_others.check(T_base, gripper, openings).score.tolist(),
             "seen_start": seen_all.check(T_base, gripper, openings).in_collision.tolist(),
-            "seen_start_others": seen_others.check(T_base, gripper, openings).in_collision.tolist(),
             "net_goal": goal.check(T_goal, gripper, openings).score.tolist(),
         }
     return out
+
+
+def _opening(margin: float) -> str:
+    return "fully open" if margin >= 1.0 else f"w + {200 * margin:g} cm"
 
 
 def summarise(trials: list[dict], margin: float, threshold: float, target_in_start: bool = True) -> dict:
@@ -135,7 +143,7 @@ def summarise(trials: list[dict], margin: float, threshold: float, target_in_sta
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--trials", type=int, default=30, help="valid trials per gripper (the benchmark's first ones)")
-    parser.add_argument("--samples", type=int, default=300, help="label grasps sampled per trial and margin")
+    parser.add_argument("--samples", type=int, default=300, help="label grasps sampled per trial")
     parser.add_argument("--grippers", default="panda,panda_large,robotiq_2f_140")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/audit_checker"))
     args = parser.parse_args(argv)
@@ -178,8 +186,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = {}
         for margin in MARGINS:
             for threshold in (deployed.threshold, *THRESHOLDS[1:]):
-                rows[f"margin {margin * 100:g} cm, threshold {threshold:g}"] = summarise(trials, margin, threshold)
-            rows[f"margin {margin * 100:g} cm, threshold {deployed.threshold:g}, start without the target"] = summarise(
+                rows[f"{_opening(margin)}, threshold {threshold:g}"] = summarise(trials, margin, threshold)
+            rows[f"{_opening(margin)}, threshold {deployed.threshold:g}, start without the target"] = summarise(
                 trials, margin, deployed.threshold, target_in_start=False)
         result["grippers"][name] = rows
     (args.out / "audit.json").write_text(json.dumps(result, indent=2))
