@@ -20,6 +20,7 @@ occupancy costs. Grasps are checked at the default insertion only (the planner a
 grasps whose hand reaches into the table (a box corner below its top) are counted and left out of the sample.
 
     python bench/audit_checker.py --trials 30 --samples 300 --out runs/audit_checker
+    python bench/audit_checker.py --trials 30 --samples 300 --split val --out runs/audit_checker_val
 
 writes audit.json (every figure below, the commit and model checksums) and prints the tables.
 """
@@ -145,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trials", type=int, default=30, help="valid trials per gripper (the benchmark's first ones)")
     parser.add_argument("--samples", type=int, default=300, help="label grasps sampled per trial")
     parser.add_argument("--grippers", default="panda,panda_large,robotiq_2f_140")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"),
+                        help="the objects' split: test is the benchmark's; choose settings on val")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/audit_checker"))
     args = parser.parse_args(argv)
 
@@ -160,7 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "trials.jsonl"
     done = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
-    worker = Worker("", BenchmarkConfig(), args.out / "cache")
+    from gacgn.data.objects import library
+
+    specs = [s for s in library() if s.split == args.split]  # as test_objects() orders the test split
+    worker = Worker("", BenchmarkConfig(), args.out / "cache", specs=specs)
     t0 = time.perf_counter()
     for name in args.grippers.split(","):
         have = {t["trial"] for t in done if t["gripper"] == name}
@@ -180,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     commit, dirty = git_state(ROOT)
     result = {"command": "python bench/audit_checker.py " + " ".join(argv if argv is not None else sys.argv[1:]),
               "commit": commit, "dirty": dirty, "occupancy_sha256": deployed.models[0].sha256, "deployed_threshold": deployed.threshold,
-              "samples": args.samples, "insertion": "default only", "grippers": {}}
+              "samples": args.samples, "split": args.split, "insertion": "default only", "grippers": {}}
     for name in args.grippers.split(","):
         trials = [t for t in done if t["gripper"] == name and t["status"] == "ok"][: args.trials]
         rows = {}
