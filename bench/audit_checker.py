@@ -156,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     from gacgn.planning.occupancy import OccupancyCollisionChecker
     from gacgn_sim_eval.runner import BenchmarkConfig, Worker, git_state
 
+    commit, dirty = git_state(ROOT)  # of the code that runs (taken before the trials)
     weights = bundled_weights(OCCUPANCY_WEIGHTS)
     deployed = OccupancyCollisionChecker(weights)
     # Every query point decoded (no early stop at the threshold) and the network alone: its exact largest occupancy.
@@ -183,7 +184,6 @@ def main(argv: list[str] | None = None) -> int:
             index += 1
     worker.close()
 
-    commit, dirty = git_state(ROOT)
     result = {"command": "python bench/audit_checker.py " + " ".join(argv if argv is not None else sys.argv[1:]),
               "commit": commit, "dirty": dirty, "occupancy_sha256": deployed.models[0].sha256, "deployed_threshold": deployed.threshold,
               "samples": args.samples, "split": args.split, "insertion": "default only", "grippers": {}}
