@@ -175,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         while valid < args.trials and index < 3 * args.trials:
             if index not in have:
                 row = _trial_rows(worker, index, name, args.samples, checker, MARGINS)
-                record = {"gripper": name, "trial": index, "status": "ok" if row else "scene_failed", **(row or {})}
+                record = {"gripper": name, "trial": index, "status": "ok" if row else "scene_failed", "commit": commit, "dirty": dirty,
+                          **(row or {})}
                 with path.open("a") as f:
                     f.write(json.dumps(record) + "\n")
                 done.append(record)
@@ -184,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
             index += 1
     worker.close()
 
-    result = {"command": "python bench/audit_checker.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    made = sorted({(t.get("commit", ""), t.get("dirty", False)) for t in done})
+    result = {"records_made_at": [{"commit": c, "dirty": d} for c, d in made], "command": "python bench/audit_checker.py " + " ".join(argv if argv is not None else sys.argv[1:]),
               "commit": commit, "dirty": dirty, "occupancy_sha256": deployed.models[0].sha256, "deployed_threshold": deployed.threshold,
               "samples": args.samples, "split": args.split, "insertion": "default only", "grippers": {}}
     for name in args.grippers.split(","):
@@ -197,14 +199,26 @@ def main(argv: list[str] | None = None) -> int:
                 trials, margin, deployed.threshold, target_in_start=False)
         result["grippers"][name] = rows
     (args.out / "audit.json").write_text(json.dumps(result, indent=2))
+    lines = [f"# The occupancy checker on feasible grasps ({args.split} objects)", "",
+             f"`{result['command']}` (summarised at commit {commit[:7]}{' with local changes' if dirty else ''}; records made at "
+             f"{', '.join(c[:7] + (' with local changes' if d else '') for c, d in made) or 'a commit not recorded'}; occupancy model "
+             f"{result['occupancy_sha256'][:12]}, deployed threshold {deployed.threshold:g}): the benchmark's scene indices, "
+             f"{args.samples} label grasps sampled per trial from those whose hand stays above the table, checked at the default "
+             "insertion. *feasible*: share of the sampled grasps free at start and goal by ground truth; *kept of feasible*: "
+             "share of those the checker passes at start and goal; *precision*: feasible share of the passed ones; the last two "
+             "columns count trials.", ""]
     for name, rows in result["grippers"].items():
-        print(f"\n{name}")
-        print("| variant | feasible | kept of feasible | start kept of start-free | precision | trials with a feasible | with a kept feasible |")
-        print("|---|---|---|---|---|---|---|")
-        for variant, r in rows.items():
-            print(f"| {variant} | {r['feasible']} | {r['kept_of_feasible']} | {r['start_kept_of_start_free']} | {r['precision']} | "
-                  f"{r['trials_with_a_feasible_grasp']} | {r['trials_with_a_kept_feasible_grasp']} |")
-    print(f"\nwrote {args.out / 'audit.json'}")
+        trials = [t for t in done if t["gripper"] == name and t["status"] == "ok"][: args.trials]
+        below = sum(t["below_table"] for t in trials) / max(1, sum(t["label_grasps"] for t in trials))
+        lines += [f"## {name} ({len(trials)} trials; {below:.0%} of the label grasps reach into the table)", "",
+                  "| opening, check | feasible | kept of feasible | start: kept of start-free | precision | trials with a feasible grasp | "
+                  "trials with a kept feasible grasp |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {variant} | {r['feasible']} | {r['kept_of_feasible']} | {r['start_kept_of_start_free']} | {r['precision']} | "
+                  f"{r['trials_with_a_feasible_grasp']} | {r['trials_with_a_kept_feasible_grasp']} |" for variant, r in rows.items()]
+        lines.append("")
+    (args.out / "report.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    print(f"wrote {args.out / 'audit.json'} and {args.out / 'report.md'}")
     return 0
 
 

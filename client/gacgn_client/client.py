@@ -310,6 +310,7 @@ class GraspPlannerClient:
         request_id: str = "",
         approach_distance: float = 0.0,
         approach_steps: int = 0,
+        opening_margin: float | None = None,
     ) -> GraspSet:
         """Grasps on the masked target for `gripper`.
 
@@ -321,9 +322,11 @@ class GraspPlannerClient:
         (1-64 of letters, digits and . _ : / -), sent as `x-request-id` metadata: the server logs it and
         answers with it; "" lets the server make one. approach_distance: m, also check each grasp along its last
         approach_distance of approach (and of the place at the goal), at approach_steps poses (0: 4); 0: off.
+        opening_margin: m per finger beyond each grasp's width that the fingers open on the approach (at most the
+        gripper's max_width); None: fully open (the server's default).
         """
         request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
-                                        collision_checks, collision_checker, seed, approach_distance, approach_steps)
+                                        collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin)
         request.target_mask.CopyFrom(_mask_tensor(mask, len(points), "mask"))
         request.gripper.CopyFrom(gripper_message(gripper))
         response = self._invoke(self._stub.ProposeGrasps, request, timeout, request_id)
@@ -331,7 +334,7 @@ class GraspPlannerClient:
 
     @staticmethod
     def _propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold, collision_checks,
-                         collision_checker, seed, approach_distance, approach_steps) -> pb.ProposeGraspsRequest:
+                         collision_checker, seed, approach_distance, approach_steps, opening_margin) -> pb.ProposeGraspsRequest:
         """A ProposeGraspsRequest without its targets and grippers (propose_grasps' arguments)."""
         if collision_checks not in _COLLISION_CHECKS:
             raise ValueError(f"collision_checks must be one of {sorted(_COLLISION_CHECKS)}, got {collision_checks!r}")
@@ -346,6 +349,7 @@ class GraspPlannerClient:
                 seed=seed,
                 approach_distance=approach_distance,
                 approach_steps=approach_steps,
+                opening_margin=opening_margin,
             ),
             backend=backend,
         )
@@ -378,6 +382,7 @@ class GraspPlannerClient:
         request_id: str = "",
         approach_distance: float = 0.0,
         approach_steps: int = 0,
+        opening_margin: float | None = None,
     ) -> ManyPlans:
         """Grasps for several targets and several grippers in one call (one network pass, one scene encoding).
 
@@ -389,7 +394,7 @@ class GraspPlannerClient:
         if T_targets is not None and len(T_targets) != len(masks):
             raise ValueError(f"T_targets has {len(T_targets)} entries for {len(masks)} masks")
         request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
-                                        collision_checks, collision_checker, seed, approach_distance, approach_steps)
+                                        collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin)
         for i, mask in enumerate(masks):
             target = request.targets.add(mask=_mask_tensor(mask, len(points), f"masks[{i}]"))
             if T_targets is not None and T_targets[i] is not None:

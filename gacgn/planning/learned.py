@@ -276,8 +276,8 @@ class LearnedGraspGenerator:
 
     def widths_for(self, heads: dict[str, torch.Tensor], gripper: GripperSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per selected contact (M',): the width (m) to use for this gripper, the score factor p_fit
-        (network.widths_for_range), and the opening (m) to approach with: the opening_quantile of the
-        width distribution within the gripper's range plus 2 x width_margin (at most max_width). A
+        (network.widths_for_range), and the width (m) the fingers must clear on the approach: the opening_quantile of
+        the width distribution within the gripper's range (the planner opens PlanOptions.opening_margin beyond it). A
         network with one regressed width gives factor 1 and NaN openings (the planner's rule), as do
         widths not likely to fit (p_fit < fit_threshold) for the opening."""
         w = heads["width"][0].cpu().numpy()
@@ -288,5 +288,5 @@ class LearnedGraspGenerator:
         low, high = gripper.min_width, gripper.max_width - self.width_margin
         width, fit = widths_for_range(w, prob, edges, low, high, self.fit_threshold)
         upper = width_quantile(prob, edges, self.opening_quantile, low, high)
-        opening = np.where(fit >= self.fit_threshold, np.minimum(upper + 2.0 * self.width_margin, gripper.max_width), np.nan)
+        opening = np.where(fit >= self.fit_threshold, upper, np.nan)
         return width, fit, opening

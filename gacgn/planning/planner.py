@@ -56,6 +56,8 @@ REJECTION_STAGES = (
 """Keys of PlanResult.rejected, in pipeline order ("candidates" counts the backend's output)."""
 MAX_APPROACH_DISTANCE = 0.5
 """Metres: the longest approach checked (PlanOptions.approach_distance)."""
+MAX_OPENING_MARGIN = 0.1
+"""Metres: the most PlanOptions.opening_margin (beyond it, every grasp approaches fully open anyway)."""
 MAX_APPROACH_STEPS = 16
 """Most poses checked along one approach (PlanOptions.approach_steps): the check's cost is this many times a pose's."""
 
@@ -92,9 +94,9 @@ class GraspCandidates:
     widths, depths: (K,) metres. scores: (K,) in [0, 1].
     width_verified: (K,) bool; False where w is only a lower bound (the far side was not seen):
     such grasps are approached with the fingers fully open.
-    openings: optional (K,) metres, the opening the backend suggests for the approach (e.g. to cover
-    its uncertainty about w); NaN or None: w + 2 x width_margin (or max_width, unverified). The
-    planner keeps it within [w, max_width].
+    openings: optional (K,) metres, the width the backend says the fingers must clear (e.g. an upper
+    quantile of its uncertainty about w, at least w); NaN or None: w. The planner opens
+    PlanOptions.opening_margin beyond it on each side, at most max_width (max_width where w is unverified).
     """
 
     contact_indices: np.ndarray
@@ -148,8 +150,15 @@ class PlanOptions:
     seed: int = 0
     """Seed of the backend's sampling."""
     width_margin: float = 0.005
-    """Metres of opening beyond the required width on each side when the fingers approach; the
-    width filter keeps w <= max_width - width_margin."""
+    """Metres: the width filter keeps w <= max_width - width_margin (the fingers need some room beyond the
+    contacts, however tight)."""
+    opening_margin: float | None = None
+    """Metres of opening beyond the width to clear on each side when the fingers approach, at most max_width;
+    None: fully open (max_width). A grasp's w is its contacts' distance, and a target that bulges beyond its
+    contacts (a box grasped near a corner, a can off its axis) meets fingers that close just outside them: on
+    the benchmark's validation scenes, fully open fingers make more label grasps truly feasible than w + 1 cm
+    did, and the occupancy checker passes more of those at a higher precision (`python bench/audit_checker.py
+    --split val`, README "Collision checking")."""
     nms_distance: float = 0.01
     """Grasps whose TCPs are closer than this (m) and whose approaches differ by less than
     nms_angle are duplicates; the better one is kept."""
@@ -352,16 +361,16 @@ def rank(cands: GraspCandidates) -> GraspCandidates:
 
 def pose_grasps(cands: GraspCandidates, gripper: GripperSpec, T_target: np.ndarray, options: PlanOptions) -> PosedGrasps:
     """Grasp and base poses of the candidates at the default insertion, at the start and at the goal, and the
-    opening each approaches with: w + 2 x width_margin (max_width where w is unverified), or the backend's
-    suggestion kept within [w, max_width]."""
+    opening each approaches with: max_width (opening_margin None), else the width to clear (the backend's
+    suggestion, at least w; else w) plus 2 x opening_margin, at most max_width (max_width where w is unverified)."""
     T_world_tcp = grasp_frames(cands)
     T_world_base = base_poses(T_world_tcp, gripper, cands.depths)
-    openings = np.where(
-        cands.width_verified, np.minimum(gripper.max_width, cands.widths + 2.0 * options.width_margin), gripper.max_width
-    )
+    clear = cands.widths
     if cands.openings is not None:
-        suggested = np.clip(cands.openings, cands.widths, gripper.max_width)
-        openings = np.where(np.isfinite(suggested), suggested, openings)
+        clear = np.where(np.isfinite(cands.openings), np.maximum(cands.openings, cands.widths), cands.widths)
+    if options.opening_margin is None:
+        return PosedGrasps(T_world_tcp, T_world_base, T_target @ T_world_base, np.full(len(cands), gripper.max_width))
+    openings = np.where(cands.width_verified, np.minimum(gripper.max_width, clear + 2.0 * options.opening_margin), gripper.max_width)
     return PosedGrasps(T_world_tcp, T_world_base, T_target @ T_world_base, openings)
 
 
@@ -536,6 +545,9 @@ def _validate(grippers: list[GripperSpec], options: PlanOptions, checker: Collis
         raise InvalidInput("options.max_grasps", f"must be >= 1, got {options.max_grasps}", "INVALID_VALUE")
     if not 0.0 <= options.approach_distance <= MAX_APPROACH_DISTANCE:
         raise InvalidInput("options.approach_distance", f"must lie in [0, {MAX_APPROACH_DISTANCE}] m, got {options.approach_distance}",
+                           "OUT_OF_RANGE")
+    if options.opening_margin is not None and not 0.0 <= options.opening_margin <= MAX_OPENING_MARGIN:  # False for NaN too
+        raise InvalidInput("options.opening_margin", f"must lie in [0, {MAX_OPENING_MARGIN}] m, got {options.opening_margin}",
                            "OUT_OF_RANGE")
     if not 1 <= options.approach_steps <= MAX_APPROACH_STEPS:
         raise InvalidInput("options.approach_steps", f"must lie in [1, {MAX_APPROACH_STEPS}], got {options.approach_steps}", "OUT_OF_RANGE")

@@ -174,8 +174,14 @@ def test_pose_grasps_openings_and_goal():
                                "openings": np.array([np.nan, np.nan, 0.2])})
     T_target = np.eye(4)
     T_target[0, 3] = 0.1
-    posed = pose_grasps(cands, g, T_target, PlanOptions(width_margin=0.005))
+    posed = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.005))
     np.testing.assert_allclose(posed.openings, [0.03, g.max_width, g.max_width])  # w + 2 margin; unverified: open; suggestion clipped
+    wide = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.02))
+    np.testing.assert_allclose(wide.openings, [0.06, g.max_width, g.max_width])
+    np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions()).openings, g.max_width)  # the default: fully open
+    cands = GraspCandidates(**{**cands.__dict__, "openings": np.array([0.01, 0.035, 0.2]), "width_verified": np.ones(3, bool)})
+    posed = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.005))
+    np.testing.assert_allclose(posed.openings, [0.03, 0.045, g.max_width])  # the suggestion to clear, at least w, + 2 margin
     np.testing.assert_allclose(posed.T_world_base_goal, T_target @ posed.T_world_base)
     np.testing.assert_allclose(posed.T_world_tcp[:, :3, 3], cands.contacts + 0.5 * cands.widths[:, None] * cands.baselines)
 

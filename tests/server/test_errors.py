@@ -266,9 +266,11 @@ def test_per_pose_openings_errors(running_server):
 @pytest.mark.parametrize("options", [
     pb.ProposeOptions(approach_distance=0.8), pb.ProposeOptions(approach_distance=-0.1),
     pb.ProposeOptions(approach_distance=float("nan")), pb.ProposeOptions(approach_distance=0.1, approach_steps=17),
+    pb.ProposeOptions(opening_margin=-0.01), pb.ProposeOptions(opening_margin=0.2), pb.ProposeOptions(opening_margin=float("nan")),
 ])
-def test_approach_options_out_of_range(running_server, options):
-    field = "options.approach_steps" if options.approach_steps else "options.approach_distance"
+def test_approach_and_opening_options_out_of_range(running_server, options):
+    field = ("options.opening_margin" if options.HasField("opening_margin") else
+             "options.approach_steps" if options.approach_steps else "options.approach_distance")
     err = call_error(running_server, "ProposeGrasps", propose_request(options=options))
     assert err.code() == INVALID and field in err.details(), err.details()
 

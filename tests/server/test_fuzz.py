@@ -160,6 +160,8 @@ def propose_requests(draw) -> pb.ProposeGraspsRequest:
     o.collision_checker = usually(draw, "", "pointcloud", "nope", p=0.7)
     o.approach_distance = usually(draw, 0.0, 0.05, 0.6, -0.1, float("nan"), p=0.8)
     o.approach_steps = usually(draw, 0, 1, 4, 16, 17, p=0.8)
+    if not chance(draw, 0.8):
+        o.opening_margin = draw(st.sampled_from([0.0, 0.005, 0.1, 0.2, -0.01, float("nan"), float("inf")]))
     if chance(draw, 0.5):
         o.seed = draw(st.integers(0, 2**64 - 1))
     if not chance(draw, 0.9):

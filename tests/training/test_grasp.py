@@ -151,12 +151,12 @@ def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
     assert w[0] == pytest.approx(0.03 + 0.01 * 0.5 / 0.6)  # not likely enough: the unrestricted median
     w, fit, _ = generator.widths_for(heads, PRESETS["panda_large"])
     assert fit[1] == pytest.approx(1.0) and w[1] == pytest.approx(0.14)
-    # The fingers approach opened to the 90 % quantile within the range, plus the margin on each side.
+    # The fingers must clear the 90 % quantile within the range (the planner adds its opening margin on each side).
     generator.fit_threshold = 0.5
     w, fit, opening = generator.widths_for(heads, PRESETS["panda"])
-    assert opening[0] == pytest.approx(0.039 + 2 * generator.width_margin) and np.isnan(opening[1])  # too wide: the planner's rule
+    assert opening[0] == pytest.approx(0.039) and np.isnan(opening[1])  # too wide: the planner's rule
     w, fit, opening = generator.widths_for(heads, PRESETS["panda_large"])
-    assert opening[1] == pytest.approx(min(0.13 + 0.9 * 0.02 + 2 * generator.width_margin, 0.16))
+    assert opening[1] == pytest.approx(0.13 + 0.9 * 0.02)
 
 
 def test_panda_label_filter():
