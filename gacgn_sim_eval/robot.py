@@ -34,6 +34,10 @@ FLANGE_TO_BASE_RPY = (0.0, 0.0, math.pi / 4)
 FINGER_FRICTION = 1.0
 FINGER_FORCE = 70.0
 """Newtons per finger joint when closing (the Panda hand grips with 70 N continuous force)."""
+FINGER_SPEED = 0.05
+"""Metres per second per finger when the fingers close or open (the Panda hand's maximum, 0.1 m/s closing; the
+Robotiq 2F-140 closes at 0.03-0.25 m/s). Unbounded, PyBullet's position control drives a finger at nearly 2 m/s,
+which kicks the object aside when the fingers start wide open."""
 
 
 def _box(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float], rgba: str) -> str:
@@ -156,10 +160,16 @@ class Robot:
     def opening(self) -> float:
         return float(sum(s[0] for s in p.getJointStates(self.body, self.fingers, physicsClientId=self.client)))
 
-    def command_fingers(self, opening: float, force: float = FINGER_FORCE) -> None:
-        """Drive the fingers towards an opening (m) under a force limit (N per finger)."""
+    def command_fingers(self, opening: float, force: float = FINGER_FORCE, speed: float = FINGER_SPEED) -> int:
+        """Drive the fingers towards an opening (m) under a force limit (N per finger) at most `speed` (m/s per
+        finger); returns the physics steps (1/240 s) the move takes at that speed, plus a quarter second for the
+        grip to settle."""
         q = 0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width))
-        p.setJointMotorControlArray(self.body, self.fingers, p.POSITION_CONTROL, targetPositions=[q, q], forces=[force] * 2, physicsClientId=self.client)
+        for j in self.fingers:
+            p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=q, force=force, maxVelocity=speed,
+                                    physicsClientId=self.client)
+        travel = abs(q - 0.5 * self.opening())
+        return int(np.ceil(240.0 * travel / speed)) + 60
 
     def command_arm(self, q: np.ndarray) -> None:
         p.setJointMotorControlArray(self.body, self.arm, p.POSITION_CONTROL, targetPositions=list(map(float, q)), forces=[240.0] * 7, physicsClientId=self.client)

@@ -210,8 +210,7 @@ class TrialWorld:
             return
         follow(robot, path)
         follow(robot, chain.approach, steps_per_waypoint=8)
-        robot.command_fingers(0.0)
-        step(c, 180)
+        step(c, robot.command_fingers(0.0))
         follow(robot, chain.lift, steps_per_waypoint=16)
         z_gain = p.getBasePositionAndOrientation(body, physicsClientId=c)[0][2] - pos0[2]
         if z_gain < 0.5 * cfg.lift:
@@ -229,8 +228,7 @@ class TrialWorld:
             outcome.failure = "dropped"
             return
         follow(robot, chain.place, steps_per_waypoint=8)
-        robot.command_fingers(self.gripper.max_width)  # release wide, so that no finger drags the object along
-        step(c, 120)
+        step(c, min(120, robot.command_fingers(self.gripper.max_width)))  # release wide, so that no finger drags the object along
         back = np.eye(4)
         back[2, 3] = -cfg.pre_grasp
         away = robot.kinematics.straight_line(robot.arm_q(), robot.base_pose() @ back)
