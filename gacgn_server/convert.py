@@ -255,7 +255,7 @@ def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> Pr
         seed=int(opts.seed) if opts.HasField("seed") else 0,
         approach_distance=float(opts.approach_distance),
         approach_steps=int(opts.approach_steps) or PlanOptions().approach_steps,
-        opening_margin=float(opts.opening_margin) if opts.HasField("opening_margin") else None,  # None: fully open
+        opening_margin=float(opts.opening_margin) if opts.HasField("opening_margin") else PlanOptions().opening_margin,
     )
     return ProposeCall(
         points_world=points_world,

@@ -23,6 +23,7 @@ from gacgn.core.grippers import GripperSpec
 from gacgn.core.transforms import pose_from_pq, pq_from_pose
 from gacgn.data.objects import PYBULLET_DATA
 from gacgn_sim_eval.kinematics import ArmKinematics
+from gacgn_sim_eval.recording import step
 
 ROBOT_BASE = np.array([-0.45, 0.0, 0.002])
 """Position of the arm's base, m: on the table, 2 mm up so that it never counts as touching it."""
@@ -160,16 +161,25 @@ class Robot:
     def opening(self) -> float:
         return float(sum(s[0] for s in p.getJointStates(self.body, self.fingers, physicsClientId=self.client)))
 
-    def command_fingers(self, opening: float, force: float = FINGER_FORCE, speed: float = FINGER_SPEED) -> int:
-        """Drive the fingers towards an opening (m) under a force limit (N per finger) at most `speed` (m/s per
-        finger); returns the physics steps (1/240 s) the move takes at that speed, plus a quarter second for the
-        grip to settle."""
+    def command_fingers(self, opening: float, force: float = FINGER_FORCE, speed: float | None = None) -> None:
+        """Drive the fingers towards an opening (m) under a force limit (N per finger), at most `speed` (m/s per
+        finger; None: unbounded, which squeezes with the whole force once the fingers touch)."""
         q = 0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width))
         for j in self.fingers:
-            p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=q, force=force, maxVelocity=speed,
-                                    physicsClientId=self.client)
-        travel = abs(q - 0.5 * self.opening())
-        return int(np.ceil(240.0 * travel / speed)) + 60
+            p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=q, force=force,
+                                    **({} if speed is None else {"maxVelocity": speed}), physicsClientId=self.client)
+
+    def move_fingers(self, opening: float, speed: float = FINGER_SPEED, settle_steps: int = 60) -> None:
+        """Move the fingers to an opening (m) at `speed` (m/s per finger) until they get there or stop on an
+        object, then hold it under the full force (the Panda hand's grasp: it closes at its speed, then squeezes).
+        A speed-limited position motor pushes a touching finger only as hard as it takes to keep that speed,
+        not with the force limit, so the squeeze is a second, unbounded command; the fingers already touch, so
+        it kicks nothing. Steps the physics: the travel at `speed` plus settle_steps (1/240 s each)."""
+        travel = abs(0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width)) - 0.5 * self.opening())
+        self.command_fingers(opening, speed=speed)
+        step(self.client, int(np.ceil(240.0 * travel / speed)) + 12)
+        self.command_fingers(opening)
+        step(self.client, settle_steps)
 
     def command_arm(self, q: np.ndarray) -> None:
         p.setJointMotorControlArray(self.body, self.arm, p.POSITION_CONTROL, targetPositions=list(map(float, q)), forces=[240.0] * 7, physicsClientId=self.client)

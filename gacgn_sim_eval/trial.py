@@ -28,7 +28,7 @@ from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from gacgn_sim_eval.motion import CollisionWorld, follow, plan_joint_path
 from gacgn_sim_eval.reach import Chain, ReachConfig, plan_chain
 from gacgn_sim_eval.recording import step
-from gacgn_sim_eval.robot import HOME, Robot
+from gacgn_sim_eval.robot import FINGER_SPEED, HOME, Robot
 
 FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "no_path", "slipped", "dropped", "misplaced")
 """Failure causes, in protocol order (unreachable: no kinematic chain, never executed; no_path: OMPL found no
@@ -50,6 +50,9 @@ class TrialConfig:
     move_range: float = 0.2
     """T_target moves the object by up to this in x and y."""
     grasps_per_trial: int = 6
+    finger_speed: float | None = FINGER_SPEED
+    """m/s per finger while the fingers close and open (then they squeeze with the full force); None: PyBullet's
+    unbounded position control (nearly 2 m/s), as the benchmark ran before 2026-12-17."""
     camera: CameraConfig = field(default_factory=lambda: CameraConfig(width=320, height=240, fx=270.0, fy=270.0))
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(min_objects=4, max_objects=7))
 
@@ -210,7 +213,11 @@ class TrialWorld:
             return
         follow(robot, path)
         follow(robot, chain.approach, steps_per_waypoint=8)
-        step(c, robot.command_fingers(0.0))
+        if cfg.finger_speed is None:
+            robot.command_fingers(0.0)
+            step(c, 180)
+        else:
+            robot.move_fingers(0.0, cfg.finger_speed)
         follow(robot, chain.lift, steps_per_waypoint=16)
         z_gain = p.getBasePositionAndOrientation(body, physicsClientId=c)[0][2] - pos0[2]
         if z_gain < 0.5 * cfg.lift:
@@ -228,7 +235,8 @@ class TrialWorld:
             outcome.failure = "dropped"
             return
         follow(robot, chain.place, steps_per_waypoint=8)
-        step(c, min(120, robot.command_fingers(self.gripper.max_width)))  # release wide, so that no finger drags the object along
+        robot.command_fingers(self.gripper.max_width, speed=cfg.finger_speed)  # release wide, so that no finger drags the object along
+        step(c, 120)
         back = np.eye(4)
         back[2, 3] = -cfg.pre_grasp
         away = robot.kinematics.straight_line(robot.arm_q(), robot.base_pose() @ back)

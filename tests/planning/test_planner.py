@@ -178,7 +178,8 @@ def test_pose_grasps_openings_and_goal():
     np.testing.assert_allclose(posed.openings, [0.03, g.max_width, g.max_width])  # w + 2 margin; unverified: open; suggestion clipped
     wide = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.02))
     np.testing.assert_allclose(wide.openings, [0.06, g.max_width, g.max_width])
-    np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions()).openings, g.max_width)  # the default: fully open
+    np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions(opening_margin=None)).openings, g.max_width)  # fully open
+    np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions()).openings, wide.openings)  # the default: 2 cm per finger
     cands = GraspCandidates(**{**cands.__dict__, "openings": np.array([0.01, 0.035, 0.2]), "width_verified": np.ones(3, bool)})
     posed = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.005))
     np.testing.assert_allclose(posed.openings, [0.03, 0.045, g.max_width])  # the suggestion to clear, at least w, + 2 margin
