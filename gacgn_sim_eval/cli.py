@@ -38,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--workers", type=int, default=0)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
+    r.add_argument("--finger-speed", type=float, default=None,
+                   help="m/s per finger while the fingers close and open, then a squeeze with the full force (default: "
+                        "unbounded, the README's protocol; 0.05 is the Panda hand's speed)")
     r.add_argument("--objects", type=pathlib.Path, action="append", default=[],
                    help="a folder of .obj / .stl / .ply meshes to draw the scenes' objects from (repeatable)")
     r.add_argument("--object-scale", type=float, default=1.0, help="metres per mesh unit of --objects (0.001 for millimetres)")
@@ -109,12 +112,15 @@ def main(argv: list[str] | None = None) -> int:
         proposals=20 if args.quick else BenchmarkConfig().proposals,
         objects=tuple(str(d) for d in args.objects),
         object_scale=args.object_scale,
+        trial=dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed),
     )
     for d in args.objects:
         if not d.is_dir():
             parser.error(f"--objects {d}: not a folder")
     if args.object_scale <= 0:
         parser.error(f"--object-scale must be > 0, got {args.object_scale}")
+    if args.finger_speed is not None and not 0.0 < args.finger_speed <= 2.0:
+        parser.error(f"--finger-speed must lie in (0, 2] m/s, got {args.finger_speed}")
     proc = None
     server = args.server
     if not server:

@@ -35,6 +35,8 @@ FLANGE_TO_BASE_RPY = (0.0, 0.0, math.pi / 4)
 FINGER_FRICTION = 1.0
 FINGER_FORCE = 70.0
 """Newtons per finger joint when closing (the Panda hand grips with 70 N continuous force)."""
+UNBOUNDED_SPEED = 1e3
+"""m/s: a finger velocity limit no finger reaches, what a position motor has until one is set."""
 FINGER_SPEED = 0.05
 """Metres per second per finger when the fingers close or open (the Panda hand's maximum, 0.1 m/s closing; the
 Robotiq 2F-140 closes at 0.03-0.25 m/s). Unbounded, PyBullet's position control drives a finger at nearly 2 m/s,
@@ -119,6 +121,8 @@ class Robot:
     def __init__(self, client: int, gripper: GripperSpec) -> None:
         self.client = client
         self.gripper = gripper
+        self._speed_limited = False
+        """Whether a finger velocity limit is set (command_fingers replaces it with an unbounded one when asked)."""
         self.body = load_urdf_text(robot_urdf(gripper), client, basePosition=ROBOT_BASE.tolist(), useFixedBase=True)
         names = {p.getJointInfo(self.body, j, physicsClientId=client)[1].decode(): j for j in range(p.getNumJoints(self.body, physicsClientId=client))}
         link_names = {p.getJointInfo(self.body, j, physicsClientId=client)[12].decode(): j for j in range(p.getNumJoints(self.body, physicsClientId=client))}
@@ -165,9 +169,16 @@ class Robot:
         """Drive the fingers towards an opening (m) under a force limit (N per finger), at most `speed` (m/s per
         finger; None: unbounded, which squeezes with the whole force once the fingers touch)."""
         q = 0.5 * float(np.clip(opening, self.gripper.min_width, self.gripper.max_width))
+        if speed is None and not self._speed_limited:
+            p.setJointMotorControlArray(self.body, self.fingers, p.POSITION_CONTROL, targetPositions=[q, q], forces=[force] * 2,
+                                        physicsClientId=self.client)
+            return
+        # Only the one-joint call takes a velocity limit, and a limit once set stays until another replaces it: the
+        # squeeze after a bounded close sets one no finger reaches (without it the finger pushed with ~21 of its 70 N).
+        self._speed_limited = speed is not None
         for j in self.fingers:
             p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=q, force=force,
-                                    **({} if speed is None else {"maxVelocity": speed}), physicsClientId=self.client)
+                                    maxVelocity=UNBOUNDED_SPEED if speed is None else speed, physicsClientId=self.client)
 
     def move_fingers(self, opening: float, speed: float = FINGER_SPEED, settle_steps: int = 60) -> None:
         """Move the fingers to an opening (m) at `speed` (m/s per finger) until they get there or stop on an

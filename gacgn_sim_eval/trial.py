@@ -28,7 +28,7 @@ from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from gacgn_sim_eval.motion import CollisionWorld, follow, plan_joint_path
 from gacgn_sim_eval.reach import Chain, ReachConfig, plan_chain
 from gacgn_sim_eval.recording import step
-from gacgn_sim_eval.robot import FINGER_SPEED, HOME, Robot
+from gacgn_sim_eval.robot import HOME, Robot
 
 FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "no_path", "slipped", "dropped", "misplaced")
 """Failure causes, in protocol order (unreachable: no kinematic chain, never executed; no_path: OMPL found no
@@ -50,9 +50,11 @@ class TrialConfig:
     move_range: float = 0.2
     """T_target moves the object by up to this in x and y."""
     grasps_per_trial: int = 6
-    finger_speed: float | None = FINGER_SPEED
-    """m/s per finger while the fingers close and open (then they squeeze with the full force); None: PyBullet's
-    unbounded position control (nearly 2 m/s), as the benchmark ran before 2026-12-17."""
+    finger_speed: float | None = None
+    """m/s per finger while the fingers close and open, then they squeeze with the full force (`--finger-speed`;
+    gacgn_sim_eval.robot.FINGER_SPEED is the Panda hand's); None: PyBullet's unbounded position motor (nearly
+    2 m/s), the protocol of the README's tables. A run at 0.05 m/s with wider openings lost more grasps to slips
+    and drops than it saved from misplacement (docs/decisions.md, 2026-12-17)."""
     camera: CameraConfig = field(default_factory=lambda: CameraConfig(width=320, height=240, fx=270.0, fy=270.0))
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(min_objects=4, max_objects=7))
 

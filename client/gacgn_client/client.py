@@ -323,7 +323,7 @@ class GraspPlannerClient:
         answers with it; "" lets the server make one. approach_distance: m, also check each grasp along its last
         approach_distance of approach (and of the place at the goal), at approach_steps poses (0: 4); 0: off.
         opening_margin: m per finger beyond each grasp's width that the fingers open on the approach (at most the
-        gripper's max_width); None: the server's default (0.02).
+        gripper's max_width); None: the server's default (0.005).
         """
         request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
                                         collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin)

@@ -152,14 +152,13 @@ class PlanOptions:
     width_margin: float = 0.005
     """Metres: the width filter keeps w <= max_width - width_margin (the fingers need some room beyond the
     contacts, however tight)."""
-    opening_margin: float | None = 0.02
+    opening_margin: float | None = 0.005
     """Metres of opening beyond the width to clear on each side when the fingers approach, at most max_width;
     None: fully open (max_width). A grasp's w is its contacts' distance, and a target that bulges beyond its
-    contacts (a box grasped near a corner, a can off its axis) meets fingers that close just outside them: on
-    the benchmark's validation scenes, 2 cm per finger makes more label grasps truly feasible than 5 mm did and
-    the occupancy checker passes 2.5x as many of those at a higher precision, nearly as many as fully open
-    fingers, which sweep more of the clutter and travel further (`python bench/audit_checker.py --split val`,
-    README "Collision checking")."""
+    contacts meets fingers that close just outside them: on the benchmark's validation scenes 2 cm per finger
+    lets the occupancy checker pass 2.5x as many truly feasible label grasps at a higher precision (`python
+    bench/audit_checker.py --split val`), but the benchmark run with it (and slower fingers) lost more executed
+    grasps to slips and drops than it gained (docs/decisions.md, 2026-12-17), so 5 mm stays the default."""
     nms_distance: float = 0.01
     """Grasps whose TCPs are closer than this (m) and whose approaches differ by less than
     nms_angle are duplicates; the better one is kept."""

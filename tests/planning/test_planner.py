@@ -179,7 +179,7 @@ def test_pose_grasps_openings_and_goal():
     wide = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.02))
     np.testing.assert_allclose(wide.openings, [0.06, g.max_width, g.max_width])
     np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions(opening_margin=None)).openings, g.max_width)  # fully open
-    np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions()).openings, wide.openings)  # the default: 2 cm per finger
+    np.testing.assert_allclose(pose_grasps(cands, g, T_target, PlanOptions()).openings, [0.03, g.max_width, g.max_width])  # 5 mm
     cands = GraspCandidates(**{**cands.__dict__, "openings": np.array([0.01, 0.035, 0.2]), "width_verified": np.ones(3, bool)})
     posed = pose_grasps(cands, g, T_target, PlanOptions(opening_margin=0.005))
     np.testing.assert_allclose(posed.openings, [0.03, 0.045, g.max_width])  # the suggestion to clear, at least w, + 2 margin

@@ -202,3 +202,20 @@ def test_a_killed_run_resumes_to_the_records_of_an_uninterrupted_one(eval_server
     assert sum(r["status"] == "ok" for r in resumed.values()) == 4
     logged = [json.loads(line) for line in (killed / "runs.jsonl").read_text().splitlines()]
     assert len(logged) == 1 and logged[0]["new_records"] == len(uninterrupted) - before, "the killed run logged nothing"
+
+
+def test_finger_speed_is_checked_and_names_its_own_version():
+    """--finger-speed: refused outside (0, 2] m/s; a run with it is another protocol, so another version id."""
+    import dataclasses
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from gacgn_sim_eval.runner import BenchmarkConfig, provenance
+
+    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--finger-speed", "0"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--finger-speed must lie in (0, 2] m/s" in out.stderr
+    info = SimpleNamespace(version="v", models=[])
+    base = BenchmarkConfig()
+    slow = dataclasses.replace(base, trial=dataclasses.replace(base.trial, finger_speed=0.05))
+    assert provenance(info, base)["id"] != provenance(info, slow)["id"] and provenance(info, slow)["trial"]["finger_speed"] == 0.05

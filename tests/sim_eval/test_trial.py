@@ -39,3 +39,29 @@ def test_label_grasp_executes_in_simulation(world, tmp_path):
     assert any(o.success for o in outcomes), [(o.failure, o.stage, o.position_error, o.angle_error_deg) for o in outcomes]
     # The scene is restored after every execution.
     np.testing.assert_allclose(p.getBasePositionAndOrientation(body, physicsClientId=sim.client)[0], pos, atol=1e-6)
+
+
+def test_bounded_finger_speed_closes_on_an_object_and_squeezes(tmp_path):
+    """move_fingers at the Panda hand's 0.05 m/s: the fingers take the travel's time, stop on a box held between
+    them, and end pressing it with the force limit's worth (the unbounded squeeze after the speed-limited close)."""
+    from gacgn.data.scenes import SceneConfig, Simulator
+    from gacgn_sim_eval.robot import FINGER_SPEED, Robot
+
+    sim = Simulator(tmp_path, SceneConfig())  # a world of its own: nothing else near the hand
+    g = PRESETS["panda"]
+    robot = Robot(sim.client, g)
+    robot.set_opening(g.max_width)
+    p.createMultiBody(0.0, p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02, 0.02, 0.02], physicsClientId=sim.client),
+                            basePosition=robot.base_pose()[:3, 3] + robot.base_pose()[:3, 2] * (g.palm_height + 0.5 * g.finger_depth),
+                            physicsClientId=sim.client)
+    try:
+        robot.command_fingers(0.0, speed=FINGER_SPEED)
+        for _ in range(24):  # 0.1 s: about 5 mm per finger, not the whole 2 cm to the box
+            p.stepSimulation(physicsClientId=sim.client)
+        assert g.max_width - robot.opening() < 2 * 0.05 * 0.1 + 0.004
+        robot.move_fingers(0.0)
+        assert abs(robot.opening() - 0.04) < 0.004, robot.opening()  # stopped on the 4 cm box
+        forces = [p.getJointState(robot.body, j, physicsClientId=sim.client)[3] for j in robot.fingers]
+        assert min(abs(f) for f in forces) > 0.5 * 70.0, forces
+    finally:
+        sim.close()
