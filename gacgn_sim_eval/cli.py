@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--workers", type=int, default=0)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
+    r.add_argument("--opening-margin", type=float, default=None,
+                   help="m per finger beyond each grasp's width that the planners open, in [0, 0.1] (default: the planner's)")
     r.add_argument("--finger-speed", type=float, default=None,
                    help="m/s per finger while the fingers close and open, then a squeeze with the full force (default: "
                         "unbounded, the README's protocol; 0.05 is the Panda hand's speed)")
@@ -113,12 +115,15 @@ def main(argv: list[str] | None = None) -> int:
         objects=tuple(str(d) for d in args.objects),
         object_scale=args.object_scale,
         trial=dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed),
+        opening_margin=args.opening_margin,
     )
     for d in args.objects:
         if not d.is_dir():
             parser.error(f"--objects {d}: not a folder")
     if args.object_scale <= 0:
         parser.error(f"--object-scale must be > 0, got {args.object_scale}")
+    if args.opening_margin is not None and not 0.0 <= args.opening_margin <= 0.1:
+        parser.error(f"--opening-margin must lie in [0, 0.1] m, got {args.opening_margin}")
     if args.finger_speed is not None and not 0.0 < args.finger_speed <= 2.0:
         parser.error(f"--finger-speed must lie in (0, 2] m/s, got {args.finger_speed}")
     proc = None

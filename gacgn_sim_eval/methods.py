@@ -117,7 +117,7 @@ class PlannerMethod:
             grasps = client.propose_grasps(
                 observation.points_world, observation.mask, observation.T_target, gripper.as_dict(),
                 camera_pose=observation.T_world_camera, points_in_world=True, max_grasps=observation.max_grasps,
-                backend=self.backend, seed=observation.seed, robot=self.robot,
+                backend=self.backend, seed=observation.seed, robot=self.robot, opening_margin=observation.opening_margin,
             )
             observation.shared[key] = Proposal(grasps.base_poses, grasps.opening_widths, grasps.widths, grasps.finger_depths,
                                                grasps.contacts, 1e3 * (time.perf_counter() - t0), dict(grasps.rejected))
@@ -228,7 +228,8 @@ class LabelsConMethod:
         generator = LabelGenerator(labels, observation.T_world_object)
         t0 = time.perf_counter()
         result = plan_grasps(scene, observation.T_target, gripper, generator, self.checker(),
-                             PlanOptions(max_grasps=observation.max_grasps, seed=int(rng.integers(1 << 31))))
+                             PlanOptions(max_grasps=observation.max_grasps, seed=int(rng.integers(1 << 31)),
+                                         **({} if observation.opening_margin is None else {"opening_margin": observation.opening_margin})))
         g = result.grasps
         return Proposal(g.T_world_base, g.openings, g.widths, g.depths, g.contacts, 1e3 * (time.perf_counter() - t0),
                         dict(result.rejected))

@@ -65,6 +65,9 @@ class BenchmarkConfig:
     """Folders of meshes to draw the objects from (gacgn.data.user_meshes); empty: the library's test split."""
     object_scale: float = 1.0
     """Metres per mesh unit of the --objects meshes."""
+    opening_margin: float | None = None
+    """Metres per finger beyond each grasp's width that the planners open (ProposeOptions.opening_margin); None:
+    the planner's default."""
     trial: TrialConfig = field(default_factory=TrialConfig)
 
 
@@ -102,6 +105,7 @@ def provenance(info, config: BenchmarkConfig) -> dict:
         "proposals": config.proposals,
         "objects": list(config.objects),
         "object_scale": config.object_scale,
+        **({} if config.opening_margin is None else {"opening_margin": config.opening_margin}),  # older ids unchanged
     }
     prov["id"] = hashlib.sha256(json.dumps(prov, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return prov
@@ -226,6 +230,7 @@ class Worker:
         body = world.objects[target]
         T_obj = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
         obs.max_grasps, obs.seed, obs.target_model, obs.T_world_object = config.proposals, index, models[target], T_obj
+        obs.opening_margin = config.opening_margin
         return TrialSetup(world, obs, target, models), base
 
     def _run_cell(self, index: int, gripper_name: str, method_names: list[str]) -> list[dict]:

@@ -53,8 +53,8 @@ class TrialConfig:
     finger_speed: float | None = None
     """m/s per finger while the fingers close and open, then they squeeze with the full force (`--finger-speed`;
     gacgn_sim_eval.robot.FINGER_SPEED is the Panda hand's); None: PyBullet's unbounded position motor (nearly
-    2 m/s), the protocol of the README's tables. A run at 0.05 m/s with wider openings lost more grasps to slips
-    and drops than it saved from misplacement (docs/decisions.md, 2026-12-17)."""
+    2 m/s), the protocol of the README's tables. A run at 0.05 m/s squeezed with a third of the force (since
+    fixed) and lost grasps to slips and drops (docs/decisions.md, 2026-12-17)."""
     camera: CameraConfig = field(default_factory=lambda: CameraConfig(width=320, height=240, fx=270.0, fy=270.0))
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(min_objects=4, max_objects=7))
 
@@ -62,7 +62,8 @@ class TrialConfig:
 @dataclass
 class Observation:
     """What a method gets for one trial, world frame: the cloud (N, 3) m, the target mask (N,), T_world_camera
-    and T_target (4, 4), the camera's intrinsics, how many grasps to propose and the trial's seed.
+    and T_target (4, 4), the camera's intrinsics, how many grasps to propose, the trial's seed and the opening
+    margin (m per finger; None: the planner's default) the planners are asked for.
     target_model and T_world_object are ground truth that only oracle methods read; `shared` is a per-trial
     memo through which methods on one planner share its request."""
 
@@ -73,6 +74,7 @@ class Observation:
     camera: CameraConfig = field(default_factory=CameraConfig)
     max_grasps: int = 50
     seed: int = 0
+    opening_margin: float | None = None
     target_model: ObjectModel | None = None
     T_world_object: np.ndarray | None = None
     shared: dict = field(default_factory=dict)

@@ -204,8 +204,9 @@ def test_a_killed_run_resumes_to_the_records_of_an_uninterrupted_one(eval_server
     assert len(logged) == 1 and logged[0]["new_records"] == len(uninterrupted) - before, "the killed run logged nothing"
 
 
-def test_finger_speed_is_checked_and_names_its_own_version():
-    """--finger-speed: refused outside (0, 2] m/s; a run with it is another protocol, so another version id."""
+def test_finger_speed_and_opening_margin_are_checked_and_name_their_own_version():
+    """--finger-speed (refused outside (0, 2] m/s) and --opening-margin (outside [0, 0.1] m): a run with either is
+    another protocol, so another version id; without them, the id of a run before they existed."""
     import dataclasses
     import subprocess
     import sys
@@ -219,3 +220,34 @@ def test_finger_speed_is_checked_and_names_its_own_version():
     base = BenchmarkConfig()
     slow = dataclasses.replace(base, trial=dataclasses.replace(base.trial, finger_speed=0.05))
     assert provenance(info, base)["id"] != provenance(info, slow)["id"] and provenance(info, slow)["trial"]["finger_speed"] == 0.05
+    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--opening-margin", "0.2"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--opening-margin must lie in [0, 0.1] m" in out.stderr
+    wide = dataclasses.replace(base, opening_margin=0.02)
+    assert provenance(info, wide)["id"] != provenance(info, base)["id"] and "opening_margin" not in provenance(info, base)
+
+
+@pytest.mark.slow
+def test_the_opening_margin_reaches_the_planners(eval_server, tmp_path):
+    """BenchmarkConfig.opening_margin goes with each request: the executed grasps open w + 2 x margin (or fully
+    where the width is not verified), for the server's planner and for the oracle's in-process one."""
+    import dataclasses
+
+    import numpy as np
+
+    from gacgn.core.grippers import PRESETS
+    from gacgn_sim_eval.runner import BenchmarkConfig, Worker
+
+    g = PRESETS["panda_large"]
+    for margin in (None, 0.02):
+        config = dataclasses.replace(BenchmarkConfig(proposals=10), opening_margin=margin)
+        worker = Worker(f"127.0.0.1:{eval_server.port}", config, tmp_path / "cache")
+        try:
+            records = worker.run_cell((3, "panda_large", ["geometric", "labels_con"]))
+        finally:
+            worker.close()
+        assert all(r["status"] == "ok" for r in records), records
+        expected = 0.005 if margin is None else margin
+        grasps = [x for r in records for x in r["grasps"]]
+        assert grasps
+        for x in grasps:
+            assert np.isclose(x["opening"], min(g.max_width, x["width"] + 2 * expected)) or np.isclose(x["opening"], g.max_width), x
