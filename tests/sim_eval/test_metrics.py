@@ -15,7 +15,8 @@ def test_current_records_and_torn_lines(tmp_path):
     import json
 
     path.write_text(json.dumps(ok) + "\n" + json.dumps(err)[:20])
-    assert read_records(path) == [ok]
+    with pytest.warns(UserWarning, match="torn line"):  # killed mid-write: the last line
+        assert read_records(path) == [ok]
     path.write_text(json.dumps(ok)[:20] + "\n" + json.dumps(ok) + "\n")
     with pytest.warns(UserWarning, match="torn line"):  # a resumed run ended the torn line and appended after it
         assert read_records(path) == [ok]
