@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/audit_checker"))
     args = parser.parse_args(argv)
 
+    from gacgn.core.files import append_jsonl, end_torn_line, read_jsonl
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.backends import OCCUPANCY_WEIGHTS
     from gacgn.planning.occupancy import OccupancyCollisionChecker
@@ -163,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     checker = dataclasses.replace(deployed, threshold=1.01, observed_points=False)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "trials.jsonl"
-    done = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+    end_torn_line(path)  # a killed run's half-written last record is skipped by read_jsonl, then redone
+    done = read_jsonl(path)
     from gacgn.data.objects import library
 
     specs = [s for s in library() if s.split == args.split]  # as test_objects() orders the test split
@@ -177,8 +179,7 @@ def main(argv: list[str] | None = None) -> int:
                 row = _trial_rows(worker, index, name, args.samples, checker, MARGINS)
                 record = {"gripper": name, "trial": index, "status": "ok" if row else "scene_failed", "commit": commit, "dirty": dirty,
                           **(row or {})}
-                with path.open("a") as f:
-                    f.write(json.dumps(record) + "\n")
+                append_jsonl(path, [record])
                 done.append(record)
                 valid += row is not None
                 print(f"{name} trial {index}: {'ok' if row else 'scene failed'} ({time.perf_counter() - t0:.0f} s)", flush=True)
