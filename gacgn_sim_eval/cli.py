@@ -94,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "trial":
         return _trial(args, parser)
     if args.command == "labels":
-        from gacgn_sim_eval.label_physics import PhysicsConfig, run_label_physics
+        from gacgn.data.physics import PhysicsConfig
+        from gacgn_sim_eval.label_physics import run_label_physics
 
         config = dataclasses.replace(PhysicsConfig(), samples=args.samples)
         summary = run_label_physics(args.out, args.split, args.count, config, args.workers)

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
+from gacgn.core.gripper_urdf import gripper_urdf, load_urdf_text
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.transforms import pose_from_pq, pq_from_pose
-from gacgn_sim_eval.robot import gripper_urdf, load_urdf_text
 
 PARKED = [0.0, 0.0, -5.0]
 """Where the floating hand waits when not in use (under the table, touching nothing)."""

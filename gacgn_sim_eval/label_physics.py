@@ -1,18 +1,8 @@
-"""Label physics: does a label grasp hold its object when executed in PyBullet?
+"""Label physics report: the share of executed labels that hold, per object, category and pad-quality bin.
 
-ACRONYM's protocol in spirit, on our labels (gacgn.data.labels): a floating parallel-jaw hand with thin
-fingers (its base held by a constraint, so gravity does not act on it), the object free with its mass at
-its own frame's origin. For each sampled label (a directed contact pair and one reachable approach bin)
-the hand opens to the label's width plus a margin at the label's base pose (the planner's insertion,
-gacgn.planning.planner.base_poses); a hand that touches the object before closing is counted `blocked`
-and not executed. Gravity off, the fingers close under force control; gravity on, the hand lifts 10 cm
-and shakes (along its approach and about its closing axis); the label *holds* when the object is still
-between both fingers at the end of the shake, and had not turned (10 deg) or shifted (1 cm) in the hand from
-the start of closing to the end of the lift (the benchmark's `misplaced` failures come from objects turning as flat pads square
-up on an edge). The share that holds is the label's physics score; `summarise` reports
-it per object, per category and per label-quality bin (the label-quality model).
-
-Frames: object frame = world frame of the simulation; poses (4, 4), metres.
+The shake test itself (a floating thin-finger hand closes on a label, lifts and shakes) is gacgn.data.physics,
+which gacgn-data also runs on every object of a dataset; this module runs it on a split's objects with today's
+labels and with the labels made before the pad check, and writes the tables (`gacgn-sim-eval labels`).
 """
 
 from __future__ import annotations
@@ -21,200 +11,11 @@ import dataclasses
 import json
 import pathlib
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-
-import numpy as np
-import pybullet as p
-from scipy.spatial.transform import Rotation
 
 from gacgn.core.files import write_text_atomic
-from gacgn.core.grippers import GripperSpec
-from gacgn.core.transforms import approach_directions, frames_from_axes, pose_from_pq, pq_from_pose
-from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
-from gacgn.data.objects import ObjectModel, build_with_mass, library, write_collision_obj
-from gacgn.planning.planner import base_poses
-from gacgn_sim_eval.robot import gripper_urdf, load_urdf_text
-
-QUALITY_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
-"""Edges of the label-quality bins of summarise()."""
-
-
-@dataclass(frozen=True)
-class PhysicsConfig:
-    """The shake test. Lengths in metres, forces in newtons, times in simulation steps of 1/240 s."""
-
-    samples: int = 500
-    """Labels executed per object."""
-    finger_depth: float = 0.08
-    finger_width: float = 0.01
-    """The pad's width (the labels' 1 cm pad)."""
-    finger_thickness: float = 0.006
-    max_width: float = 0.26
-    opening_margin: float = 0.01
-    """The fingers open to the label's width plus this."""
-    force: float = 40.0
-    """Per finger, while closing and holding."""
-    close_steps: int = 480
-    close_speed: float = 0.03
-    """Metres per second each finger closes at."""
-    lift: float = 0.10
-    lift_steps: int = 240
-    shake_steps: int = 480
-    shake_amplitude: float = 0.02
-    """Metres along the approach."""
-    shake_angle: float = 0.3
-    """Radians about the closing axis."""
-    shake_periods: int = 4
-    object_friction: float = 0.8
-    max_turn_deg: float = 10.0
-    max_shift: float = 0.01
-    """A held object that turned more than this (deg) or moved more than this (m) in the hand between the start of
-    closing and the end of the lift does not count as holding: the grasp would put it down off its goal."""
-    touch_depth: float = 0.0005
-    """A hand penetrating the object deeper than this (m) before closing is blocked."""
-
-
-def thin_hand(config: PhysicsConfig) -> GripperSpec:
-    """The test hand: thin fingers of the labels' pad width, a small palm."""
-    return GripperSpec(name="physics_check", finger_depth=config.finger_depth, min_width=0.0, max_width=config.max_width,
-                       finger_width=config.finger_width, finger_thickness=config.finger_thickness,
-                       palm_width=config.max_width + 2 * config.finger_thickness + 0.01, palm_depth=0.02, palm_height=0.02)
-
-
-@dataclass(frozen=True)
-class LabelPhysics:
-    """Per executed sample: the label index into GraspLabels.directed() (n,), its approach bin (n,), width (n,) m,
-    quality (n,), blocked (n,) bool (the open hand touched the object, not executed), held (n,) bool."""
-
-    label_index: np.ndarray
-    approach_bin: np.ndarray
-    widths: np.ndarray
-    quality: np.ndarray
-    blocked: np.ndarray
-    held: np.ndarray
-
-    def hold_share(self) -> float:
-        executed = ~self.blocked
-        return float(self.held[executed].mean()) if executed.any() else float("nan")
-
-
-class _Bench:
-    """One PyBullet world with the object and the hand."""
-
-    def __init__(self, model: ObjectModel, config: PhysicsConfig, cache_dir) -> None:
-        self.config = config
-        self.c = p.connect(p.DIRECT)
-        c = self.c
-        p.setPhysicsEngineParameter(numSolverIterations=80, physicsClientId=c)
-        path = cache_dir / f"{model.spec.object_id}_collision.obj"
-        if not path.exists():
-            write_collision_obj(model, path)
-        shape = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), physicsClientId=c)
-        self.object = p.createMultiBody(model.spec.mass, shape, physicsClientId=c)
-        p.changeDynamics(self.object, -1, lateralFriction=config.object_friction, physicsClientId=c)
-        self.gripper = thin_hand(config)
-        self.hand = load_urdf_text(gripper_urdf(self.gripper), c)
-        names = {p.getJointInfo(self.hand, j, physicsClientId=c)[1].decode(): j for j in range(p.getNumJoints(self.hand, physicsClientId=c))}
-        self.fingers = [names["finger_left_joint"], names["finger_right_joint"]]
-        self.constraint = p.createConstraint(self.hand, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=c)
-
-    def close(self) -> None:
-        p.disconnect(self.c)
-
-    def _hold_base(self, T: np.ndarray) -> None:
-        pos, quat = pq_from_pose(T)
-        p.changeConstraint(self.constraint, pos, quat, maxForce=2000, physicsClientId=self.c)
-
-    def execute(self, T_world_base: np.ndarray, opening: float) -> tuple[bool, bool]:
-        """(blocked, held) of one grasp: the hand's base at T_world_base (4, 4), the fingers open to `opening` m."""
-        c, cfg = self.c, self.config
-        p.setGravity(0, 0, 0, physicsClientId=c)
-        p.resetBasePositionAndOrientation(self.object, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
-        p.resetBaseVelocity(self.object, [0, 0, 0], [0, 0, 0], physicsClientId=c)
-        pos, quat = pq_from_pose(T_world_base)
-        p.resetBasePositionAndOrientation(self.hand, pos, quat, physicsClientId=c)
-        self._hold_base(T_world_base)
-        for j in self.fingers:
-            p.resetJointState(self.hand, j, 0.5 * opening, physicsClientId=c)
-            p.setJointMotorControl2(self.hand, j, p.POSITION_CONTROL, targetPosition=0.5 * opening, force=cfg.force, physicsClientId=c)
-        p.performCollisionDetection(physicsClientId=c)
-        if any(pt[8] < -cfg.touch_depth for pt in p.getContactPoints(self.hand, self.object, physicsClientId=c)):
-            return True, False
-        start = self._object_in_hand()
-        for j in self.fingers:
-            p.setJointMotorControl2(self.hand, j, p.VELOCITY_CONTROL, targetVelocity=-cfg.close_speed, force=cfg.force, physicsClientId=c)
-        for _ in range(cfg.close_steps):
-            p.stepSimulation(physicsClientId=c)
-        p.setGravity(0, 0, -9.81, physicsClientId=c)
-        lifted = T_world_base.copy()
-        for k in range(1, cfg.lift_steps + 1):
-            lifted[2, 3] = T_world_base[2, 3] + cfg.lift * k / cfg.lift_steps
-            self._hold_base(lifted)
-            p.stepSimulation(physicsClientId=c)
-        moved = np.linalg.inv(start) @ self._object_in_hand()  # closed and lifted: has it turned in the hand?
-        turn = np.degrees(np.arccos(np.clip(0.5 * (np.trace(moved[:3, :3]) - 1.0), -1.0, 1.0)))
-        steady = turn <= cfg.max_turn_deg and np.linalg.norm(moved[:3, 3]) <= cfg.max_shift
-        approach, closing = lifted[:3, 2], lifted[:3, 0]
-        for k in range(cfg.shake_steps):
-            phase = 2.0 * np.pi * cfg.shake_periods * k / cfg.shake_steps
-            T = lifted.copy()
-            T[:3, 3] += cfg.shake_amplitude * np.sin(phase) * approach
-            T[:3, :3] = Rotation.from_rotvec(cfg.shake_angle * np.sin(phase) * closing).as_matrix() @ lifted[:3, :3]
-            self._hold_base(T)
-            p.stepSimulation(physicsClientId=c)
-        touching = [any(pt[8] < 0.001 for pt in p.getContactPoints(self.hand, self.object, linkIndexA=j, physicsClientId=c))
-                    for j in self.fingers]
-        height = p.getBasePositionAndOrientation(self.object, physicsClientId=c)[0][2]
-        return False, bool(all(touching) and height > 0.5 * cfg.lift and steady)
-
-    def _object_in_hand(self) -> np.ndarray:
-        """T_hand_object (4, 4) now."""
-        hand = pose_from_pq(*p.getBasePositionAndOrientation(self.hand, physicsClientId=self.c))
-        obj = pose_from_pq(*p.getBasePositionAndOrientation(self.object, physicsClientId=self.c))
-        return np.linalg.inv(hand) @ obj
-
-
-def check_labels(model: ObjectModel, labels: GraspLabels, cache_dir, config: PhysicsConfig = PhysicsConfig(),
-                 seed: int = 0) -> LabelPhysics:
-    """Execute config.samples of the object's directed labels (each at a random reachable approach bin)."""
-    rng = np.random.default_rng(seed)
-    contacts, baselines, widths, depths = labels.directed()
-    quality = labels.directed_quality()
-    fits = np.isfinite(depths).any(axis=1) & (widths + config.opening_margin <= config.max_width)
-    rows = np.flatnonzero(fits)
-    rows = np.sort(rng.choice(rows, min(config.samples, len(rows)), replace=False)) if len(rows) else rows
-    K = depths.shape[1]
-    bins = np.array([rng.choice(np.flatnonzero(np.isfinite(depths[r]))) for r in rows], dtype=np.int64)
-    a = approach_directions(baselines[rows], K)[np.arange(len(rows)), bins] if len(rows) else np.zeros((0, 3))
-    hand = thin_hand(config)
-    T_tcp = frames_from_axes(contacts[rows] + 0.5 * widths[rows, None] * baselines[rows], baselines[rows], a)
-    T_base = base_poses(T_tcp, hand, np.minimum(depths[rows, bins], hand.finger_depth))
-    bench = _Bench(model, config, cache_dir)
-    try:
-        outcomes = [bench.execute(T, min(config.max_width, w + config.opening_margin)) for T, w in zip(T_base, widths[rows], strict=True)]
-    finally:
-        bench.close()
-    blocked = np.array([o[0] for o in outcomes], dtype=bool)
-    held = np.array([o[1] for o in outcomes], dtype=bool)
-    return LabelPhysics(rows, bins, widths[rows], quality[rows], blocked, held)
-
-
-def summarise(results: dict[str, LabelPhysics], categories: dict[str, str], config: PhysicsConfig = PhysicsConfig()) -> dict:
-    """Hold shares per object, per category and per label-quality bin (QUALITY_BINS), with counts."""
-    def share(held: np.ndarray) -> dict:
-        return {"held": int(held.sum()), "executed": int(len(held)), "share": float(held.mean()) if len(held) else float("nan")}
-
-    per_object = {k: {**share(r.held[~r.blocked]), "blocked": int(r.blocked.sum())} for k, r in results.items()}
-    per_category: dict[str, list] = {}
-    for k, r in results.items():
-        per_category.setdefault(categories.get(k, "other"), []).append(r.held[~r.blocked])
-    quality = np.concatenate([r.quality[~r.blocked] for r in results.values()]) if results else np.zeros(0)
-    held = np.concatenate([r.held[~r.blocked] for r in results.values()]) if results else np.zeros(0, bool)
-    bins = [{"quality": [lo, min(hi, 1.0)], **share(held[(quality >= lo) & (quality < hi)])}
-            for lo, hi in zip(QUALITY_BINS[:-1], QUALITY_BINS[1:], strict=True)]
-    return {"objects": per_object, "categories": {c: share(np.concatenate(v)) for c, v in per_category.items()},
-            "quality_bins": bins, "overall": share(held), "config": dataclasses.asdict(config)}
-
+from gacgn.data.labels import LabelConfig, generate_labels
+from gacgn.data.objects import build_with_mass, library
+from gacgn.data.physics import LabelPhysics, PhysicsConfig, check_labels, summarise
 
 BEFORE_PADS = {"pad_radius": 0.0, "friction_coefficient": 0.5}
 """The label settings before the pad check (the bundled models' data), for the before / after comparison."""
@@ -229,7 +30,7 @@ def _one_object(job: tuple) -> tuple[str, str, dict]:
     model = build_with_mass(spec)
     labels = generate_labels(model.mesh, dataclasses.replace(LabelConfig(num_pairs=2000), **overrides), seed=seed)
     result = check_labels(model, labels, pathlib.Path(out) / "cache", config, seed=seed)
-    record = {k: np.asarray(getattr(result, k)).tolist() for k in LabelPhysics.__dataclass_fields__}
+    record = result.as_record()
     write_text_atomic(path, json.dumps(record))
     return spec.object_id, setting, record
 
@@ -262,7 +63,7 @@ def run_label_physics(out, split: str = "test", count: int = 30, config: Physics
             except Exception as e:  # noqa: BLE001 - a broken mesh is reported, the others go on
                 failures[f"{job[0].object_id}_{job[1]}"] = f"{type(e).__name__}: {e}"
                 continue
-            results[setting][object_id] = LabelPhysics(**{k: np.asarray(v) for k, v in record.items()})
+            results[setting][object_id] = LabelPhysics.from_record(record)
     categories = {spec.object_id: spec.category for spec in picked}
     summary = {setting: summarise(r, categories, config) for setting, r in results.items()}
     summary["failures"] = failures

@@ -13,12 +13,11 @@ World frame: z up, the table top at z = 0; the arm's base stands on the table at
 from __future__ import annotations
 
 import math
-import pathlib
-import tempfile
 
 import numpy as np
 import pybullet as p
 
+from gacgn.core.gripper_urdf import FINGER_FORCE, FINGER_FRICTION, gripper_links, load_urdf_text
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.transforms import pose_from_pq, pq_from_pose
 from gacgn.data.objects import PYBULLET_DATA
@@ -32,60 +31,12 @@ HOME = np.array([0.0, -0.5, 0.0, -2.2, 0.0, 1.8, 0.785])
 ARM_JOINTS = 7
 FLANGE_TO_BASE_RPY = (0.0, 0.0, math.pi / 4)
 """Gripper base frame relative to panda_link8: the Panda hand's -45 degrees, plus 90 degrees so +x closes."""
-FINGER_FRICTION = 1.0
-FINGER_FORCE = 70.0
-"""Newtons per finger joint when closing (the Panda hand grips with 70 N continuous force)."""
 UNBOUNDED_SPEED = 1e3
 """m/s: a finger velocity limit no finger reaches, what a position motor has until one is set."""
 FINGER_SPEED = 0.05
 """Metres per second per finger when the fingers close or open (the Panda hand's maximum, 0.1 m/s closing; the
 Robotiq 2F-140 closes at 0.03-0.25 m/s). Unbounded, PyBullet's position control drives a finger at nearly 2 m/s,
 which kicks the object aside when the fingers start wide open."""
-
-
-def _box(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float], rgba: str) -> str:
-    s = " ".join(f"{v:.5f}" for v in size)
-    o = " ".join(f"{v:.5f}" for v in xyz)
-    return (
-        f'<visual><origin xyz="{o}"/><geometry><box size="{s}"/></geometry>'
-        f'<material name="{name}"><color rgba="{rgba}"/></material></visual>'
-        f'<collision><origin xyz="{o}"/><geometry><box size="{s}"/></geometry></collision>'
-    )
-
-
-def gripper_links(g: GripperSpec, parent: str, mount_rpy: tuple[float, float, float] = FLANGE_TO_BASE_RPY) -> str:
-    """URDF links and joints of the generated hand, attached to `parent` (the flange) turned by mount_rpy."""
-    rpy = " ".join(f"{v:.9f}" for v in mount_rpy)
-    z_finger = g.palm_height + 0.5 * g.finger_depth
-    finger = (g.finger_thickness, g.finger_width, g.finger_depth)
-    q_lo, q_hi = 0.5 * g.min_width, 0.5 * g.max_width
-    inertia = '<inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/>'
-    contact = f'<contact><lateral_friction value="{FINGER_FRICTION}"/><spinning_friction value="0.1"/><friction_anchor/></contact>'
-    return f"""
-  <joint name="gripper_mount" type="fixed">
-    <parent link="{parent}"/><child link="gripper_base"/><origin rpy="{rpy}" xyz="0 0 0"/>
-  </joint>
-  <link name="gripper_base">
-    <inertial><origin xyz="0 0 {0.5 * g.palm_height:.5f}"/><mass value="0.8"/>{inertia}</inertial>
-    {_box("palm", (g.palm_width, g.palm_depth, g.palm_height), (0.0, 0.0, 0.5 * g.palm_height), "0.8 0.8 0.8 1")}
-  </link>
-  <link name="finger_left">
-    {contact}<inertial><origin xyz="{-0.5 * g.finger_thickness:.5f} 0 {z_finger:.5f}"/><mass value="0.05"/>{inertia}</inertial>
-    {_box("finger", finger, (-0.5 * g.finger_thickness, 0.0, z_finger), "0.3 0.3 0.3 1")}
-  </link>
-  <link name="finger_right">
-    {contact}<inertial><origin xyz="{0.5 * g.finger_thickness:.5f} 0 {z_finger:.5f}"/><mass value="0.05"/>{inertia}</inertial>
-    {_box("finger", finger, (0.5 * g.finger_thickness, 0.0, z_finger), "0.3 0.3 0.3 1")}
-  </link>
-  <joint name="finger_left_joint" type="prismatic">
-    <parent link="gripper_base"/><child link="finger_left"/><origin xyz="0 0 0"/><axis xyz="-1 0 0"/>
-    <limit effort="{FINGER_FORCE}" lower="{q_lo:.5f}" upper="{q_hi:.5f}" velocity="0.2"/>
-  </joint>
-  <joint name="finger_right_joint" type="prismatic">
-    <parent link="gripper_base"/><child link="finger_right"/><origin xyz="0 0 0"/><axis xyz="1 0 0"/>
-    <limit effort="{FINGER_FORCE}" lower="{q_lo:.5f}" upper="{q_hi:.5f}" velocity="0.2"/>
-  </joint>
-"""
 
 
 def robot_urdf(gripper: GripperSpec) -> str:
@@ -95,24 +46,8 @@ def robot_urdf(gripper: GripperSpec) -> str:
     source = source.replace("package://meshes", meshes)
     cut = source.index('<joint name="panda_hand_joint"')
     arm = source[:cut]
-    return arm + gripper_links(gripper, "panda_link8") + "\n</robot>\n"
+    return arm + gripper_links(gripper, "panda_link8", FLANGE_TO_BASE_RPY) + "\n</robot>\n"
 
-
-def gripper_urdf(gripper: GripperSpec) -> str:
-    """The generated hand alone (a floating body whose base is the gripper base frame), for ground-truth checks."""
-    links = gripper_links(gripper, "mount", (0.0, 0.0, 0.0))
-    return '<robot name="gripper"><link name="mount"><inertial><mass value="0.01"/><inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>' + links + "</robot>\n"
-
-
-def load_urdf_text(text: str, client: int, **kwargs) -> int:
-    """Load URDF `text` into PyBullet `client` (through a temporary file, removed after); returns the body id."""
-    with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as f:
-        f.write(text)
-        path = f.name
-    try:
-        return p.loadURDF(path, physicsClientId=client, **kwargs)
-    finally:
-        pathlib.Path(path).unlink(missing_ok=True)
 
 
 class Robot:

@@ -32,6 +32,9 @@ def _generate(args: argparse.Namespace) -> int:
     if args.object_scale <= 0:
         print(f"gacgn-data generate: --object-scale {args.object_scale}: must be a positive number of metres per unit", file=sys.stderr)
         return 2
+    if args.physics_samples < 0:
+        print(f"gacgn-data generate: --physics-samples {args.physics_samples}: must be 0 (no physics check) or more", file=sys.stderr)
+        return 2
     if args.no_library and not args.objects:
         print("gacgn-data generate: --no-library needs at least one --objects folder", file=sys.stderr)
         return 2
@@ -48,6 +51,7 @@ def _generate(args: argparse.Namespace) -> int:
         object_scale=args.object_scale,
         library_objects=not args.no_library,
         labels=dataclasses.replace(LabelConfig(), num_pairs=args.pairs, friction_coefficient=args.mu),
+        physics=dataclasses.replace(base.physics, samples=args.physics_samples),
         camera=dataclasses.replace(CameraConfig(), depth_noise=args.depth_noise),
     )
     try:
@@ -64,6 +68,10 @@ def _generate(args: argparse.Namespace) -> int:
         f"{manifest['bytes'] / 2**20:.0f} MiB; "
         f"{manifest['seconds']['total'] / 60:.1f} min (failures.jsonl lists every skip)"
     )
+    if manifest.get("physics"):
+        o = manifest["physics"]["overall"]
+        print(f"shake test: {o['held']} of {o['executed']} executed labels held ({100 * o['share']:.0f} %); per category and "
+              "pad-quality bin in manifest.json")
     return 0
 
 
@@ -196,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--points", type=int, default=base.num_points, help="points kept per view")
     g.add_argument("--pairs", type=int, default=base.labels.num_pairs, help="antipodal pairs per object (paper: 100000)")
     g.add_argument("--mu", type=float, default=base.labels.friction_coefficient, help="friction coefficient")
+    g.add_argument("--physics-samples", type=int, default=base.physics.samples,
+                   help="labels per object executed in the shake test (failed ones dropped, the rest weighted by their "
+                        "estimated hold probability); 0: no physics check")
     g.add_argument("--random-objects", type=int, default=base.random_objects, help="random_urdfs in the pool")
     g.add_argument("--object-limit", type=int, default=0, help="use only this many objects (quick runs)")
     g.add_argument("--depth-noise", action="store_true", help="add a structured-light depth noise model")

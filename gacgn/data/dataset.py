@@ -3,7 +3,9 @@
 Layout of a dataset folder:
   manifest.json              version, configuration, seeds, software versions, counts, timings
   objects.json               the objects used: id, category, source, split, mass, status
-  objects/<id>.npz           the object's grasp labels (gacgn.data.labels.GraspLabels)
+  objects/<id>.npz           the object's grasp labels (gacgn.data.labels.GraspLabels), with their hold
+                             probabilities from the shake test when DatasetConfig.physics.samples > 0
+  objects/<id>_physics.json  the shake test's outcomes of that object (gacgn.data.physics.LabelPhysics)
   objects/<id>.obj           its collision pieces for PyBullet (cache)
   samples/<split>/sNNNNN_vVV.npz   one rendered view with its labels (see Sample)
   scenes/sNNNNN.json         a finished scene: its status and views (lets a rerun resume)
@@ -32,12 +34,17 @@ import numpy as np
 from gacgn.core.files import atomic_path, is_temporary, remove_stale_temporaries, write_text_atomic
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
 from gacgn.data.objects import SPLITS, BrokenMesh, ObjectModel, ObjectSpec, build_with_mass, library, split_of
+from gacgn.data.physics import LabelPhysics, PhysicsConfig, check_labels, summarise, with_physics
 from gacgn.data.samples import Sample, save_sample
 from gacgn.data.scene_labels import SceneLabelConfig, assign_point_labels, occupancy_queries, scene_grasp_labels
 from gacgn.data.scenes import CameraConfig, SceneConfig, Simulator, UnstableScene, render, sample_camera
 from gacgn.data.user_meshes import build_object, folder_objects
 
 VERSION = "gacgn-data-1"
+PHYSICS_SAMPLES = 100
+"""Labels executed per object by default: ~0.15 s each on one core, so ~15 s an object and about an hour for the
+496 objects on 2 cores (ACRONYM executed every grasp; the rest of ours get their object's hold share in their
+pad-quality bin)."""
 SCENE_SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 
 
@@ -67,6 +74,9 @@ class DatasetConfig:
     library_objects: bool = True
     """Draw from the library (procedural, named, random_urdfs) too; False: the `objects` meshes alone."""
     labels: LabelConfig = field(default_factory=LabelConfig)
+    physics: PhysicsConfig = field(default_factory=lambda: PhysicsConfig(samples=PHYSICS_SAMPLES))
+    """The shake test per object (gacgn.data.physics): its failed pairs dropped, every label's hold probability
+    the quality the network learns; samples 0 leaves the labels unchecked (their pad quality is learned)."""
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     scene_labels: SceneLabelConfig = field(default_factory=SceneLabelConfig)
@@ -158,16 +168,45 @@ def object_task(spec: ObjectSpec) -> dict:
         return {**record, "status": "rejected", "reason": str(e)}
     record["mass"] = model.spec.mass
     record["extents"] = [round(float(x), 4) for x in model.extents]
+    physics_path = root / "objects" / f"{spec.object_id}_physics.json"
     if not path.exists():
         seed = int.from_bytes(spec.object_id.encode()[-6:].rjust(6, b"\0"), "little") ^ config.seed
         labels = generate_labels(model.mesh, config.labels, seed=seed)
         if len(labels) == 0:
             return {**record, "status": "rejected", "reason": f"{spec.object_id}: no antipodal pair found"}
+        if config.physics.samples > 0:
+            result = check_labels(model, labels, root / "objects", config.physics, seed=seed)
+            labels = with_physics(labels, result, config.physics)
+            _atomic_json(physics_path, result.as_record())
+            if len(labels) == 0:
+                return {**record, "status": "rejected", "reason": f"{spec.object_id}: every executed label failed the shake test"}
         with atomic_path(path, ".npz") as tmp:
-            labels.save(tmp)
+            labels.save(tmp)  # last: the npz marks the object done
     with np.load(path) as z:
         record["pairs"] = int(len(z["p1"]))
+    if physics_path.exists():
+        result = LabelPhysics.from_record(json.loads(physics_path.read_text()))
+        executed = ~result.blocked
+        record["physics"] = {"executed": int(executed.sum()), "held": int(result.held[executed].sum()), "blocked": int(result.blocked.sum())}
     return {**record, "status": "ok"}
+
+
+def physics_summary(root: pathlib.Path, objects: list[dict], config: PhysicsConfig) -> dict | None:
+    """The shake test over the dataset's usable objects: hold shares overall, per category, per split and per
+    pad-quality bin (gacgn.data.physics.summarise, without the per-object rows); None when it did not run."""
+    results, categories, splits = {}, {}, {}
+    for o in objects:
+        path = root / "objects" / f"{o['object_id']}_physics.json"
+        if o["status"] == "ok" and path.exists():
+            results[o["object_id"]] = LabelPhysics.from_record(json.loads(path.read_text()))
+            categories[o["object_id"]], splits[o["object_id"]] = o["category"], o["split"]
+    if not results:
+        return None
+    summary = summarise(results, categories, config)
+    summary.pop("objects")
+    summary["splits"] = {s: summarise({k: r for k, r in results.items() if splits[k] == s}, categories, config)["overall"]
+                         for s in SPLITS if s in splits.values()}
+    return summary
 
 
 def scene_task(args: tuple[int, list[ObjectSpec]]) -> dict:
@@ -318,6 +357,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         "unstable_attempts": sum(": unstable: " in f for r in scenes for f in r.get("failures", [])),
         "skipped_views": sum(" view " in f for r in scenes for f in r.get("failures", [])),
         "labelled_points": sum(v["labelled_points"] for r in scenes for v in r["views"]),
+        "physics": physics_summary(root, objects, config.physics),
         "seconds": {"objects": round(t_objects, 1), "total": round(time.perf_counter() - t0, 1)},
         "bytes": sum(p.stat().st_size for p in root.rglob("*.npz") if not is_temporary(p)),
     }

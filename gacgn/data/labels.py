@@ -82,13 +82,16 @@ class GraspLabels:
 
     p1, p2: (P, 3) float32 contacts, m. depths: (P, K) float32 finger depth per approach bin of
     b = (p2 - p1) / |p2 - p1|, m, NaN where unreachable. quality: (P,) float32 in [0, 1], how well the
-    finger pads are supported and aligned (ones for labels made without the pad check).
+    finger pads are supported and aligned (ones for labels made without the pad check). physics: (P,) float32
+    in [0, 1], the pair's estimated hold probability from the shake test (gacgn.data.physics), or None where
+    the labels were not checked in physics.
     """
 
     p1: np.ndarray
     p2: np.ndarray
     depths: np.ndarray
     quality: np.ndarray | None = None
+    physics: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.quality is None:
@@ -115,21 +118,29 @@ class GraspLabels:
         depths = np.concatenate([self.depths, self.depths[:, reverse]])
         return contacts, baselines, widths, depths
 
+    def score(self) -> np.ndarray:
+        """(P,) the quality the grasp network learns: the hold probability where the labels were checked in physics,
+        else the pad quality."""
+        return self.quality if self.physics is None else self.physics
+
     def directed_quality(self) -> np.ndarray:
-        """(2P,) quality of each directed pair of directed()."""
-        return np.concatenate([self.quality, self.quality]).astype(np.float32)
+        """(2P,) score() of each directed pair of directed()."""
+        return np.concatenate([self.score(), self.score()]).astype(np.float32)
 
     def save(self, path) -> None:
-        """Write compressed (float32 contacts, float16 depths and qualities)."""
+        """Write compressed (float32 contacts, float16 depths, qualities and hold probabilities)."""
+        extra = {} if self.physics is None else {"physics": self.physics.astype(np.float16)}
         np.savez_compressed(path, p1=self.p1.astype(np.float32), p2=self.p2.astype(np.float32), depths=self.depths.astype(np.float16),
-                            quality=self.quality.astype(np.float16))
+                            quality=self.quality.astype(np.float16), **extra)
 
     @staticmethod
     def load(path) -> GraspLabels:
-        """Read a save(); files written before qualities existed load with quality 1."""
+        """Read a save(); files written before qualities existed load with quality 1, before the physics check
+        with physics None."""
         with np.load(path) as z:
             quality = z["quality"].astype(np.float32) if "quality" in z.files else None
-            return GraspLabels(z["p1"], z["p2"], z["depths"].astype(np.float32), quality)
+            physics = z["physics"].astype(np.float32) if "physics" in z.files else None
+            return GraspLabels(z["p1"], z["p2"], z["depths"].astype(np.float32), quality, physics)
 
 
 def first_hit_distance(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:

@@ -10,7 +10,8 @@ import pytest
 from gacgn.core.grippers import PRESETS
 from gacgn.data import cli as datagen_cli
 from gacgn.data.dataset import DatasetConfig, generate
-from gacgn.data.labels import LabelConfig
+from gacgn.data.labels import GraspLabels, LabelConfig
+from gacgn.data.physics import PhysicsConfig
 from gacgn.data.samples import load_sample, sample_paths
 from gacgn.data.scenes import CameraConfig
 
@@ -21,6 +22,7 @@ TINY = DatasetConfig(
     object_limit=9,
     random_objects=3,
     labels=LabelConfig(num_pairs=1500),
+    physics=PhysicsConfig(samples=6),
     camera=dataclasses.replace(CameraConfig(), width=200, height=150, fx=170.0, fy=170.0),
 )
 
@@ -38,8 +40,26 @@ def test_manifest_counts(tiny):
     assert manifest["objects"]["ok"] == 9
     assert sum(manifest["samples"].values()) == len(list(root.glob("samples/*/*.npz"))) > 0
     assert json.loads((root / "manifest.json").read_text())["samples"] == manifest["samples"]
-    records = json.loads((root / "objects.json").read_text())
-    assert all(r["pairs"] == 1500 for r in records if r["status"] == "ok")
+    records = [r for r in json.loads((root / "objects.json").read_text()) if r["status"] == "ok"]
+    # the shake test ran on every object; its failed pairs are the only ones dropped
+    assert all(1500 - 6 <= r["pairs"] <= 1500 and r["physics"]["executed"] + r["physics"]["blocked"] == 6 for r in records)
+    overall = manifest["physics"]["overall"]
+    assert overall["executed"] == sum(r["physics"]["executed"] for r in records) > 0
+    assert overall["held"] == sum(r["physics"]["held"] for r in records)
+    assert sum(b["executed"] for b in manifest["physics"]["quality_bins"]) == overall["executed"]
+
+
+def test_samples_learn_the_labels_hold_probability(tiny):
+    """A checked object's labels carry hold probabilities, and a sample's label qualities are those probabilities
+    (what the network's confidence learns), not the pad quality."""
+    root, _ = tiny
+    labels = {p.stem: GraspLabels.load(p) for p in (root / "objects").glob("*.npz")}
+    assert labels and all(lab.physics is not None and (lab.physics > 0).all() for lab in labels.values())
+    known = np.unique(np.concatenate([lab.physics.astype(np.float16) for lab in labels.values()]))
+    for split in ("train", "val", "test"):
+        for path in sample_paths(root, split)[:2]:
+            q = load_sample(path).grasp_quality.astype(np.float16)
+            assert np.isin(q, known).all()
 
 
 def test_samples_hold_labels_in_the_camera_frame(tiny):

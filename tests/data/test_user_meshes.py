@@ -79,12 +79,13 @@ def test_dataset_from_a_mesh_folder(mesh_folder, tmp_path):
 
     from gacgn.data.dataset import DatasetConfig, generate
     from gacgn.data.labels import GraspLabels, LabelConfig
+    from gacgn.data.physics import PhysicsConfig
     from gacgn.data.samples import load_sample, sample_paths
     from gacgn.data.scenes import CameraConfig
 
     config = DatasetConfig(
         scenes=2, views=1, num_points=3000, objects=(str(mesh_folder),), object_scale=0.001, library_objects=False,
-        labels=LabelConfig(num_pairs=800),
+        labels=LabelConfig(num_pairs=800), physics=PhysicsConfig(samples=5),
         camera=dataclasses.replace(CameraConfig(), width=160, height=120, fx=136.0, fy=136.0),
     )
     root = tmp_path / "mine"
@@ -92,7 +93,8 @@ def test_dataset_from_a_mesh_folder(mesh_folder, tmp_path):
     records = {r["object_id"]: r for r in json.loads((root / "objects.json").read_text())}
     assert set(records) == {"mesh_box", "mesh_can", "mesh_ell"}
     assert all(r["status"] == "ok" and r["split"] == "train" and r["source"] == "mesh" for r in records.values())
-    assert GraspLabels.load(root / "objects" / "mesh_box.npz").p1.shape == (800, 3)
+    box = GraspLabels.load(root / "objects" / "mesh_box.npz")
+    assert 800 - 5 <= len(box) <= 800 and box.physics is not None  # the shake test's failed pairs dropped
     assert manifest["objects"]["categories"] == {"mesh": 3}
     skipped = json.loads((root / "failures_meshes.json").read_text())
     assert set(skipped) == {str(mesh_folder / "huge.stl"), str(mesh_folder / "broken.obj")}

@@ -1,47 +1,26 @@
-"""The label shake test (gacgn_sim_eval.label_physics) on a small box: labels across its faces hold, a hand placed
-inside the object is blocked, and the summary counts per object, category and quality bin."""
+"""`gacgn-sim-eval labels` (gacgn_sim_eval.label_physics): the shake test on a split's objects with today's labels and
+the labels before the pad check, its tables written, a rerun read back from the per-object records."""
 
 from __future__ import annotations
 
-import dataclasses
+import json
 
-import numpy as np
-import trimesh
-
-from gacgn.data.labels import LabelConfig, generate_labels
-from gacgn.data.objects import ObjectModel, ObjectSpec
-from gacgn_sim_eval.label_physics import QUALITY_BINS, PhysicsConfig, _Bench, check_labels, summarise
+from gacgn.data.physics import PhysicsConfig
+from gacgn_sim_eval.label_physics import run_label_physics
 
 
-def box_model() -> ObjectModel:
-    mesh = trimesh.creation.box(extents=(0.05, 0.04, 0.08))
-    spec = ObjectSpec("test_box", "box", "proc", {}, 0.15, "test")
-    return ObjectModel(spec, (mesh,), mesh)
-
-
-def test_face_grasps_of_a_box_hold_and_a_hand_inside_it_is_blocked(tmp_path):
-    model = box_model()
-    labels = generate_labels(model.mesh, LabelConfig(num_pairs=300), seed=0)
-    result = check_labels(model, labels, tmp_path, PhysicsConfig(samples=12), seed=0)
-    executed = ~result.blocked
-    assert executed.sum() >= 6 and result.hold_share() >= 0.7
-    bench = _Bench(model, PhysicsConfig(), tmp_path)
-    try:
-        inside = np.eye(4)  # the palm at the box's centre
-        assert bench.execute(inside, 0.06) == (True, False)
-    finally:
-        bench.close()
-    summary = summarise({"test_box": result}, {"test_box": "box"})
-    assert summary["objects"]["test_box"]["executed"] == int(executed.sum())
-    assert summary["categories"]["box"]["held"] == int(result.held[executed].sum())
-    assert len(summary["quality_bins"]) == len(QUALITY_BINS) - 1
-    assert sum(b["executed"] for b in summary["quality_bins"]) == int(executed.sum())
-
-
-def test_without_friction_nothing_holds(tmp_path):
-    """With no friction the closing fingers squeeze the box out: nothing holds."""
-    model = box_model()
-    labels = generate_labels(model.mesh, LabelConfig(num_pairs=300), seed=0)
-    slippery = dataclasses.replace(PhysicsConfig(samples=6), object_friction=0.0)
-    result = check_labels(model, labels, tmp_path, slippery, seed=0)
-    assert (~result.blocked).any() and not result.held.any()
+def test_the_report_counts_every_executed_label_and_a_rerun_resumes(tmp_path):
+    config = PhysicsConfig(samples=3)
+    summary = run_label_physics(tmp_path, "test", count=1, config=config, workers=1)
+    assert summary["failures"] == {} and len(summary["objects"]) == 1
+    for setting in ("pads", "before"):
+        overall = summary[setting]["overall"]
+        assert 0 < overall["executed"] <= 3 and overall["held"] <= overall["executed"]
+        assert sum(b["executed"] for b in summary[setting]["quality_bins"]) == overall["executed"]
+    report = (tmp_path / "report.md").read_text()
+    assert "| overall |" in report and "Label-quality model" in report
+    records = sorted(p.name for p in (tmp_path / "objects").glob("*.json"))
+    assert len(records) == 2
+    again = run_label_physics(tmp_path, "test", count=1, config=config, workers=1)
+    assert again["pads"]["overall"] == summary["pads"]["overall"]
+    assert json.loads((tmp_path / "summary.json").read_text())["before"]["overall"] == summary["before"]["overall"]
