@@ -37,6 +37,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_service.py --gripper panda_large --backend gacgn,geometric --repeats 6 --out runs/bench/service_panda_large.json
 	$(PY) bench/bench_service.py --move 0,0,0 --backend gacgn,geometric --repeats 10 --out runs/bench/service_grasp_only.json
 	$(PY) bench/bench_collision.py --out runs/bench/collision.json
+	$(PY) bench/bench_runtime.py --out runs/bench/runtime.json
 	$(PY) bench/bench_reach.py --out runs/bench/reach.json
 	$(PY) bench/bench_many.py --out runs/bench/many.json
 

@@ -55,8 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     camera = sc.T_world_camera[:3, 3]
     results = {}
     checkers = dict(default_registry().checkers)
-    if "occupancy" in checkers:  # the same network without the free-space cull, to show what the cull saves
-        checkers["occupancy (no cull)"] = dataclasses.replace(checkers["occupancy"], cull_free_space=False)
+    if "occupancy" in checkers:  # the same network without the free-space cull, and its decoder eager
+        occupancy = checkers["occupancy"]
+        checkers["occupancy (no cull)"] = dataclasses.replace(occupancy, cull_free_space=False)
+        if occupancy.decoder.name != "eager":
+            checkers["occupancy (eager)"] = dataclasses.replace(occupancy, runtime="eager")
     for name, checker in checkers.items():
         encode, check = [], []
         for _ in range(args.repeats + 1):
@@ -71,14 +74,17 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = {"encode_ms_p50": float(encode_ms), "check_ms_p50": float(check_ms), "total_ms_p50": float(encode_ms + check_ms)}
     spacing = getattr(checkers.get("occupancy"), "spacing", 0.015)
     query = len(gripper_query_points(gripper, gripper.max_width, spacing))
-    print(f"{args.points} points, {args.poses} poses of {args.gripper} ({query} occupancy query points each), median of {args.repeats}")
+    decoder = getattr(checkers.get("occupancy"), "decoder", None)
+    print(f"{args.points} points, {args.poses} poses of {args.gripper} ({query} occupancy query points each), median of {args.repeats}; "
+          f"occupancy decoder {decoder.name if decoder else '-'}")
     print(f"{'checker':22s}{'encode ms':>11s}{'check ms':>10s}{'total ms':>10s}")
     for name, r in results.items():
         print(f"{name:22s}{r['encode_ms_p50']:11.1f}{r['check_ms_p50']:10.1f}{r['total_ms_p50']:10.1f}")
     if "occupancy" not in results:
         print("occupancy: not available (gacgn/weights/gacgn_occupancy.pt is not bundled yet)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"points": args.points, "poses": args.poses, "query_points_per_pose": query, "checkers": results}, indent=2))
+    args.out.write_text(json.dumps({"points": args.points, "poses": args.poses, "query_points_per_pose": query,
+                                           "occupancy_decoder": decoder.name if decoder else None, "checkers": results}, indent=2))
     return 0
 
 

@@ -94,7 +94,8 @@ def create_server(config: ServerConfig, registry: Registry | None = None, ready:
     caller does that via `mark_ready`.
     """
     if registry is None:
-        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback)
+        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
+                                    occupancy_runtime=config.occupancy_runtime)
     servicer = GraspPlannerServicer(registry, config)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="gacgn-rpc"),

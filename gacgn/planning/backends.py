@@ -49,7 +49,8 @@ class MissingModel(RuntimeError):
     """A model the registry was told to serve (or the default one) has no weights file."""
 
 
-def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True) -> Registry:
+def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True,
+                     occupancy_runtime: str = "auto") -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
     backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
@@ -58,7 +59,8 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     against its pinned sha256 (gacgn.nets.weights.verified_weights: ModelIntegrityError on a mismatch). With
     allow_fallback False (the server's default), a weights_dir that does not exist, or a default backend or
     checker whose weights are missing, raises MissingModel naming the file instead of falling back to the
-    geometric backend or the point-cloud checker.
+    geometric backend or the point-cloud checker. occupancy_runtime: where the occupancy checker's decoder runs
+    (gacgn.nets.occupancy_runtime.RUNTIMES).
     """
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.learned import LearnedGraspGenerator
@@ -86,7 +88,7 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     if occupancy_path is not None:
         from gacgn.planning.occupancy import OccupancyCollisionChecker
 
-        occupancy = OccupancyCollisionChecker(occupancy_path)
+        occupancy = OccupancyCollisionChecker(occupancy_path, runtime=occupancy_runtime)
         checkers[occupancy.name] = occupancy
     if not backend:
         backend = "gacgn" if "gacgn" in backends else geometric.name

@@ -24,6 +24,7 @@ import torch
 from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
+from gacgn.nets.occupancy_runtime import make_decoder
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
 
@@ -31,6 +32,7 @@ MAX_QUERY_POINTS_PER_POSE = 20_000
 """Most occupancy query points one gripper pose may need (the presets need 600-816 at the default spacing)."""
 MAX_QUERY_POINTS_PER_CALL = 40_000_000
 """Most query points one CheckCollision call may ask to decode (poses x points per pose; about 4 s here)."""
+DESCRIPTION = "learned occupancy of the scene, occluded parts included, at points filling the gripper, plus the observed points"
 DECODE_CHUNK_POINTS = 1_000_000
 """Query points decoded per network call: poses are taken in chunks so that memory stays bounded."""
 
@@ -80,6 +82,7 @@ class OccupancyScene:
             pts = torch.from_numpy(view.astype(np.float32))[None]
             centre = torch.from_numpy(self.centre.astype(np.float32))[None]
             self.planes = model.encode(model.normalise(pts, centre))
+        self.prepared = checker.decoder.prepare(self.planes)
 
     def to_normalised(self) -> tuple[np.ndarray, np.ndarray]:
         """(A (3, 3), b (3,)): normalised network coordinates = world @ A + b."""
@@ -93,8 +96,7 @@ class OccupancyScene:
         if self.free_space is not None:
             todo = np.flatnonzero(~self.free_space.is_free_in_frame(q * np.float32(self.half) + self.centre.astype(np.float32)))
         if len(todo):
-            with torch.inference_mode():
-                out[todo] = torch.sigmoid(self.checker.model.decode(self.planes, torch.from_numpy(q[todo])[None]))[0].numpy()
+            out[todo] = self.checker.decoder.occupancy(self.prepared, np.ascontiguousarray(q[todo]))
         return out
 
     def occupancy(self, points_world: np.ndarray) -> np.ndarray:
@@ -190,8 +192,12 @@ class OccupancyCollisionChecker:
     observed_points: bool = True
     """Also reject poses with observed points inside the gripper's boxes (the pointcloud checker's test):
     the network's 1.4 cm planes blur thin visible geometry that the points show exactly."""
+    runtime: str = "auto"
+    """Where the decoder runs (gacgn.nets.occupancy_runtime.RUNTIMES): "eager" torch, "compiled" by AOTInductor
+    (cached per weights, torch version and CPU), or "auto": compiled where a C++ compiler is found, else eager."""
     name: str = "occupancy"
-    description: str = "learned occupancy of the scene, occluded parts included, at points filling the gripper, plus the observed points"
+    description: str = field(default="", init=False)
+    """DESCRIPTION and where the decoder runs."""
     models: tuple[ModelInfo, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -200,6 +206,8 @@ class OccupancyCollisionChecker:
         if self.threshold < 0:
             self.threshold = stored
         digest = sha256_of(self.weights)
+        self.decoder = make_decoder(self.model, self.runtime, digest)
+        self.description = f"{DESCRIPTION} (decoder: {self.decoder.name})"
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     def query_points_per_pose(self, gripper: GripperSpec) -> int:
