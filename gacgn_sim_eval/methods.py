@@ -25,11 +25,11 @@ from gacgn_client import GraspPlannerClient
 from scipy.spatial import cKDTree
 
 from gacgn.core.files import atomic_path
-from gacgn.core.grippers import PRESETS, GripperSpec
+from gacgn.core.grippers import PRESETS, GripperSpec, base_poses
 from gacgn.core.transforms import approach_directions
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
 from gacgn.data.objects import ObjectModel
-from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene, base_poses, grasp_frames, plan_grasps
+from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene, grasp_frames, plan_grasps
 from gacgn_sim_eval.robot import FLANGE_TO_BASE_RPY, HOME, ROBOT_BASE
 from gacgn_sim_eval.trial import Observation, TrialConfig
 

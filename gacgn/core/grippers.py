@@ -167,3 +167,13 @@ def preset(name: str, field: str = "gripper.preset") -> GripperSpec:
         return PRESETS[name]
     except KeyError:
         raise InvalidInput(field, f"unknown gripper preset {name!r}; known: {sorted(PRESETS)}", "UNKNOWN_PRESET") from None
+
+
+def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray, fraction: float = CONTACT_FRACTIONS[0]) -> np.ndarray:
+    """Gripper base poses of grasps: T_world_tcp (K, 4, 4) TCP poses, depths (K,) the finger depth each grasp needs, m
+    -> T_world_base (K, 4, 4) = T_world_tcp @ Trans(0, 0, -gripper.tcp_offset(depths, fraction)) (the planner's
+    insertion; fraction: CONTACT_FRACTIONS)."""
+    offsets = gripper.tcp_offset(depths, fraction)
+    T_tcp_base = np.repeat(np.eye(4)[None], len(offsets), axis=0)
+    T_tcp_base[:, 2, 3] = -offsets
+    return T_world_tcp @ T_tcp_base

@@ -4,7 +4,7 @@ ACRONYM's protocol in spirit, on our labels (gacgn.data.labels): a floating para
 fingers (its base held by a constraint, so gravity does not act on it), the object free with its mass at
 its own frame's origin. For each sampled label (a directed contact pair and one approach bin the test hand's
 fingers reach to full depth) the hand opens to the label's width plus a margin at the label's base pose (the
-planner's insertion, gacgn.planning.planner.base_poses); a hand that touches the object before closing is
+planner's insertion, gacgn.core.grippers.base_poses); a hand that touches the object before closing is
 counted `blocked` and not executed. Gravity off, the fingers close under force control; gravity on, the hand
 lifts 10 cm and shakes (along its approach and about its closing axis); the label *holds* when the object is
 still between both fingers at the end of the shake, and had not turned (10 deg) or shifted (1 cm) in the hand
@@ -31,11 +31,10 @@ import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from gacgn.core.gripper_urdf import gripper_urdf, load_urdf_text
-from gacgn.core.grippers import GripperSpec
+from gacgn.core.grippers import GripperSpec, base_poses
 from gacgn.core.transforms import approach_directions, frames_from_axes, pose_from_pq, pq_from_pose
 from gacgn.data.labels import GraspLabels
 from gacgn.data.objects import ObjectModel, write_collision_obj
-from gacgn.planning.planner import base_poses
 
 QUALITY_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
 """Edges of the pad-quality bins: the label-quality model (the share that holds per bin)."""

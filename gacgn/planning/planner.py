@@ -33,9 +33,9 @@ import numpy as np
 
 from gacgn.core.deadline import NO_DEADLINE, Deadline
 from gacgn.core.errors import InvalidInput
-from gacgn.core.grippers import CONTACT_FRACTIONS, GripperSpec
+from gacgn.core.grippers import CONTACT_FRACTIONS, GripperSpec, base_poses
 from gacgn.core.pointcloud import check_mask, check_points, kdtree
-from gacgn.core.transforms import check_rigid, frames_from_axes, translation
+from gacgn.core.transforms import check_rigid, frames_from_axes
 from gacgn.planning.collision import CollisionChecker, SceneCollisionModel
 from gacgn.planning.reach import FLIP, Robot, check_reach
 
@@ -231,14 +231,6 @@ def grasp_frames(candidates: GraspCandidates) -> np.ndarray:
     """T_world_tcp (K, 4, 4): R = [b, a x b, a], origin at contact + (w / 2) b."""
     origins = candidates.contacts + 0.5 * candidates.widths[:, None] * candidates.baselines
     return frames_from_axes(origins, candidates.baselines, candidates.approaches)
-
-
-def base_poses(T_world_tcp: np.ndarray, gripper: GripperSpec, depths: np.ndarray, fraction: float = CONTACT_FRACTIONS[0]) -> np.ndarray:
-    """T_world_base (K, 4, 4) = T_world_tcp @ Trans(0, 0, -gripper.tcp_offset(depths, fraction))."""
-    offsets = gripper.tcp_offset(depths, fraction)
-    T_tcp_base = np.repeat(translation()[None], len(offsets), axis=0)
-    T_tcp_base[:, 2, 3] = -offsets
-    return T_world_tcp @ T_tcp_base
 
 
 def _not_near_kept(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options: PlanOptions) -> np.ndarray:

@@ -208,7 +208,7 @@ def test_first_free_insertion_retries_deeper_and_names_the_check():
 
 
 def base_poses_at(T_world_tcp, gripper, depths, fraction):
-    from gacgn.planning.planner import base_poses
+    from gacgn.core.grippers import base_poses
 
     return base_poses(T_world_tcp, gripper, depths, fraction)
 
