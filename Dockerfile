@@ -28,7 +28,7 @@ COPY gacgn ./gacgn
 COPY gacgn_server ./gacgn_server
 COPY gacgn_sim_eval ./gacgn_sim_eval
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
-    && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(occupancy_runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))"
+    && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))"
 
 FROM ${PYTHON_IMAGE}
 LABEL org.opencontainers.image.title="gacgn-server" \
@@ -37,11 +37,11 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin gacgn
 COPY --from=build /opt/venv /opt/venv
 # Configuration: any GACGN_* variable of `gacgn-server --help` (GACGN_BACKEND, GACGN_COLLISION_CHECKER,
 # GACGN_WORKERS, GACGN_MAX_POINTS, GACGN_LOG_LEVEL, ...); OMP_NUM_THREADS caps torch's threads per replica.
-# This stage has no C++ compiler, so the occupancy decoder runs eager (GACGN_OCCUPANCY_RUNTIME=auto would try to
-# compile it at every start and fall back).
+# This stage has no C++ compiler, so the networks run eager (GACGN_RUNTIME=auto would try to compile them at
+# every start and fall back).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
-    GACGN_OCCUPANCY_RUNTIME=eager \
+    GACGN_RUNTIME=eager \
     GACGN_HOST=0.0.0.0 \
     GACGN_PORT=50051 \
     OMP_NUM_THREADS=2

@@ -7,7 +7,7 @@ decodes the same random query points (the network's normalised cube, some beyond
 `repeats` calls is printed per query count, with the largest difference from eager's occupancies:
 
   eager      ConvOccupancyNetwork.decode (torch, inference mode): what the checker ran before
-  compiled   gacgn.nets.occupancy_runtime.CompiledDecoder: the projected decoder compiled by AOTInductor (what the
+  compiled   gacgn.nets.runtime.CompiledDecoder: the projected decoder compiled by AOTInductor (what the
              checker runs where a C++ compiler is found); its one-off compile time is printed
   onnx       the same projected decoder exported to ONNX (opset 17, the query count dynamic) and run by ONNX Runtime's
              CPU execution provider with ORT_ENABLE_ALL graph optimisations (needs the `bench` extra)
@@ -31,7 +31,7 @@ import torch
 
 from gacgn.core.files import write_json_atomic
 from gacgn.data import synthetic
-from gacgn.nets.occupancy_runtime import CompiledDecoder, EagerDecoder, ProjectedDecoder, project_planes
+from gacgn.nets.runtime import CompiledDecoder, EagerDecoder, ProjectedDecoder, project_planes
 from gacgn.nets.weights import bundled_weights, load_occupancy_network, sha256_of
 from gacgn.planning.backends import OCCUPANCY_WEIGHTS
 from gacgn.planning.occupancy import OccupancyCollisionChecker

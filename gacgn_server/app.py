@@ -95,7 +95,7 @@ def create_server(config: ServerConfig, registry: Registry | None = None, ready:
     """
     if registry is None:
         registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
-                                    occupancy_runtime=config.occupancy_runtime)
+                                    runtime=config.runtime)
     servicer = GraspPlannerServicer(registry, config)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="gacgn-rpc"),

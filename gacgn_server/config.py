@@ -46,10 +46,10 @@ class ServerConfig:
     """Default collision checker; empty: `occupancy` when its weights are found, else `pointcloud`."""
     weights: str = ""
     """Folder with model weights for the learned backends; empty = the weights bundled in the package."""
-    occupancy_runtime: str = "auto"
-    """Where the occupancy checker's decoder runs (gacgn.nets.occupancy_runtime): eager torch, compiled by
-    AOTInductor (compiled once per weights, torch version and CPU, cached under $GACGN_CACHE_DIR or ~/.cache/gacgn;
-    needs a C++ compiler the first time), or auto: compiled where it can be, else eager."""
+    runtime: str = "auto"
+    """Where the grasp network's encoder and the occupancy checker's decoder run (gacgn.nets.runtime): eager torch,
+    compiled by AOTInductor (once per weights, torch version and CPU, cached under $GACGN_CACHE_DIR or
+    ~/.cache/gacgn; needs a C++ compiler the first time), or auto: compiled where it can be, else eager."""
     grace_s: float = 10.0
     """Seconds SIGTERM waits for in-flight calls."""
     log_level: str = "INFO"
@@ -110,7 +110,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("backend", "default planner backend"),
         ("collision_checker", "default collision checker"),
         ("weights", "folder of model weights (default: bundled)"),
-        ("occupancy_runtime", "occupancy decoder: auto, eager or compiled (AOTInductor, cached)"),
+        ("runtime", "where the networks run: auto, eager or compiled (AOTInductor, cached)"),
         ("grace_s", "SIGTERM grace period in seconds"),
         ("log_level", "logging level"),
     ):
@@ -134,8 +134,8 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         help=f"serve without a default model whose weights are missing instead of refusing to start (env {ENV_PREFIX}ALLOW_FALLBACK=1)",
     )
     args = parser.parse_args(argv)
-    from gacgn.nets.occupancy_runtime import RUNTIMES
+    from gacgn.nets.runtime import RUNTIMES
 
-    if args.occupancy_runtime not in RUNTIMES:
-        parser.error(f"--occupancy-runtime {args.occupancy_runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if args.runtime not in RUNTIMES:
+        parser.error(f"--runtime {args.runtime!r}: expected one of {', '.join(RUNTIMES)}")
     return ServerConfig(**vars(args))

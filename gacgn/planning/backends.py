@@ -50,7 +50,7 @@ class MissingModel(RuntimeError):
 
 
 def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True,
-                     occupancy_runtime: str = "auto") -> Registry:
+                     runtime: str = "auto") -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
     backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
@@ -59,8 +59,8 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     against its pinned sha256 (gacgn.nets.weights.verified_weights: ModelIntegrityError on a mismatch). With
     allow_fallback False (the server's default), a weights_dir that does not exist, or a default backend or
     checker whose weights are missing, raises MissingModel naming the file instead of falling back to the
-    geometric backend or the point-cloud checker. occupancy_runtime: where the occupancy checker's decoder runs
-    (gacgn.nets.occupancy_runtime.RUNTIMES).
+    geometric backend or the point-cloud checker. runtime: where the grasp network's encoder and the occupancy
+    checker's decoder run (gacgn.nets.runtime.RUNTIMES).
     """
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.learned import LearnedGraspGenerator
@@ -82,13 +82,13 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     for name, stem in LEARNED_BACKENDS.items():
         path = bundled_weights(stem, folder)
         if path is not None:
-            backends[name] = LearnedGraspGenerator(path, name=name)
+            backends[name] = LearnedGraspGenerator(path, name=name, runtime=runtime)
     checkers: dict[str, CollisionChecker] = {pointcloud.name: pointcloud}
     occupancy_path = bundled_weights(OCCUPANCY_WEIGHTS, folder)
     if occupancy_path is not None:
         from gacgn.planning.occupancy import OccupancyCollisionChecker
 
-        occupancy = OccupancyCollisionChecker(occupancy_path, runtime=occupancy_runtime)
+        occupancy = OccupancyCollisionChecker(occupancy_path, runtime=runtime)
         checkers[occupancy.name] = occupancy
     if not backend:
         backend = "gacgn" if "gacgn" in backends else geometric.name

@@ -46,6 +46,7 @@ from gacgn.nets.grasp_network import (
     widths_for_range,
 )
 from gacgn.nets.pointnet2 import farthest_point_indices
+from gacgn.nets.runtime import make_encoder
 from gacgn.nets.weights import ModelInfo, load_network, sha256_of
 from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene
 
@@ -79,13 +80,17 @@ class Prediction:
     heads: dict
 
 
+DESCRIPTION = "Gripper-Aware GraspNet: learned grasps with the width and finger depth each needs"
+
+
 @dataclass
 class LearnedGraspGenerator:
     """GACGN network backend. Thresholds are on sigmoid outputs in [0, 1]."""
 
     weights: pathlib.Path
     name: str = "gacgn"
-    description: str = "Gripper-Aware GraspNet: learned grasps with the width and finger depth each needs"
+    description: str = field(default="", init=False)
+    """DESCRIPTION and where the encoder runs."""
     target_contacts: int = 768
     approach_threshold: float = 0.3
     """Approach bins with at least this probability become candidates (the best bin always does)."""
@@ -112,6 +117,9 @@ class LearnedGraspGenerator:
     width_margin: float = PlanOptions().width_margin
     """Metres kept free below the gripper's max_width (the planner's width filter margin)."""
     device: str = "cpu"
+    runtime: str = "auto"
+    """Where the network's encoder runs (gacgn.nets.runtime.RUNTIMES): eager, compiled by AOTInductor (cached per
+    weights, torch version and CPU), or auto: compiled where a C++ compiler is found, else eager."""
     models: tuple[ModelInfo, ...] = field(default=())
     _model: GACGN | None = field(default=None, repr=False)
 
@@ -119,6 +127,8 @@ class LearnedGraspGenerator:
         self.weights = pathlib.Path(self.weights)
         self._model = load_network(self.weights, self.device, fuse=True)
         digest = sha256_of(self.weights)
+        self._encoder = make_encoder(self._model, self.runtime if self.device == "cpu" else "eager", digest)
+        self.description = f"{DESCRIPTION} (encoder: {self._encoder.name})"
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     @property
@@ -203,7 +213,7 @@ class LearnedGraspGenerator:
         model, sel = self._model, net_input.on_target
         with torch.inference_mode():
             x = torch.from_numpy(net_input.xyz)[None].to(self.device)
-            contacts_t, feat = model.encode(x, net_input.grouping.to(self.device))
+            contacts_t, feat = self._encoder.encode(x, net_input.grouping.to(self.device))
             one = model.stage_one(feat)
             select = torch.from_numpy(sel)[None].to(self.device)
             baseline_t = F.normalize(one[0, sel, 1:4], dim=1)[None]

@@ -24,7 +24,7 @@ import torch
 from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
-from gacgn.nets.occupancy_runtime import make_decoder
+from gacgn.nets.runtime import make_decoder
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
 
@@ -193,7 +193,7 @@ class OccupancyCollisionChecker:
     """Also reject poses with observed points inside the gripper's boxes (the pointcloud checker's test):
     the network's 1.4 cm planes blur thin visible geometry that the points show exactly."""
     runtime: str = "auto"
-    """Where the decoder runs (gacgn.nets.occupancy_runtime.RUNTIMES): "eager" torch, "compiled" by AOTInductor
+    """Where the decoder runs (gacgn.nets.runtime.RUNTIMES): "eager" torch, "compiled" by AOTInductor
     (cached per weights, torch version and CPU), or "auto": compiled where a C++ compiler is found, else eager."""
     name: str = "occupancy"
     description: str = field(default="", init=False)

@@ -86,7 +86,7 @@ def test_train_cli_takes_the_architecture_of_saved_weights(trained, tmp_path):
 
 def test_learned_backend_plans_on_the_target(trained):
     _, out, _, _ = trained
-    generator = LearnedGraspGenerator(out / "weights.pt")
+    generator = LearnedGraspGenerator(out / "weights.pt", runtime="eager")
     sc = synthetic.table_scene(seed=0, resolution=(120, 90))
     scene = Scene.create(sc.points_world, sc.mask(0), sc.T_world_camera[:3, 3])
     cands = generator.generate(scene, PRESETS["panda"], np.random.default_rng(0))
@@ -136,7 +136,7 @@ def test_train_cli_regressed_width_run_started_from_another(trained, tmp_path):
 
 def test_learned_backend_asks_whether_the_width_fits_the_gripper(trained):
     _, out, _, _ = trained
-    generator = LearnedGraspGenerator(out / "weights.pt")
+    generator = LearnedGraspGenerator(out / "weights.pt", runtime="eager")
     edges = generator.config.width_edges
     logits = np.full((1, 2, len(edges) - 1), -30.0)
     logits[0, 0, 3], logits[0, 0, 12] = np.log(0.6), np.log(0.4)  # 3-4 cm (60 %) or 13-15 cm

@@ -1,0 +1,264 @@
+"""Where the networks run: torch eager, or compiled ahead of time by torch's AOTInductor.
+
+Both networks spend their CPU time in many small operators over large tensors, bound by memory traffic and
+per-operator overhead rather than arithmetic; a compiler fuses them into few loops. Two parts are compiled:
+
+- The grasp network's encoder (gacgn.nets.grasp_network.GACGN.encode: the set abstractions, the global
+  abstraction and the feature propagation on precomputed sampling and grouping indices). Its input shapes are
+  fixed by the network's config (num_points, centres, neighbours; batch 1, as the backend calls it), so it is
+  exported with static shapes; another shape runs eager.
+- The occupancy decoder (gacgn.nets.occupancy_network.ConvOccupancyNetwork.decode), rewritten exactly as
+  `ProjectedDecoder`: the per-block projections fc_z of the sampled plane features are linear, and bilinear
+  sampling is linear in the plane features, so the projections are applied once per scene to the plane table,
+  (3 R R, C) -> (3 R R, h x blocks) (`project_planes`), instead of to every query point; the lookup is a gather
+  of the four neighbouring cells per plane and a bilinear blend, which the compiler fuses with the layers after
+  it. Exported with the query count dynamic.
+
+`compiled_package` exports a module with torch.export and compiles it with AOTInductor into a package cached
+under cache_dir(), keyed by the weights' sha256, the torch version and the CPU's vector instructions; a later
+start loads it in milliseconds. Compiling needs a C++ compiler (the container image has none); `auto` compiles
+where it can and otherwise runs eager, saying why. Outputs agree with eager within 1e-5 (tests/nets/test_runtime.py);
+`python bench/bench_runtime.py` times eager, compiled and (the decoder) ONNX Runtime side by side.
+
+Shapes: plane table (3 R R, C) float32 of one scene (B = 1); queries (Q, 3) float32 in the occupancy network's
+normalised frame; occupancy probabilities (Q,) float32. Encoder: xyz (1, N, 3) float32 in the viewing frame,
+metres; Grouping indices int64; contacts (1, M, 3) and features (1, M, F).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pathlib
+import tempfile
+from collections.abc import Callable
+from typing import Protocol, TypeVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from gacgn.nets.grasp_network import GACGN, Grouping
+from gacgn.nets.occupancy_network import PLANES, ConvOccupancyNetwork
+
+RUNTIMES = ("auto", "eager", "compiled")
+"""What `--runtime` takes: auto = compiled where a C++ compiler is found, else eager."""
+
+log = logging.getLogger(__name__)
+
+
+class Decoder(Protocol):
+    """A scene's plane table -> prepared state once per scene; then the occupancy of query points."""
+
+    name: str
+
+    def prepare(self, planes: torch.Tensor) -> torch.Tensor:
+        """planes: the (3 R R, C) table of ConvOccupancyNetwork.encode for one scene."""
+
+    def occupancy(self, prepared: torch.Tensor, queries: np.ndarray) -> np.ndarray:
+        """queries (Q, 3) float32 normalised -> (Q,) float32 occupancy probabilities."""
+
+
+class EagerDecoder:
+    """ConvOccupancyNetwork.decode under torch eager, inference mode."""
+
+    name = "eager"
+
+    def __init__(self, model: ConvOccupancyNetwork) -> None:
+        self.model = model
+
+    def prepare(self, planes: torch.Tensor) -> torch.Tensor:
+        return planes
+
+    def occupancy(self, prepared: torch.Tensor, queries: np.ndarray) -> np.ndarray:
+        if len(queries) == 0:
+            return np.zeros(0, np.float32)
+        with torch.inference_mode():
+            return torch.sigmoid(self.model.decode(prepared, torch.from_numpy(queries)[None]))[0].numpy()
+
+
+class ProjectedDecoder(nn.Module):
+    """The decoder on a projected plane table (module docstring), in operators a compiler fuses.
+
+    forward(table (3 R R, h x blocks) from project_planes, queries (Q, 3)) -> occupancy probabilities (Q,), equal to
+    the sigmoid of ConvOccupancyNetwork.decode on the unprojected table up to float rounding."""
+
+    def __init__(self, model: ConvOccupancyNetwork) -> None:
+        super().__init__()
+        self.resolution = model.config.resolution
+        self.hidden = model.config.hidden
+        self.fc_p, self.dec, self.fc_out = model.fc_p, model.dec, model.fc_out
+        self.register_buffer("z_bias", torch.cat([fc.bias for fc in model.fc_z]).detach().clone())
+
+    def forward(self, table: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        R, h = self.resolution, self.hidden
+        u = (((queries + 1.0) * R - 1.0) * 0.5).clamp(0.0, R - 1.0)  # continuous pixel coordinates, as bilinear_lookup
+        i0 = u.floor().clamp(max=R - 2)
+        f = u - i0
+        i0 = i0.long()
+        z = self.z_bias
+        for k, (a, b) in enumerate(PLANES):
+            base = k * R * R + i0[:, a] * R + i0[:, b]
+            fa, fb = f[:, a:a + 1], f[:, b:b + 1]
+            c00, c01, c10, c11 = table[base], table[base + 1], table[base + R], table[base + R + 1]
+            near = c00 + (c01 - c00) * fb
+            far = c10 + (c11 - c10) * fb
+            z = z + near + (far - near) * fa
+        x = self.fc_p(queries)
+        for k, block in enumerate(self.dec):
+            x = block(x + z[:, k * h:(k + 1) * h])
+        return torch.sigmoid(self.fc_out(torch.relu(x))[:, 0])
+
+
+def project_planes(model: ConvOccupancyNetwork, planes: torch.Tensor) -> torch.Tensor:
+    """(3 R R, C) plane table -> (3 R R, h x blocks): every decoder block's fc_z weight applied to every cell (its
+    bias is added once per query by ProjectedDecoder)."""
+    weight = torch.cat([fc.weight for fc in model.fc_z])  # (h x blocks, C)
+    with torch.inference_mode():
+        return (planes @ weight.T).contiguous()
+
+
+def cache_dir() -> pathlib.Path:
+    """Where compiled packages are kept: $GACGN_CACHE_DIR, else ~/.cache/gacgn."""
+    return pathlib.Path(os.environ.get("GACGN_CACHE_DIR") or pathlib.Path.home() / ".cache" / "gacgn")
+
+
+def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | None, stem: str,
+                     folder: pathlib.Path | None = None) -> tuple[Callable, pathlib.Path]:
+    """(the loaded package, its path) of `module` exported on `example` and compiled by AOTInductor for this CPU,
+    compiled only when folder (default cache_dir()) has no package of this stem, torch version and CPU capability.
+    stem: what the package is and the weights it holds (their sha256). Raises whatever the export or the compiler
+    raises (no C++ compiler, say); a failed compile leaves nothing in folder."""
+    folder = pathlib.Path(folder) if folder is not None else cache_dir()
+    path = folder / f"{stem}_torch{torch.__version__}_{torch.backends.cpu.get_cpu_capability()}.pt2"
+    if not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        with torch.inference_mode():
+            program = torch.export.export(module, example, dynamic_shapes=dynamic_shapes)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".", suffix=".tmp.pt2")  # compiled aside, renamed whole: starts may race
+        os.close(fd)
+        try:
+            torch._inductor.aoti_compile_and_package(program, package_path=tmp)
+            os.replace(tmp, path)
+        finally:
+            pathlib.Path(tmp).unlink(missing_ok=True)
+    return torch._inductor.aoti_load_package(str(path)), path
+
+
+class CompiledDecoder:
+    """ProjectedDecoder compiled by AOTInductor (module docstring); queries of fewer than 2 points run the same module
+    eagerly (the export's dynamic dimension starts at 2)."""
+
+    name = "compiled"
+
+    def __init__(self, model: ConvOccupancyNetwork, weights_sha256: str, folder: pathlib.Path | None = None) -> None:
+        self.model = model
+        self.module = ProjectedDecoder(model).eval()
+        R, width = model.config.resolution, model.config.hidden * len(model.fc_z)
+        example = (torch.zeros(3 * R * R, width), torch.zeros(16, 3))
+        queries = torch.export.Dim("queries", min=2)
+        self.compiled, self.path = compiled_package(self.module, example, ({}, {0: queries}),
+                                                    f"occupancy_decoder_{weights_sha256[:16]}", folder)
+
+    def prepare(self, planes: torch.Tensor) -> torch.Tensor:
+        return project_planes(self.model, planes)
+
+    def occupancy(self, prepared: torch.Tensor, queries: np.ndarray) -> np.ndarray:
+        if len(queries) == 0:
+            return np.zeros(0, np.float32)
+        q = torch.from_numpy(np.ascontiguousarray(queries, np.float32))
+        with torch.inference_mode():
+            out = self.compiled(prepared, q) if len(q) >= 2 else self.module(prepared, q)
+        return out.numpy()
+
+
+class Encoder(Protocol):
+    """The grasp network's encoder: xyz (1, N, 3), Grouping -> contacts (1, M, 3), features (1, M, F)."""
+
+    name: str
+
+    def encode(self, xyz: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+class EagerEncoder:
+    """GACGN.encode under torch eager."""
+
+    name = "eager"
+
+    def __init__(self, model: GACGN) -> None:
+        self.model = model
+
+    def encode(self, xyz: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.encode(xyz, grouping)
+
+
+class _EncoderModule(nn.Module):
+    """GACGN.encode with the grouping's tensors as separate inputs (what torch.export takes)."""
+
+    def __init__(self, model: GACGN) -> None:
+        super().__init__()
+        self.model = model
+        self.levels = len(model.config.centres)
+
+    def forward(self, xyz: torch.Tensor, *indices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.encode(xyz, Grouping(list(indices[:self.levels]), list(indices[self.levels:])))
+
+
+class CompiledEncoder:
+    """GACGN.encode compiled by AOTInductor for batch 1 and the shapes of the network's config (module docstring);
+    any other shape runs eager."""
+
+    name = "compiled"
+
+    def __init__(self, model: GACGN, weights_sha256: str, folder: pathlib.Path | None = None) -> None:
+        self.model = model
+        cfg = model.config
+        example = (torch.zeros(1, cfg.num_points, 3), *(torch.zeros(1, m, dtype=torch.int64) for m in cfg.centres),
+                   *(torch.zeros(1, m, k, dtype=torch.int64) for m, k in zip(cfg.centres, cfg.neighbours, strict=True)))
+        self.shapes = [(tuple(t.shape), t.dtype) for t in example]
+        self.compiled, self.path = compiled_package(_EncoderModule(model).eval(), example, None,
+                                                    f"grasp_encoder_{weights_sha256[:16]}", folder)
+
+    def encode(self, xyz: torch.Tensor, grouping: Grouping) -> tuple[torch.Tensor, torch.Tensor]:
+        inputs = (xyz, *grouping.centres, *grouping.groups)
+        if [(tuple(t.shape), t.dtype) for t in inputs] != self.shapes or xyz.device.type != "cpu":
+            return self.model.encode(xyz, grouping)
+        contacts, features = self.compiled(*inputs)
+        return contacts, features
+
+
+T = TypeVar("T")
+
+
+def _compiled_or_eager(runtime: str, compiled: Callable[[], T], eager: Callable[[], T], what: str) -> T:
+    """compiled() under "compiled" (a failure a RuntimeError naming `what`) and "auto" (a failure logged, then eager());
+    eager() under "eager"; ValueError for another runtime."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if runtime == "eager":
+        return eager()
+    try:
+        return compiled()
+    except Exception as e:  # noqa: BLE001 - any compiler or export failure: say it, and run eager under auto
+        if runtime == "compiled":
+            raise RuntimeError(f"runtime 'compiled': could not compile the {what} ({type(e).__name__}: {e})") from e
+        log.warning("the %s runs eager: compiling it failed (%s: %s)", what, type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+        return eager()
+
+
+def make_decoder(model: ConvOccupancyNetwork, runtime: str = "auto", weights_sha256: str = "",
+                 folder: pathlib.Path | None = None) -> Decoder:
+    """The occupancy decoder of `model` under `runtime` (RUNTIMES). weights_sha256 keys the compiled package (the
+    weights are compiled into it); folder: where packages are cached (default cache_dir())."""
+    if runtime != "eager" and not weights_sha256:
+        raise ValueError("a compiled occupancy decoder needs the weights' sha256 to key its cached package")
+    return _compiled_or_eager(runtime, lambda: CompiledDecoder(model, weights_sha256, folder), lambda: EagerDecoder(model),
+                              "occupancy decoder")
+
+
+def make_encoder(model: GACGN, runtime: str = "auto", weights_sha256: str = "", folder: pathlib.Path | None = None) -> Encoder:
+    """The grasp network's encoder under `runtime` (RUNTIMES), as make_decoder."""
+    if runtime != "eager" and not weights_sha256:
+        raise ValueError("a compiled grasp encoder needs the weights' sha256 to key its cached package")
+    return _compiled_or_eager(runtime, lambda: CompiledEncoder(model, weights_sha256, folder), lambda: EagerEncoder(model),
+                              "grasp encoder")

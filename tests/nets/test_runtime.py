@@ -1,0 +1,101 @@
+"""The networks' runtimes (gacgn.nets.runtime): the projected and the compiled occupancy decoder give the eager
+decoder's occupancies, and the compiled grasp encoder the eager encoder's features, on the bundled weights; a
+compiled package is cached and reused, and a failed compile is an error when asked for and a logged fall back to
+eager under auto."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from gacgn.nets.runtime import CompiledDecoder, EagerDecoder, ProjectedDecoder, make_decoder, project_planes
+from gacgn.nets.weights import bundled_weights, load_occupancy_network, sha256_of
+from gacgn.planning.backends import OCCUPANCY_WEIGHTS
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    path = bundled_weights(OCCUPANCY_WEIGHTS)
+    model, _ = load_occupancy_network(path)
+    rng = np.random.default_rng(0)
+    with torch.inference_mode():
+        planes = model.encode(torch.from_numpy(rng.uniform(-0.8, 0.8, (1, 4000, 3)).astype(np.float32)))
+    queries = rng.uniform(-1.1, 1.1, (5000, 3)).astype(np.float32)  # some outside the cube: the border clamp
+    return model, sha256_of(path), planes, queries
+
+
+@pytest.fixture(scope="module")
+def compiled(bundled):
+    model, sha, _, _ = bundled
+    return CompiledDecoder(model, sha)  # the cache the server and the rest of the suite use: compiled once per machine
+
+
+def test_the_projected_decoder_is_the_eager_decoder(bundled):
+    model, _, planes, queries = bundled
+    eager = EagerDecoder(model)
+    expected = eager.occupancy(eager.prepare(planes), queries)
+    with torch.inference_mode():
+        projected = ProjectedDecoder(model).eval()(project_planes(model, planes), torch.from_numpy(queries)).numpy()
+    np.testing.assert_allclose(projected, expected, atol=1e-5)
+
+
+def test_the_compiled_decoder_is_the_eager_decoder_for_any_number_of_queries(bundled, compiled):
+    model, _, planes, queries = bundled
+    eager = EagerDecoder(model)
+    prepared = compiled.prepare(planes)
+    for n in (0, 1, 2, 37, len(queries)):
+        expected = eager.occupancy(eager.prepare(planes), queries[:n])
+        got = compiled.occupancy(prepared, queries[:n])
+        assert got.shape == (n,) and got.dtype == np.float32
+        np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+def test_a_compiled_package_is_reused_and_a_failed_compile_is_reported(bundled, compiled, monkeypatch, caplog, tmp_path):
+    model, sha, planes, queries = bundled
+    def refuse(*args, **kwargs):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", refuse)
+    again = make_decoder(model, "compiled", sha, compiled.path.parent)  # the cached package: nothing to compile
+    assert again.name == "compiled" and again.path == compiled.path
+    np.testing.assert_allclose(again.occupancy(again.prepare(planes), queries[:50]),
+                               compiled.occupancy(compiled.prepare(planes), queries[:50]))
+    folder = tmp_path / "cache"  # nothing compiled here
+    with pytest.raises(RuntimeError, match="could not compile the occupancy decoder.*no C.. compiler"):
+        make_decoder(model, "compiled", sha, folder)
+    with caplog.at_level(logging.WARNING, logger="gacgn.nets.runtime"):
+        fallback = make_decoder(model, "auto", sha, folder)
+    assert fallback.name == "eager" and "no C++ compiler" in caplog.text
+    assert not list(folder.glob("*"))  # the failed compile left nothing behind
+    with pytest.raises(ValueError, match="'fast'"):
+        make_decoder(model, "fast", sha)
+
+
+def test_the_compiled_grasp_encoder_is_the_eager_encoder(monkeypatch):
+    """On a real input of the bundled model (the learned backend's prepare on a synthetic scene); another shape (two
+    scenes in one batch) runs eager."""
+    from gacgn.data import synthetic
+    from gacgn.nets.runtime import CompiledEncoder, EagerEncoder, make_encoder
+    from gacgn.planning.learned import LearnedGraspGenerator
+    from gacgn.planning.planner import Scene
+
+    generator = LearnedGraspGenerator(bundled_weights("gacgn_grasp"), runtime="eager")
+    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
+    net_input = generator.prepare(Scene(sc.points_world, sc.T_world_camera[:3, 3], sc.mask(0)), np.random.default_rng(0))
+    model = generator._model
+    compiled = make_encoder(model, "compiled", sha256_of(bundled_weights("gacgn_grasp")))
+    assert isinstance(compiled, CompiledEncoder)
+    xyz = torch.from_numpy(net_input.xyz)[None]
+    with torch.inference_mode():
+        expected = EagerEncoder(model).encode(xyz, net_input.grouping)
+        got = compiled.encode(xyz, net_input.grouping)
+        for e, g in zip(expected, got, strict=True):
+            assert e.shape == g.shape
+            np.testing.assert_allclose(g.numpy(), e.numpy(), atol=1e-4)
+        two = type(net_input.grouping)([torch.cat([c, c]) for c in net_input.grouping.centres],
+                                       [torch.cat([g, g]) for g in net_input.grouping.groups])
+        batch = compiled.encode(torch.cat([xyz, xyz]), two)  # not the compiled shape: eager, the same features twice
+        np.testing.assert_allclose(batch[1][1].numpy(), expected[1][0].numpy(), atol=1e-4)
