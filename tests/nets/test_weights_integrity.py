@@ -46,12 +46,12 @@ def test_tampered_but_loadable_weights_are_refused(weights_copy):
     with pytest.raises(ModelIntegrityError, match="gacgn_grasp.pt"):
         default_registry(weights_dir=weights_copy)
     pin_checksum(path)  # the owner of the folder re-pins what they meant to change
-    assert "gacgn" in default_registry(weights_dir=weights_copy).backends
+    assert "gacgn" in default_registry(weights_dir=weights_copy, runtime="eager").backends
 
 
 def test_a_folder_without_pins_is_served_as_given(weights_copy):
     (weights_copy / CHECKSUMS).unlink()
-    assert "gacgn" in default_registry(weights_dir=weights_copy).backends
+    assert "gacgn" in default_registry(weights_dir=weights_copy, runtime="eager").backends
 
 
 def test_missing_models_refuse_to_start_unless_fallback_is_allowed(weights_copy, tmp_path):

@@ -18,7 +18,7 @@ def test_occupancy_training_and_checker(trained, tmp_path):
     assert summary["steps"] == 2 and 0.0 <= summary["val"]["iou"] <= 1.0 and "iou_occluded" in summary["val"]
     blob = torch.load(tmp_path / "weights.pt", weights_only=True)
     assert 0.0 < blob["threshold"] < 1.0
-    checker = OccupancyCollisionChecker(tmp_path / "weights.pt")
+    checker = OccupancyCollisionChecker(tmp_path / "weights.pt", runtime="eager")
     sc = synthetic.table_scene(seed=0, resolution=(120, 90))
     model = checker.encode(sc.points_world, sc.T_world_camera[:3, 3])
     poses = np.repeat(np.eye(4)[None], 3, axis=0)
