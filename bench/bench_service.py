@@ -100,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     T_target = planar_move(sc.meshes[0].centroid, *(float(v) for v in args.move.split(",")))
     points_world = (points_camera.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]).astype(np.float32)
 
+    t_start = time.perf_counter()
     proc, port = start_server(backends[0].removesuffix("+reach"))
+    cold = {"start_to_serving_s": time.perf_counter() - t_start}  # process start, model loads, compiled packages, warm-up
     target = f"127.0.0.1:{port}"
     results: dict[str, dict] = {}
     try:
@@ -126,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
                 )
 
             with GraspPlannerClient(target, timeout=300) as client:
+                if "first_call_ms" not in cold:  # the server's first call after SERVING, before any other
+                    t0 = time.perf_counter()
+                    over_grpc(client)
+                    cold["first_call_ms"] = 1e3 * (time.perf_counter() - t0)
                 for _ in range(3):
                     in_process(), over_grpc(client)
                 t_inproc, t_grpc, server_side = [], [], []
@@ -192,12 +198,15 @@ def main(argv: list[str] | None = None) -> int:
         "repeats": args.repeats,
         "move": args.move,
         "backends": results,
+        "cold_start": cold,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
     }
     print(
         f"ProposeGrasps, {args.points} points, gripper={args.gripper}, move {args.move} (dx, dy m, yaw deg), "
         f"{args.repeats} calls per path and backend"
     )
+    print(f"cold start ({backends[0]} the default backend): process start to SERVING {cold['start_to_serving_s']:.1f} s "
+          f"(model loads, compiled packages, the warm-up request), first call {cold['first_call_ms']:.0f} ms")
     print(f"{'backend':12s}{'path':18s}{'p50 ms':>9s}{'p95 ms':>9s}{'mean ms':>9s}")
     for backend, r in results.items():
         for name, key in (("in-process", "in_process"), ("gRPC (loopback)", "grpc")):
