@@ -37,9 +37,10 @@ from gacgn.planning.robots import make_robot
 from gacgn_server.launch import serve_until_ready
 
 
-def start_server(backend: str) -> tuple[subprocess.Popen, int]:
-    """`gacgn-server` on a free loopback port with `backend` as its default; returns it once SERVING."""
-    proc, target = serve_until_ready("--backend", backend, "--workers", "4", timeout=120)
+def start_server(backend: str | None) -> tuple[subprocess.Popen, int]:
+    """`gacgn-server` on a free loopback port with `backend` as its default (None: the server's); returns it once
+    SERVING (allowing 10 minutes: a first start compiles the networks)."""
+    proc, target = serve_until_ready(*(("--backend", backend) if backend else ()), "--workers", "4", timeout=600)
     return proc, int(target.rsplit(":", 1)[1])
 
 
@@ -90,22 +91,23 @@ def main(argv: list[str] | None = None) -> int:
     mask = sc.mask(0)[keep]
     T_world_camera = sc.T_world_camera
 
-    registry = default_registry()
-    backends = [b for b in args.backend.split(",") if b] or sorted(registry.backends, key=lambda b: b != registry.default_backend)
-    if not args.backend and "gacgn" in registry.backends:
-        backends.insert(backends.index("gacgn") + 1, "gacgn+reach")
-    checker = registry.checker("")
     gripper = PRESETS[args.gripper]
     options = PlanOptions(max_grasps=20, seed=0)
     T_target = planar_move(sc.meshes[0].centroid, *(float(v) for v in args.move.split(",")))
     points_world = (points_camera.astype(np.float64) @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]).astype(np.float32)
 
-    t_start = time.perf_counter()
-    proc, port = start_server(backends[0].removesuffix("+reach"))
+    asked = [b for b in args.backend.split(",") if b]
+    t_start = time.perf_counter()  # the server first, so that its start pays what a fresh machine's does (compiles)
+    proc, port = start_server(asked[0].removesuffix("+reach") if asked else None)
     cold = {"start_to_serving_s": time.perf_counter() - t_start}  # process start, model loads, compiled packages, warm-up
     target = f"127.0.0.1:{port}"
     results: dict[str, dict] = {}
     try:
+        registry = default_registry()
+        backends = asked or sorted(registry.backends, key=lambda b: b != registry.default_backend)
+        if not args.backend and "gacgn" in registry.backends:
+            backends.insert(backends.index("gacgn") + 1, "gacgn+reach")
+        checker = registry.checker("")
         for backend in backends:
             name, reach = backend.removesuffix("+reach"), backend.endswith("+reach")
             generator = registry.backend(name)
@@ -205,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         f"ProposeGrasps, {args.points} points, gripper={args.gripper}, move {args.move} (dx, dy m, yaw deg), "
         f"{args.repeats} calls per path and backend"
     )
-    print(f"cold start ({backends[0]} the default backend): process start to SERVING {cold['start_to_serving_s']:.1f} s "
+    print(f"cold start ({backends[0]} the default backend, runtime {os.environ.get('GACGN_RUNTIME', 'auto')}): process start to SERVING {cold['start_to_serving_s']:.1f} s "
           f"(model loads, compiled packages, the warm-up request), first call {cold['first_call_ms']:.0f} ms")
     print(f"{'backend':12s}{'path':18s}{'p50 ms':>9s}{'p95 ms':>9s}{'mean ms':>9s}")
     for backend, r in results.items():
