@@ -68,7 +68,7 @@ def gripper_links(g: GripperSpec, parent: str, mount_rpy: tuple[float, float, fl
 
 def gripper_urdf(gripper: GripperSpec) -> str:
     """The generated hand alone (a floating body whose base is the gripper base frame), for ground-truth checks."""
-    links = gripper_links(gripper, "mount", (0.0, 0.0, 0.0))
+    links = gripper_links(gripper, "mount")
     return '<robot name="gripper"><link name="mount"><inertial><mass value="0.01"/><inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>' + links + "</robot>\n"
 
 
