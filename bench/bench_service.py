@@ -1,6 +1,7 @@
 """ProposeGrasps latency over gRPC vs in-process, and throughput with concurrent clients.
 
-Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend gacgn,gacgn+reach,geometric] [--move DX,DY,YAW] [--out FILE]
+Usage: python bench/bench_service.py [--points 20000] [--repeats 30] [--backend gacgn,gacgn+reach,geometric] [--move DX,DY,YAW]
+       [--processes N] [--out FILE]
 
 Starts `gacgn-server` on loopback in its own process, then, interleaving the two
 so that machine noise hits both alike, times the same request (same scene,
@@ -34,13 +35,16 @@ from gacgn.data import synthetic
 from gacgn.planning.backends import default_registry
 from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
 from gacgn.planning.robots import make_robot
+from gacgn_server.config import ServerConfig
 from gacgn_server.launch import serve_until_ready
 
 
-def start_server(backend: str | None) -> tuple[subprocess.Popen, int]:
-    """`gacgn-server` on a free loopback port with `backend` as its default (None: the server's); returns it once
-    SERVING (allowing 10 minutes: a first start compiles the networks)."""
-    proc, target = serve_until_ready(*(("--backend", backend) if backend else ()), "--workers", "4", timeout=600)
+def start_server(backend: str | None, processes: int | None = None) -> tuple[subprocess.Popen, int]:
+    """`gacgn-server` on a free loopback port with `backend` as its default (None: the server's) and `processes`
+    planner processes (None: the server's default); returns it once SERVING (allowing 10 minutes: a first start
+    compiles the networks)."""
+    flags = (*(("--backend", backend) if backend else ()), *(("--processes", str(processes)) if processes else ()))
+    proc, target = serve_until_ready(*flags, "--workers", "4", timeout=600)
     return proc, int(target.rsplit(":", 1)[1])
 
 
@@ -50,10 +54,18 @@ ROBOT_BASE[:3, 3] = (-0.45, 0.0, 0.0)
 
 
 def rss_mb(pid: int) -> float:
-    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
+    """Resident memory (MB) of process `pid` and all its descendants (the server's worker processes)."""
+    total = 0.0
+    try:
+        for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                total += int(line.split()[1]) / 1024.0
+        for task in pathlib.Path(f"/proc/{pid}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                total += rss_mb(int(child))
+    except (FileNotFoundError, ProcessLookupError):  # exited meanwhile
+        pass
+    return total
 
 
 def percentiles(samples: list[float]) -> dict[str, float]:
@@ -79,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         "--backend", default="", help="backends, comma-separated, timed side by side (default: every one the server has)"
     )
     parser.add_argument("--gripper", default="panda")
+    parser.add_argument("--processes", type=int, default=None, help="the server's planner processes (default: its own default)")
     parser.add_argument(
         "--move", default="-0.15,-0.15,30", help="T_target: the target's planar move DX,DY (m) and yaw (deg) about its centre"
     )
@@ -98,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
     asked = [b for b in args.backend.split(",") if b]
     t_start = time.perf_counter()  # the server first, so that its start pays what a fresh machine's does (compiles)
-    proc, port = start_server(asked[0].removesuffix("+reach") if asked else None)
+    proc, port = start_server(asked[0].removesuffix("+reach") if asked else None, args.processes)
     cold = {"start_to_serving_s": time.perf_counter() - t_start}  # process start, model loads, compiled packages, warm-up
     target = f"127.0.0.1:{port}"
     results: dict[str, dict] = {}
@@ -201,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         "move": args.move,
         "backends": results,
         "cold_start": cold,
+        "server_processes": args.processes or ServerConfig.processes,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
     }
     print(
@@ -214,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, key in (("in-process", "in_process"), ("gRPC (loopback)", "grpc")):
             t = r[key]
             print(f"{backend:12s}{name:18s}{t['p50_ms']:9.1f}{t['p95_ms']:9.1f}{t['mean_ms']:9.1f}")
+    print(f"throughput: the server with {result['server_processes']} planner process(es) (--processes)")
     print(f"{'backend':12s}{'gRPC overhead':>15s}{'transport':>16s}{'1 client':>12s}{f'{args.concurrency} clients':>12s}{'peak RSS':>10s}")
     for backend, r in results.items():
         rps = list(r["throughput_rps"].values())

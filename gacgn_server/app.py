@@ -12,19 +12,19 @@ from concurrent import futures
 from dataclasses import dataclass
 
 import grpc
-import numpy as np
+import torch
 from gacgn_client.pb import grasp_planner_pb2 as pb
 from gacgn_client.pb import grasp_planner_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from gacgn.core.errors import InvalidInput
-from gacgn.core.grippers import PRESETS
 from gacgn.nets.weights import ModelIntegrityError
 from gacgn.planning.backends import MissingModel, Registry, default_registry
-from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
+from gacgn_server.calls import LocalRunner, Runner
 from gacgn_server.config import ServerConfig, parse_args
 from gacgn_server.servicer import GraspPlannerServicer
+from gacgn_server.workers import WorkerPool, WorkerStartFailed, available_cores
 
 log = logging.getLogger("gacgn.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["GraspPlannerService"].full_name
@@ -45,22 +45,34 @@ class RunningServer:
             self.health.set(name, status)
 
     def stop(self, grace_s: float) -> threading.Event:
-        """Report NOT_SERVING, refuse new calls and let in-flight ones finish within grace_s."""
+        """Report NOT_SERVING, refuse new calls and let in-flight ones finish within grace_s; then the planner's
+        worker processes (if any) exit."""
         self.health.enter_graceful_shutdown()
-        return self.server.stop(grace_s)
+        done = self.server.stop(grace_s)
+        closed = threading.Event()
+
+        def close_runner() -> None:
+            done.wait()
+            self.servicer.runner.close()
+            closed.set()
+
+        threading.Thread(target=close_runner, name="gacgn-stop", daemon=True).start()
+        return closed
 
 
-def warm_up(registry: Registry) -> None:
-    """Run one small request through every backend and checker so the first real call is not the slow one."""
-    rng = np.random.default_rng(0)
-    points = np.concatenate(
-        [rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.0], (2000, 3)), rng.uniform([-0.02, -0.02, 0.0], [0.02, 0.02, 0.05], (500, 3))]
-    ).astype(np.float32)
-    mask = np.arange(len(points)) >= 2000
-    scene = Scene.create(points, mask, np.array([0.3, 0.0, 0.5]))
-    for generator in registry.backends.values():
-        for checker in registry.checkers.values():
-            plan_grasps(scene, np.eye(4), PRESETS["panda"], generator, checker, PlanOptions(max_grasps=4))
+def make_runner(config: ServerConfig, registry: Registry | None = None) -> Runner:
+    """Where the server runs its planner calls: with config.processes 1, in its own process (registry, default:
+    default_registry from the config), its torch threads set to config.threads (0: the cores); else a
+    gacgn_server.workers.WorkerPool of that many processes, each loading the registry the config names."""
+    if config.processes > 1:
+        if registry is not None:
+            raise ValueError("a registry given to the server runs in its own process: use processes=1 with it")
+        return WorkerPool(config, config.processes, config.threads)
+    if registry is None:
+        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
+                                    runtime=config.runtime)
+    torch.set_num_threads(config.threads or available_cores())
+    return LocalRunner(registry)
 
 
 def server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
@@ -89,14 +101,21 @@ def is_loopback(host: str) -> bool:
 def create_server(config: ServerConfig, registry: Registry | None = None, ready: bool = True) -> RunningServer:
     """Build and start a server on config.host:config.port.
 
-    registry: backends and checkers (default: default_registry(config.backend, config.collision_checker)).
+    registry: backends and checkers (default: default_registry(config.backend, config.collision_checker)); only
+    with config.processes 1 (make_runner).
     ready: warm up (when config.warmup) and report SERVING before returning; with False the
     caller does that via `mark_ready`.
     """
-    if registry is None:
-        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
-                                    runtime=config.runtime)
-    servicer = GraspPlannerServicer(registry, config)
+    runner = make_runner(config, registry)
+    try:
+        return _serve(config, runner, ready)
+    except BaseException:
+        runner.close()
+        raise
+
+
+def _serve(config: ServerConfig, runner: Runner, ready: bool) -> RunningServer:
+    servicer = GraspPlannerServicer(runner, config)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="gacgn-rpc"),
         options=[
@@ -132,7 +151,7 @@ def mark_ready(running: RunningServer, config: ServerConfig) -> None:
     """Warm up when configured, then accept planner calls and report SERVING."""
     if config.warmup:
         t0 = time.perf_counter()
-        warm_up(running.servicer.registry)
+        running.servicer.runner.warm_up()
         log.info("warm-up done in %.0f ms", 1e3 * (time.perf_counter() - t0))
     running.servicer.ready.set()
     running.set_serving(True)
@@ -144,11 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     try:
         running = create_server(config, ready=False)
-    except (MissingModel, ModelIntegrityError, InvalidInput, RuntimeError, ValueError, OSError) as e:
+    except (MissingModel, ModelIntegrityError, InvalidInput, WorkerStartFailed, RuntimeError, ValueError, OSError) as e:
         log.error("not starting: %s", e)
         return 2
-    registry = running.servicer.registry
-    log.info("listening on %s:%d (backend=%s, checker=%s)", config.host, running.port, registry.default_backend, registry.default_checker)
+    info = running.servicer.runner.info
+    log.info("listening on %s:%d (backend=%s, checker=%s, processes=%d)", config.host, running.port, info.default_backend,
+             info.default_checker, config.processes)
     stopped = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

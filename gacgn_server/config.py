@@ -19,6 +19,14 @@ class ServerConfig:
     """TCP port; 0 picks a free one (tests)."""
     workers: int = 4
     """gRPC worker threads (concurrent calls)."""
+    processes: int = 2
+    """Planner processes: N > 1 runs each call in one of N worker processes, each holding its own models (N times
+    the memory), so that concurrent calls use more cores (gacgn_server.workers); 1 runs every call in the server's
+    own process, where concurrent calls share one interpreter lock (on 2 cores, 4 clients then get no more requests
+    per second than one: `python bench/bench_service.py --processes 1`)."""
+    threads: int = 0
+    """Torch intra-op threads, shared by the calls that run at once (with processes > 1 a call gets threads / calls
+    running, at least 1); 0: the cores this process may use."""
     max_message_mb: int = 64
     """Largest request or response message, MiB."""
     max_points: int = 300_000
@@ -94,6 +102,8 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("host", "interface to bind"),
         ("port", "TCP port (0 = any free port)"),
         ("workers", "worker threads"),
+        ("processes", "planner processes (1: calls run in the server's process; N: in N worker processes, N x the memory)"),
+        ("threads", "torch intra-op threads shared by the calls running at once (0 = the cores)"),
         ("max_message_mb", "largest message in MiB"),
         ("max_points", "most points per cloud"),
         ("max_poses", "most poses per CheckCollision"),
@@ -138,4 +148,9 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
 
     if args.runtime not in RUNTIMES:
         parser.error(f"--runtime {args.runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    for name in ("processes", "workers"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} {getattr(args, name)}: must be at least 1")
+    if args.threads < 0:
+        parser.error(f"--threads {args.threads}: must be at least 0 (0 = the cores)")
     return ServerConfig(**vars(args))

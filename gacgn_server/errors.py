@@ -31,6 +31,11 @@ class NotReady(Exception):
     """The server is still loading or warming up (UNAVAILABLE)."""
 
 
+class WorkerLost(Exception):
+    """The worker process running a call died before answering (UNAVAILABLE: the call may be retried; the server
+    starts another worker)."""
+
+
 class Unauthenticated(Exception):
     """A planner call without a bearer token where the server requires one (UNAUTHENTICATED)."""
 
@@ -44,6 +49,7 @@ STATUS_CODES: tuple[tuple[type[Exception], grpc.StatusCode], ...] = (
     (CostExceeded, grpc.StatusCode.RESOURCE_EXHAUSTED),  # before FieldError: it is an InvalidInput too
     (FieldError, grpc.StatusCode.INVALID_ARGUMENT),  # the codec's CodecError and the library's InvalidInput
     (NotReady, grpc.StatusCode.UNAVAILABLE),
+    (WorkerLost, grpc.StatusCode.UNAVAILABLE),
     (Unauthenticated, grpc.StatusCode.UNAUTHENTICATED),
     (PermissionDenied, grpc.StatusCode.PERMISSION_DENIED),
 )
@@ -60,8 +66,8 @@ def status_for(error: Exception, request_id: str) -> grpc.Status | None:
         if isinstance(error, cls):
             if isinstance(error, FieldError):
                 return build_status(code, str(error), error.reason, request_id, error.field)
-            reason = {grpc.StatusCode.UNAVAILABLE: "NOT_READY", grpc.StatusCode.UNAUTHENTICATED: "UNAUTHENTICATED",
-                      grpc.StatusCode.PERMISSION_DENIED: "PERMISSION_DENIED"}[code]
+            reason = {NotReady: "NOT_READY", WorkerLost: "WORKER_LOST", Unauthenticated: "UNAUTHENTICATED",
+                      PermissionDenied: "PERMISSION_DENIED"}[cls]
             return build_status(code, str(error), reason, request_id)
     return None
 

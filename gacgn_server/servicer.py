@@ -20,10 +20,8 @@ from gacgn.core.deadline import Deadline
 from gacgn.core.errors import InvalidInput
 from gacgn.core.gripper_mesh import MAX_FACES, MAX_VERTICES
 from gacgn.core.grippers import PRESETS
-from gacgn.planning.backends import Registry
 from gacgn.planning.occupancy import MAX_QUERY_POINTS_PER_CALL, MAX_QUERY_POINTS_PER_POSE
-from gacgn.planning.planner import plan_many
-from gacgn_server import convert
+from gacgn_server import calls, convert
 from gacgn_server.config import ServerConfig
 from gacgn_server.errors import NotReady, PermissionDenied, Unauthenticated, build_status, status_for
 
@@ -68,10 +66,11 @@ def authorize(context: grpc.ServicerContext, tokens: frozenset[str]) -> None:
 
 
 class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
-    """The gRPC servicer. `ready` is set once models are loaded and warmed up."""
+    """The gRPC servicer: decodes, runs the planner's work on `runner` (the server's process or its workers) and
+    encodes. `ready` is set once models are loaded and warmed up."""
 
-    def __init__(self, registry: Registry, config: ServerConfig) -> None:
-        self.registry = registry
+    def __init__(self, runner: calls.Runner, config: ServerConfig) -> None:
+        self.runner = runner
         self.config = config
         self.ready = threading.Event()
         self.tokens = read_tokens(config.auth_token_file) if config.auth_token_file else frozenset()
@@ -119,15 +118,11 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
         def body(request_id: str) -> pb.ProposeGraspsResponse:
             t0 = time.perf_counter()
             call = convert.decode_propose(request, self.config)
-            generator = self.registry.backend(call.backend, "backend")
-            checks = call.options.check_start or call.options.check_goal
-            checker = self.registry.checker(call.collision_checker, "options.collision_checker") if checks else None
             decode_ms = 1e3 * (time.perf_counter() - t0)
-            many = plan_many(call.points_world, call.camera_position_world, call.targets, call.grippers, generator, checker,
-                             call.options, call.robot, self.deadline(context))
+            done = self.runner.run(calls.propose, call, self.deadline(context))
             t0 = time.perf_counter()
-            response = convert.encode_propose(many, call, generator.name, checker.name if checker else "", request_id,
-                                              {"decode": decode_ms, **many.timings_ms})
+            response = convert.encode_propose(done.many, call, done.backend, done.checker, request_id,
+                                              {"decode": decode_ms, **done.many.timings_ms})
             response.timings.add(stage="encode", milliseconds=1e3 * (time.perf_counter() - t0))
             return response
 
@@ -138,39 +133,21 @@ class GraspPlannerServicer(pb_grpc.GraspPlannerServiceServicer):
             t0 = time.perf_counter()
             deadline = self.deadline(context)
             call = convert.decode_check(request, self.config)
-            checker = self.registry.checker(call.collision_checker, "collision_checker")
-            if hasattr(checker, "check_cost"):
-                checker.check_cost(call.gripper, len(call.T_world_base))
-            t1 = time.perf_counter()
-            deadline.check("encode_scene")
-            model = checker.encode(call.points_world, call.camera_position_world)
-            deadline.check("check")
-            t2 = time.perf_counter()
-            result = model.check(call.T_world_base, call.gripper, call.opening)
-            t3 = time.perf_counter()
-            timings = {"decode": 1e3 * (t1 - t0), "encode_scene": 1e3 * (t2 - t1), "check": 1e3 * (t3 - t2)}
-            return convert.encode_check(result, checker.name, request_id, timings, call.cropped)
+            decode_ms = 1e3 * (time.perf_counter() - t0)
+            done = self.runner.run(calls.check, call, deadline)
+            return convert.encode_check(done.result, done.checker, request_id, {"decode": decode_ms, **done.timings_ms}, call.cropped)
 
         return self._call("CheckCollision", context, body)
 
     def GetServerInfo(self, request: pb.GetServerInfoRequest, context: grpc.ServicerContext) -> pb.GetServerInfoResponse:
         def body(request_id: str) -> pb.GetServerInfoResponse:
-            reg = self.registry
+            info = self.runner.info
             return pb.GetServerInfoResponse(
                 version=gacgn.__version__,
-                backends=[
-                    pb.Component(name=n, description=b.description, is_default=n == reg.default_backend)
-                    for n, b in reg.backends.items()
-                ],
-                collision_checkers=[
-                    pb.Component(name=n, description=c.description, is_default=n == reg.default_checker)
-                    for n, c in reg.checkers.items()
-                ],
-                models=[
-                    pb.ModelInfo(name=m.name, version=m.version, sha256=m.sha256)
-                    for component in (*reg.backends.values(), *reg.checkers.values())
-                    for m in getattr(component, "models", ())
-                ],
+                backends=[pb.Component(name=c.name, description=c.description, is_default=c.is_default) for c in info.backends],
+                collision_checkers=[pb.Component(name=c.name, description=c.description, is_default=c.is_default) for c in info.checkers],
+                models=[pb.ModelInfo(name=m.name, version=m.version, sha256=m.sha256)
+                        for component in (*info.backends, *info.checkers) for m in component.models],
                 gripper_presets=[convert.encode_gripper(g) for g in PRESETS.values()],
                 robot_presets=convert.encode_robot_presets(),
                 limits=pb.Limits(

@@ -19,7 +19,8 @@ def table_scene() -> synthetic.SyntheticScene:
 
 @pytest.fixture(scope="session")
 def server_config() -> ServerConfig:
-    return ServerConfig(host="127.0.0.1", port=0, workers=4, max_points=50_000, max_poses=500, warmup=False)
+    """The servicer tests' server: calls run in its own process (tests/server/test_workers.py covers the workers)."""
+    return ServerConfig(host="127.0.0.1", port=0, workers=4, processes=1, max_points=50_000, max_poses=500, warmup=False)
 
 
 @pytest.fixture(scope="session")

@@ -27,6 +27,10 @@ class FieldError(Exception):
         self.reason = reason or self.default_reason
         self.description = message
 
+    def __reduce__(self):
+        # Picklable with its fields (and its class), so that it crosses process boundaries (the server's workers).
+        return (type(self), (self.field, self.description, self.reason))
+
 
 class GraspPlannerError(Exception):
     """A call to the grasp-planning service failed.

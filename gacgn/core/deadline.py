@@ -20,9 +20,13 @@ class Stopped(Exception):
     """The call ran out of time (reason DEADLINE_EXCEEDED) or its caller cancelled it (CANCELLED) before `stage`."""
 
     def __init__(self, reason: str, stage: str, detail: str = "") -> None:
-        self.reason, self.stage = reason, stage
+        self.reason, self.stage, self.detail = reason, stage, detail
         what = "deadline passed" if reason == DEADLINE_EXCEEDED else "cancelled by the caller"
         super().__init__(f"{what} before stage {stage!r}{': ' + detail if detail else ''}")
+
+    def __reduce__(self):
+        # Picklable, so that it crosses process boundaries (the server's worker processes).
+        return (Stopped, (self.reason, self.stage, self.detail))
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,8 @@ origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.core.grippe
 
 from __future__ import annotations
 
+import functools
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -58,6 +60,8 @@ MAX_APPROACH_DISTANCE = 0.5
 """Metres: the longest approach checked (PlanOptions.approach_distance)."""
 MAX_OPENING_MARGIN = 0.1
 """Metres: the most PlanOptions.opening_margin (beyond it, every grasp approaches fully open anyway)."""
+ENCODE_THREADS = 4
+"""Threads encoding scenes beside the candidates, shared by the calls of a process (plan_many)."""
 MAX_APPROACH_STEPS = 16
 """Most poses checked along one approach (PlanOptions.approach_steps): the check's cost is this many times a pose's."""
 
@@ -515,6 +519,13 @@ class ManyPlans:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+@functools.lru_cache(maxsize=1)
+def _encode_pool() -> ThreadPoolExecutor:
+    """The long-lived threads that encode the scenes of calls beside their candidates (one call's encodings run
+    one after the other on one of them; ENCODE_THREADS calls at once, later ones queue)."""
+    return ThreadPoolExecutor(max_workers=ENCODE_THREADS, thread_name_prefix="gacgn-encode")
+
+
 def generate_many(generator: GraspGenerator, scenes: list[Scene], grippers: list[GripperSpec], seed: int) -> list[list[GraspCandidates]]:
     """Candidates [t][g] for each scene (one per target, the same points) and gripper. A backend with its own
     generate_many (the learned one: one network pass for every target and gripper) answers at once; any other
@@ -635,21 +646,28 @@ def plan_many(
     timings: dict[str, float] = {}
     # The scenes are encoded on a worker thread while the backend proposes candidates: neither needs the
     # other, and the backends' numpy / scipy stages leave a core that the encoder's torch ops take up.
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gacgn-encode")
+    abandoned = threading.Event()
+
+    def encode_scenes() -> tuple[SceneCollisionModel | None, dict[int, tuple[SceneCollisionModel, bool]]]:
+        start = checker.encode(points_world, camera_position_world) if check_start and live else None
+        goals = {}
+        for i in live:
+            if check_goal and not goal_is_start[i] and not abandoned.is_set():
+                goals[i] = _encode_goal(scenes[i], T_targets[i], checker, options)
+        return start, goals
+
+    encodings = _encode_pool().submit(encode_scenes)
     try:
-        start_future = pool.submit(checker.encode, points_world, camera_position_world) if check_start and live else None
-        goal_futures = {i: pool.submit(_encode_goal, scenes[i], T_targets[i], checker, options)
-                        for i in live if check_goal and not goal_is_start[i]}
         deadline.check("candidates")
         t0 = time.perf_counter()
         cands = generate_many(generator, [scenes[i] for i in live], grippers, options.seed) if live else []
         timings["candidates"] = 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
-        start_model = start_future.result() if start_future is not None else None
-        goals = {i: f.result() for i, f in goal_futures.items()}
+        start_model, goals = encodings.result()
         timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+    except BaseException:
+        abandoned.set()  # the encodings not begun are skipped
+        raise
 
     def one(row: int, j: int) -> PlanResult:
         deadline.check("filter")
