@@ -149,7 +149,7 @@ def _serve(config: ServerConfig, runner: Runner, ready: bool) -> RunningServer:
 
 def mark_ready(running: RunningServer, config: ServerConfig) -> None:
     """Warm up when configured, then accept planner calls and report SERVING."""
-    if config.warmup:
+    if config.warmup and config.processes == 1:  # worker processes warmed up as they started
         t0 = time.perf_counter()
         running.servicer.runner.warm_up()
         log.info("warm-up done in %.0f ms", 1e3 * (time.perf_counter() - t0))

@@ -57,8 +57,14 @@ def call_threads(total: int, in_flight: int) -> int:
 
 def _worker_main(conn: Connection, config: ServerConfig, flags, index: int) -> None:  # pragma: no cover - runs in a child
     """A worker process: load the registry named by config, warm it up, then answer calls until told to stop or the
-    server's end of the pipe closes."""
+    server's end of the pipe closes. Ctrl-C reaches the whole process group: the server drains its calls and then
+    closes the workers, so a worker ignores SIGINT."""
+    import signal
+
     import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s %(levelname)s %(name)s [worker {index}] %(message)s")
 
     from gacgn.planning.backends import default_registry
 
