@@ -113,8 +113,8 @@ class _Worker:
 class WorkerPool:
     """`processes` worker processes running planner calls (gacgn_server.calls.Runner).
 
-    Workers start one after the other (the first fills the compiled-network cache the others then load) and each
-    loads and warms up its models before the pool is returned. run() waits for an idle worker, hands it the call and
+    The first worker starts alone (it fills the compiled-network cache the others then load), the others side by
+    side after it; each loads and warms up its models before the pool is returned. run() waits for an idle worker, hands it the call and
     waits for its answer, raising what the work raised; a worker that dies fails its call with WorkerLost and is
     replaced in the background. threads: torch intra-op threads shared by the calls running at once (0: the cores).
     """
@@ -132,24 +132,36 @@ class WorkerPool:
         self._lock = threading.Condition()
         self._closed = False
         self.info: RegistryInfo | None = None
+        launched: list[mp.process.BaseProcess] = []
         try:
-            for index in range(processes):
-                worker, info = self._start(index)
-                self.info = self.info or info
-                self._workers[index] = worker
-                self._idle.append(worker)
+            # The first worker alone (it fills the compiled-network cache), then the others side by side.
+            for group in ([0], list(range(1, processes))):
+                started = [self._launch(index) for index in group]
+                launched += [process for process, _, _ in started]
+                for index, (process, conn, t0) in zip(group, started, strict=True):
+                    worker, info = self._await(index, process, conn, t0)
+                    self.info = self.info or info
+                    self._workers[index] = worker
+                    self._idle.append(worker)
         except BaseException:
             self.close()
+            for process in launched:  # those still loading
+                if process.is_alive():
+                    process.terminate()
             raise
 
-    def _start(self, index: int) -> tuple[_Worker, RegistryInfo]:
-        """Start worker `index` and wait until it has loaded its models; WorkerStartFailed if it cannot."""
+    def _launch(self, index: int) -> tuple[mp.process.BaseProcess, Connection, float]:
+        """Start worker `index`: its process, the server's end of its pipe and the start time."""
         ours, theirs = self._context.Pipe()
         process = self._context.Process(target=_worker_main, args=(theirs, self.config, self._flags, index),
                                         name=f"gacgn-worker-{index}", daemon=False)
         t0 = time.perf_counter()
         process.start()
         theirs.close()
+        return process, ours, t0
+
+    def _await(self, index: int, process: mp.process.BaseProcess, ours: Connection, t0: float) -> tuple[_Worker, RegistryInfo]:
+        """Wait until a launched worker has loaded its models; WorkerStartFailed if it cannot."""
         try:
             kind, payload = ours.recv()
         except (EOFError, OSError):
@@ -160,6 +172,10 @@ class WorkerPool:
             raise WorkerStartFailed(f"worker {index} could not load its models: {payload}")
         log.info("worker %d (pid %d) ready in %.1f s", index, process.pid, time.perf_counter() - t0)
         return _Worker(index, process, ours), payload
+
+    def _start(self, index: int) -> tuple[_Worker, RegistryInfo]:
+        """Start worker `index` and wait until it has loaded its models; WorkerStartFailed if it cannot."""
+        return self._await(index, *self._launch(index))
 
     def _take(self, deadline: Deadline) -> tuple[_Worker, int]:
         """An idle worker and the threads its call gets; waits while all are busy (the deadline and the client's

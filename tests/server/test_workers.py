@@ -19,7 +19,7 @@ from gacgn.core.errors import CostExceeded, InvalidInput
 from gacgn_server.app import create_server, make_runner
 from gacgn_server.config import parse_args
 from gacgn_server.errors import WorkerLost
-from gacgn_server.workers import WorkerPool, call_threads
+from gacgn_server.workers import WorkerPool, WorkerStartFailed, call_threads
 from tests.conftest import camera_frame_request
 
 GRIPPERS = ["panda", "panda_large", "robotiq_2f_140"]
@@ -180,3 +180,8 @@ def test_a_dead_worker_fails_its_call_and_is_replaced(pool):
     for t in runs:
         t.join()
     assert len(pids) == 2
+
+
+def test_a_worker_that_cannot_load_its_models_stops_the_start(pool_config, tmp_path):
+    with pytest.raises(WorkerStartFailed, match="worker 0 could not load its models: MissingModel"):
+        WorkerPool(dataclasses.replace(pool_config, weights=str(tmp_path)), 2)
