@@ -32,6 +32,7 @@ from gacgn_client import GraspPlannerClient
 from gacgn.core.files import write_json_atomic
 from gacgn.core.grippers import PRESETS
 from gacgn.data import synthetic
+from gacgn.nets.runtime import resolve_device
 from gacgn.planning.backends import default_registry
 from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
 from gacgn.planning.robots import make_robot
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     target = f"127.0.0.1:{port}"
     results: dict[str, dict] = {}
     try:
-        registry = default_registry()
+        registry = default_registry(device=resolve_device("auto"))  # where the server's networks run
         backends = asked or sorted(registry.backends, key=lambda b: b != registry.default_backend)
         if not args.backend and "gacgn" in registry.backends:
             backends.insert(backends.index("gacgn") + 1, "gacgn+reach")
@@ -143,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
 
             with GraspPlannerClient(target, timeout=300) as client:
+                described = {c.name: c.description for c in client.server_info().backends}
                 if "first_call_ms" not in cold:  # the server's first call after SERVING, before any other
                     t0 = time.perf_counter()
                     over_grpc(client)
@@ -199,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                 "grpc_transport_fraction_p50": float(np.percentile(transport / np.asarray(t_inproc), 50)),
                 "throughput_rps": {"1_client": sequential_rps, f"{args.concurrency}_clients": concurrent_rps},
                 "server_peak_rss_mb": peak[0],
+                "server_description": described.get(name, ""),
                 "server_stage_ms_last": reply.timings_ms,
                 "rejected_last": reply.rejected,
             }
@@ -223,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"cold start ({backends[0]} the default backend, runtime {os.environ.get('GACGN_RUNTIME', 'auto')}): process start to SERVING {cold['start_to_serving_s']:.1f} s "
           f"(model loads, compiled packages, the warm-up request), first call {cold['first_call_ms']:.0f} ms")
+    for backend, r in results.items():
+        print(f"{backend}: {r['server_description']}")  # names where its network runs (runtime, device)
     print(f"{'backend':12s}{'path':18s}{'p50 ms':>9s}{'p95 ms':>9s}{'mean ms':>9s}")
     for backend, r in results.items():
         for name, key in (("in-process", "in_process"), ("gRPC (loopback)", "grpc")):

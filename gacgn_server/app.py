@@ -19,9 +19,10 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from gacgn.core.errors import InvalidInput
+from gacgn.nets.runtime import resolve_device
 from gacgn.nets.weights import ModelIntegrityError
-from gacgn.planning.backends import MissingModel, Registry, default_registry
-from gacgn_server.calls import LocalRunner, Runner
+from gacgn.planning.backends import MissingModel, Registry
+from gacgn_server.calls import LocalRunner, Runner, registry_for
 from gacgn_server.config import ServerConfig, parse_args
 from gacgn_server.servicer import GraspPlannerServicer
 from gacgn_server.workers import WorkerPool, WorkerStartFailed, available_cores
@@ -62,15 +63,15 @@ class RunningServer:
 
 def make_runner(config: ServerConfig, registry: Registry | None = None) -> Runner:
     """Where the server runs its planner calls: with config.processes 1, in its own process (registry, default:
-    default_registry from the config), its torch threads set to config.threads (0: the cores); else a
+    gacgn_server.calls.registry_for the config), its torch threads set to config.threads (0: the cores); else a
     gacgn_server.workers.WorkerPool of that many processes, each loading the registry the config names."""
+    resolve_device(config.device)  # a device that is not here fails before any worker starts
     if config.processes > 1:
         if registry is not None:
             raise ValueError("a registry given to the server runs in its own process: use processes=1 with it")
         return WorkerPool(config, config.processes, config.threads)
     if registry is None:
-        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
-                                    runtime=config.runtime)
+        registry = registry_for(config)
     torch.set_num_threads(config.threads or available_cores())
     return LocalRunner(registry)
 
@@ -101,7 +102,7 @@ def is_loopback(host: str) -> bool:
 def create_server(config: ServerConfig, registry: Registry | None = None, ready: bool = True) -> RunningServer:
     """Build and start a server on config.host:config.port.
 
-    registry: backends and checkers (default: default_registry(config.backend, config.collision_checker)); only
+    registry: backends and checkers (default: gacgn_server.calls.registry_for(config)); only
     with config.processes 1 (make_runner).
     ready: warm up (when config.warmup) and report SERVING before returning; with False the
     caller does that via `mark_ready`.

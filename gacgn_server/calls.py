@@ -17,10 +17,12 @@ import numpy as np
 
 from gacgn.core.deadline import Deadline
 from gacgn.core.grippers import PRESETS
+from gacgn.nets.runtime import resolve_device
 from gacgn.nets.weights import ModelInfo
-from gacgn.planning.backends import Registry
+from gacgn.planning.backends import Registry, default_registry
 from gacgn.planning.collision import CollisionResult
 from gacgn.planning.planner import ManyPlans, PlanOptions, Scene, plan_grasps, plan_many
+from gacgn_server.config import ServerConfig
 from gacgn_server.convert import CollisionCall, ProposeCall
 
 Call = TypeVar("Call")
@@ -77,6 +79,13 @@ class CheckOutcome:
     result: CollisionResult
     checker: str
     timings_ms: dict[str, float]
+
+
+def registry_for(config: ServerConfig) -> Registry:
+    """The backends and checkers a server's config names: default_registry with its defaults, weights folder,
+    fallback, runtime and device (ValueError naming the device where it names one that is not here)."""
+    return default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
+                            runtime=config.runtime, device=resolve_device(config.device))
 
 
 def propose(registry: Registry, call: ProposeCall, deadline: Deadline) -> ProposeOutcome:

@@ -58,6 +58,9 @@ class ServerConfig:
     """Where the grasp network's encoder and the occupancy checker's decoder run (gacgn.nets.runtime): eager torch,
     compiled by AOTInductor (once per weights, torch version and CPU, cached under $GACGN_CACHE_DIR or
     ~/.cache/gacgn; needs a C++ compiler the first time), or auto: compiled where it can be, else eager."""
+    device: str = "auto"
+    """Where the networks run (gacgn.nets.runtime.DEVICES): a CUDA device (eager there), the CPU, or auto: the first
+    CUDA device torch sees, else the CPU. The collision checks' geometry stays on the CPU."""
     grace_s: float = 10.0
     """Seconds SIGTERM waits for in-flight calls."""
     log_level: str = "INFO"
@@ -120,7 +123,8 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("backend", "default planner backend"),
         ("collision_checker", "default collision checker"),
         ("weights", "folder of model weights (default: bundled)"),
-        ("runtime", "where the networks run: auto, eager or compiled (AOTInductor, cached)"),
+        ("runtime", "how the networks run on the CPU: auto, eager or compiled (AOTInductor, cached)"),
+        ("device", "where the networks run: auto (CUDA when torch sees a device), cpu or cuda"),
         ("grace_s", "SIGTERM grace period in seconds"),
         ("log_level", "logging level"),
     ):
@@ -144,10 +148,12 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         help=f"serve without a default model whose weights are missing instead of refusing to start (env {ENV_PREFIX}ALLOW_FALLBACK=1)",
     )
     args = parser.parse_args(argv)
-    from gacgn.nets.runtime import RUNTIMES
+    from gacgn.nets.runtime import DEVICES, RUNTIMES
 
     if args.runtime not in RUNTIMES:
         parser.error(f"--runtime {args.runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if args.device not in DEVICES:
+        parser.error(f"--device {args.device!r}: expected one of {', '.join(DEVICES)}")
     for name in ("processes", "workers"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} {getattr(args, name)}: must be at least 1")

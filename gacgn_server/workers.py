@@ -21,14 +21,17 @@ import logging
 import multiprocessing as mp
 import os
 import pickle
+import signal
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
+import torch
+
 from gacgn.core.deadline import Deadline
-from gacgn_server.calls import Call, Outcome, RegistryInfo, warm_up
+from gacgn_server.calls import Call, Outcome, RegistryInfo, registry_for, warm_up
 from gacgn_server.config import ServerConfig
 from gacgn_server.errors import WorkerLost
 
@@ -59,18 +62,11 @@ def _worker_main(conn: Connection, config: ServerConfig, flags, index: int) -> N
     """A worker process: load the registry named by config, warm it up, then answer calls until told to stop or the
     server's end of the pipe closes. Ctrl-C reaches the whole process group: the server drains its calls and then
     closes the workers, so a worker ignores SIGINT."""
-    import signal
-
-    import torch
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s %(levelname)s %(name)s [worker {index}] %(message)s")
 
-    from gacgn.planning.backends import default_registry
-
     try:
-        registry = default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
-                                    runtime=config.runtime)
+        registry = registry_for(config)
         if config.warmup:
             warm_up(registry)
     except Exception as e:  # noqa: BLE001 - any failure to load is reported to the server, which refuses to start

@@ -43,8 +43,29 @@ from gacgn.nets.occupancy_network import PLANES, ConvOccupancyNetwork
 
 RUNTIMES = ("auto", "eager", "compiled")
 """What `--runtime` takes: auto = compiled where a C++ compiler is found, else eager."""
+DEVICES = ("auto", "cpu", "cuda")
+"""What `--device` takes: auto = the first CUDA device where torch sees one, else the CPU."""
 
 log = logging.getLogger(__name__)
+
+
+def resolve_device(device: str) -> str:
+    """The torch device ("cpu" or "cuda") that `device` (DEVICES) names here; ValueError for another name, or for
+    "cuda" where torch sees no CUDA device (saying what this torch build supports). On a CUDA device the networks
+    run eager (the compiled packages are built for the CPU)."""
+    if device not in DEVICES:
+        raise ValueError(f"device {device!r}: expected one of {', '.join(DEVICES)}")
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        raise ValueError(f"device 'cuda': torch sees no CUDA device (torch {torch.__version__}, {build})")
+    return device
+
+
+def device_name(device: str) -> str:
+    """A device as a user reads it: "cpu", or "cuda (<the card's name>)"."""
+    return f"cuda ({torch.cuda.get_device_name(0)})" if device.startswith("cuda") else device
 
 
 class Decoder(Protocol):
@@ -74,7 +95,8 @@ class EagerDecoder:
         if len(queries) == 0:
             return np.zeros(0, np.float32)
         with torch.inference_mode():
-            return torch.sigmoid(self.model.decode(prepared, torch.from_numpy(queries)[None]))[0].numpy()
+            q = torch.from_numpy(queries)[None].to(prepared.device)
+            return torch.sigmoid(self.model.decode(prepared, q))[0].cpu().numpy()
 
 
 class ProjectedDecoder(nn.Module):

@@ -50,7 +50,7 @@ class MissingModel(RuntimeError):
 
 
 def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True,
-                     runtime: str = "auto") -> Registry:
+                     runtime: str = "auto", device: str = "cpu") -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
     backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
@@ -60,7 +60,8 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     allow_fallback False (the server's default), a weights_dir that does not exist, or a default backend or
     checker whose weights are missing, raises MissingModel naming the file instead of falling back to the
     geometric backend or the point-cloud checker. runtime: where the grasp network's encoder and the occupancy
-    checker's decoder run (gacgn.nets.runtime.RUNTIMES).
+    checker's decoder run (gacgn.nets.runtime.RUNTIMES); device: the torch device of both networks ("cpu" or "cuda",
+    as gacgn.nets.runtime.resolve_device gives it).
     """
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.learned import LearnedGraspGenerator
@@ -82,13 +83,13 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     for name, stem in LEARNED_BACKENDS.items():
         path = bundled_weights(stem, folder)
         if path is not None:
-            backends[name] = LearnedGraspGenerator(path, name=name, runtime=runtime)
+            backends[name] = LearnedGraspGenerator(path, name=name, runtime=runtime, device=device)
     checkers: dict[str, CollisionChecker] = {pointcloud.name: pointcloud}
     occupancy_path = bundled_weights(OCCUPANCY_WEIGHTS, folder)
     if occupancy_path is not None:
         from gacgn.planning.occupancy import OccupancyCollisionChecker
 
-        occupancy = OccupancyCollisionChecker(occupancy_path, runtime=runtime)
+        occupancy = OccupancyCollisionChecker(occupancy_path, runtime=runtime, device=device)
         checkers[occupancy.name] = occupancy
     if not backend:
         backend = "gacgn" if "gacgn" in backends else geometric.name

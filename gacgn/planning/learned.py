@@ -46,7 +46,7 @@ from gacgn.nets.grasp_network import (
     widths_for_range,
 )
 from gacgn.nets.pointnet2 import farthest_point_indices
-from gacgn.nets.runtime import make_encoder
+from gacgn.nets.runtime import device_name, make_encoder
 from gacgn.nets.weights import ModelInfo, load_network, sha256_of
 from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene
 
@@ -117,6 +117,8 @@ class LearnedGraspGenerator:
     width_margin: float = PlanOptions().width_margin
     """Metres kept free below the gripper's max_width (the planner's width filter margin)."""
     device: str = "cpu"
+    """The torch device of the network ("cpu" or "cuda"; gacgn.nets.runtime.resolve_device): on a CUDA device it
+    runs eager."""
     runtime: str = "auto"
     """Where the network's encoder runs (gacgn.nets.runtime.RUNTIMES): eager, compiled by AOTInductor (cached per
     weights, torch version and CPU), or auto: compiled where a C++ compiler is found, else eager."""
@@ -128,7 +130,7 @@ class LearnedGraspGenerator:
         self._model = load_network(self.weights, self.device, fuse=True)
         digest = sha256_of(self.weights)
         self._encoder = make_encoder(self._model, self.runtime if self.device == "cpu" else "eager", digest)
-        self.description = f"{DESCRIPTION} (encoder: {self._encoder.name})"
+        self.description = f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)})"
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     @property

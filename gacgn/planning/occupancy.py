@@ -24,7 +24,7 @@ import torch
 from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
-from gacgn.nets.runtime import make_decoder
+from gacgn.nets.runtime import device_name, make_decoder
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
 
@@ -79,8 +79,8 @@ class OccupancyScene:
         if checker.input_points and len(view) > checker.input_points:
             view = view[np.random.default_rng(0).choice(len(view), checker.input_points, replace=False)]
         with torch.inference_mode():
-            pts = torch.from_numpy(view.astype(np.float32))[None]
-            centre = torch.from_numpy(self.centre.astype(np.float32))[None]
+            pts = torch.from_numpy(view.astype(np.float32))[None].to(checker.device)
+            centre = torch.from_numpy(self.centre.astype(np.float32))[None].to(checker.device)
             self.planes = model.encode(model.normalise(pts, centre))
         self.prepared = checker.decoder.prepare(self.planes)
 
@@ -195,6 +195,9 @@ class OccupancyCollisionChecker:
     runtime: str = "auto"
     """Where the decoder runs (gacgn.nets.runtime.RUNTIMES): "eager" torch, "compiled" by AOTInductor
     (cached per weights, torch version and CPU), or "auto": compiled where a C++ compiler is found, else eager."""
+    device: str = "cpu"
+    """The torch device of the network ("cpu" or "cuda"; gacgn.nets.runtime.resolve_device): on a CUDA device it
+    runs eager."""
     name: str = "occupancy"
     description: str = field(default="", init=False)
     """DESCRIPTION and where the decoder runs."""
@@ -202,12 +205,12 @@ class OccupancyCollisionChecker:
 
     def __post_init__(self) -> None:
         self.weights = pathlib.Path(self.weights)
-        self.model, stored = load_occupancy_network(self.weights)
+        self.model, stored = load_occupancy_network(self.weights, self.device)
         if self.threshold < 0:
             self.threshold = stored
         digest = sha256_of(self.weights)
-        self.decoder = make_decoder(self.model, self.runtime, digest)
-        self.description = f"{DESCRIPTION} (decoder: {self.decoder.name})"
+        self.decoder = make_decoder(self.model, self.runtime if self.device == "cpu" else "eager", digest)
+        self.description = f"{DESCRIPTION} (decoder: {self.decoder.name} on {device_name(self.device)})"
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     def query_points_per_pose(self, gripper: GripperSpec) -> int:

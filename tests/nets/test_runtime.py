@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 import torch
 
-from gacgn.nets.runtime import CompiledDecoder, EagerDecoder, ProjectedDecoder, make_decoder, project_planes
+from gacgn.nets.runtime import (
+    CompiledDecoder,
+    EagerDecoder,
+    ProjectedDecoder,
+    device_name,
+    make_decoder,
+    project_planes,
+    resolve_device,
+)
 from gacgn.nets.weights import bundled_weights, load_occupancy_network, sha256_of
 from gacgn.planning.backends import OCCUPANCY_WEIGHTS
 
@@ -99,3 +107,39 @@ def test_the_compiled_grasp_encoder_is_the_eager_encoder(monkeypatch):
                                        [torch.cat([g, g]) for g in net_input.grouping.groups])
         batch = compiled.encode(torch.cat([xyz, xyz]), two)  # not the compiled shape: eager, the same features twice
         np.testing.assert_allclose(batch[1][1].numpy(), expected[1][0].numpy(), atol=1e-4)
+
+
+def test_the_device_is_resolved_or_refused_by_name():
+    assert resolve_device("cpu") == "cpu"
+    assert resolve_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="device 'tpu': expected one of auto, cpu, cuda"):
+        resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device 'cuda': torch sees no CUDA device"):
+            resolve_device("cuda")
+
+
+def test_the_registry_names_its_device():
+    from gacgn.planning.backends import default_registry
+
+    registry = default_registry(runtime="eager", device="cpu")
+    assert "(encoder: eager on cpu)" in registry.backend("gacgn").description
+    assert "(decoder: eager on cpu)" in registry.checker("occupancy").description
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_on_a_cuda_device_the_networks_answer_as_on_the_cpu(table_scene):
+    from gacgn.core.grippers import PRESETS
+    from gacgn.planning.backends import default_registry
+    from gacgn.planning.planner import PlanOptions, Scene, plan_grasps
+
+    scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
+    plans = []
+    for device in ("cpu", "cuda"):
+        registry = default_registry(runtime="eager", device=device)
+        assert f"on {device_name(device)}" in registry.checker("occupancy").description
+        plans.append(plan_grasps(scene, np.eye(4), PRESETS["panda"], registry.backend("gacgn"), registry.checker("occupancy"),
+                                 PlanOptions(max_grasps=10)))
+    cpu, cuda = plans
+    assert len(cpu.grasps) > 0 and abs(len(cpu.grasps) - len(cuda.grasps)) <= 2
+    np.testing.assert_allclose(cuda.grasps.scores[:3], cpu.grasps.scores[:3], atol=1e-3)

@@ -86,7 +86,8 @@ def test_processes_and_threads_flags():
     assert parse_args([]).processes == 2
     config = parse_args(["--processes", "1", "--threads", "3"])
     assert (config.processes, config.threads) == (1, 3)
-    for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"]):
+    assert (parse_args([]).device, parse_args(["--device", "cpu"]).device) == ("auto", "cpu")
+    for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"], ["--device", "gpu"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
 
