@@ -36,7 +36,8 @@ LABEL org.opencontainers.image.title="gacgn-server" \
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin gacgn
 COPY --from=build /opt/venv /opt/venv
 # Configuration: any GACGN_* variable of `gacgn-server --help` (GACGN_BACKEND, GACGN_COLLISION_CHECKER,
-# GACGN_WORKERS, GACGN_MAX_POINTS, GACGN_LOG_LEVEL, ...); OMP_NUM_THREADS caps torch's threads per replica.
+# GACGN_WORKERS, GACGN_PROCESSES, GACGN_THREADS, GACGN_MAX_POINTS, GACGN_LOG_LEVEL, ...): GACGN_PROCESSES=2 (the
+# default) holds the models twice (about 1.6 GB), GACGN_PROCESSES=1 once; GACGN_THREADS caps torch's threads.
 # This stage has no C++ compiler, so the networks run eager (GACGN_RUNTIME=auto would try to compile them at
 # every start and fall back).
 ENV PATH=/opt/venv/bin:$PATH \
