@@ -109,8 +109,7 @@ class _Worker:
 class WorkerPool:
     """`processes` worker processes running planner calls (gacgn_server.calls.Runner).
 
-    The first worker starts alone (it fills the compiled-network cache the others then load), the others side by
-    side after it; each loads and warms up its models before the pool is returned. run() waits for an idle worker, hands it the call and
+    The workers start side by side; each loads and warms up its models before the pool is returned. run() waits for an idle worker, hands it the call and
     waits for its answer, raising what the work raised; a worker that dies fails its call with WorkerLost and is
     replaced in the background. threads: torch intra-op threads shared by the calls running at once (0: the cores).
     """
@@ -130,15 +129,15 @@ class WorkerPool:
         self.info: RegistryInfo | None = None
         launched: list[mp.process.BaseProcess] = []
         try:
-            # The first worker alone (it fills the compiled-network cache), then the others side by side.
-            for group in ([0], list(range(1, processes))):
-                started = [self._launch(index) for index in group]
-                launched += [process for process, _, _ in started]
-                for index, (process, conn, t0) in zip(group, started, strict=True):
-                    worker, info = self._await(index, process, conn, t0)
-                    self.info = self.info or info
-                    self._workers[index] = worker
-                    self._idle.append(worker)
+            # All at once: where a compiled network is not cached yet, one worker compiles it and the others wait
+            # for it (gacgn.nets.runtime.compiled_package locks each package).
+            started = [self._launch(index) for index in range(processes)]
+            launched = [process for process, _, _ in started]
+            for index, (process, conn, t0) in enumerate(started):
+                worker, info = self._await(index, process, conn, t0)
+                self.info = self.info or info
+                self._workers[index] = worker
+                self._idle.append(worker)
         except BaseException:
             self.close()
             for process in launched:  # those still loading

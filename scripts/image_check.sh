@@ -41,7 +41,8 @@ echo "built $TAG in $(secs "$t0" "$t1") s, $((size / 1000000)) MB; HEALTHCHECK $
 
 cleanup() { $ENGINE rm -f -t 15 "$NAME" >/dev/null 2>&1 || true; }
 trap cleanup EXIT
-$ENGINE run -d --name "$NAME" -p "127.0.0.1:$PORT:50051" "$TAG" >/dev/null
+# Read-only root file system with a writable /tmp, as deploy/kubernetes/gacgn.yaml runs it.
+$ENGINE run -d --name "$NAME" --read-only --tmpfs /tmp -p "127.0.0.1:$PORT:50051" "$TAG" >/dev/null
 t2=$(date +%s%N)
 for _ in $(seq 240); do
   if .venv/bin/gacgn-healthcheck --address "127.0.0.1:$PORT" --timeout 1 >/dev/null 2>&1; then break; fi

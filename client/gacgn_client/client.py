@@ -227,7 +227,9 @@ class GraspPlannerClient:
     on UNAVAILABLE only, with exponential backoff starting at backoff_s. TLS: tls_ca (PEM bytes or a path: the CA
     that signed the server's certificate; None with tls=True: the system's roots), and for mutual TLS tls_cert and
     tls_key (the client's certificate chain and key). token: a bearer token sent as `authorization` metadata on
-    every call (for a server started with --auth-token-file).
+    every call (for a server started with --auth-token-file). round_robin: spread calls over every address the
+    target resolves to, one call to each in turn (a target such as "dns:///gacgn.default.svc:50051", a headless
+    Kubernetes Service, or "ipv4:10.0.0.1:50051,10.0.0.2:50051"); a replica that drains or goes away drops out.
     """
 
     def __init__(
@@ -243,6 +245,7 @@ class GraspPlannerClient:
         tls_cert: bytes | str | None = None,
         tls_key: bytes | str | None = None,
         token: str | None = None,
+        round_robin: bool = False,
     ) -> None:
         self.target = target
         self.timeout = timeout
@@ -251,6 +254,8 @@ class GraspPlannerClient:
         self._auth = (("authorization", f"Bearer {token}"),) if token else ()
         size = max_message_mb * 1024 * 1024
         options = [("grpc.max_receive_message_length", size), ("grpc.max_send_message_length", size)]
+        if round_robin:
+            options.append(("grpc.lb_policy_name", "round_robin"))
         self._channel = open_channel(target, tls=tls, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, options=options)
         self._stub = pb_grpc.GraspPlannerServiceStub(self._channel)
 

@@ -36,6 +36,7 @@ from typing import Protocol, TypeVar
 
 import numpy as np
 import torch
+from filelock import FileLock
 from torch import nn
 
 from gacgn.nets.grasp_network import GACGN, Grouping
@@ -140,6 +141,10 @@ def project_planes(model: ConvOccupancyNetwork, planes: torch.Tensor) -> torch.T
         return (planes @ weight.T).contiguous()
 
 
+COMPILE_LOCK = ".compile.lock"
+"""The file in the cache folder that processes hold while one of them compiles."""
+
+
 def cache_dir() -> pathlib.Path:
     """Where compiled packages are kept: $GACGN_CACHE_DIR, else ~/.cache/gacgn."""
     return pathlib.Path(os.environ.get("GACGN_CACHE_DIR") or pathlib.Path.home() / ".cache" / "gacgn")
@@ -150,21 +155,29 @@ def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | 
     """(the loaded package, its path) of `module` exported on `example` and compiled by AOTInductor for this CPU,
     compiled only when folder (default cache_dir()) has no package of this stem, torch version and CPU capability.
     stem: what the package is and the weights it holds (their sha256). Raises whatever the export or the compiler
-    raises (no C++ compiler, say); a failed compile leaves nothing in folder."""
+    raises (no C++ compiler, say); a failed compile leaves nothing in folder. Processes starting together (the
+    server's workers) take the folder's COMPILE_LOCK to compile: one compiles, the others wait and load what it wrote."""
     folder = pathlib.Path(folder) if folder is not None else cache_dir()
     path = folder / f"{stem}_torch{torch.__version__}_{torch.backends.cpu.get_cpu_capability()}.pt2"
     if not path.exists():
         folder.mkdir(parents=True, exist_ok=True)
-        with torch.inference_mode():
-            program = torch.export.export(module, example, dynamic_shapes=dynamic_shapes)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".", suffix=".tmp.pt2")  # compiled aside, renamed whole: starts may race
-        os.close(fd)
-        try:
-            torch._inductor.aoti_compile_and_package(program, package_path=tmp)
-            os.replace(tmp, path)
-        finally:
-            pathlib.Path(tmp).unlink(missing_ok=True)
+        with FileLock(str(folder / COMPILE_LOCK)):
+            if not path.exists():
+                _compile(module, example, dynamic_shapes, path)
     return torch._inductor.aoti_load_package(str(path)), path
+
+
+def _compile(module: nn.Module, example: tuple, dynamic_shapes: tuple | None, path: pathlib.Path) -> None:
+    """Export and compile `module` into the package `path` (written aside, then renamed whole)."""
+    with torch.inference_mode():
+        program = torch.export.export(module, example, dynamic_shapes=dynamic_shapes)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".tmp.pt2")  # a reader never sees half a package
+    os.close(fd)
+    try:
+        torch._inductor.aoti_compile_and_package(program, package_path=tmp)
+        os.replace(tmp, path)
+    finally:
+        pathlib.Path(tmp).unlink(missing_ok=True)
 
 
 class CompiledDecoder:

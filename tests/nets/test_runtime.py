@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from gacgn.nets.runtime import (
+    COMPILE_LOCK,
     CompiledDecoder,
     EagerDecoder,
     ProjectedDecoder,
@@ -77,7 +78,7 @@ def test_a_compiled_package_is_reused_and_a_failed_compile_is_reported(bundled, 
     with caplog.at_level(logging.WARNING, logger="gacgn.nets.runtime"):
         fallback = make_decoder(model, "auto", sha, folder)
     assert fallback.name == "eager" and "no C++ compiler" in caplog.text
-    assert not list(folder.glob("*"))  # the failed compile left nothing behind
+    assert not [p for p in folder.glob("*") if p.name != COMPILE_LOCK]  # the failed compile left nothing behind
     with pytest.raises(ValueError, match="'fast'"):
         make_decoder(model, "fast", sha)
 
