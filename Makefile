@@ -34,7 +34,7 @@ soak: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_service.py --out runs/bench/service.json
-	$(PY) bench/bench_service.py --processes 1 --backend gacgn --repeats 10 --out runs/bench/service_one_process.json
+	$(PY) bench/bench_processes.py --out runs/bench/processes.json
 	$(PY) bench/bench_service.py --gripper panda_large --backend gacgn,geometric --repeats 6 --out runs/bench/service_panda_large.json
 	$(PY) bench/bench_service.py --move 0,0,0 --backend gacgn,geometric --repeats 10 --out runs/bench/service_grasp_only.json
 	$(PY) bench/bench_collision.py --out runs/bench/collision.json
