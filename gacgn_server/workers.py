@@ -124,6 +124,7 @@ class WorkerPool:
         self._workers: dict[int, _Worker] = {}
         self._idle: list[_Worker] = []
         self._busy = 0
+        self._starting = 0
         self._lock = threading.Condition()
         self._closed = False
         self.info: RegistryInfo | None = None
@@ -179,6 +180,8 @@ class WorkerPool:
             while not self._idle:
                 if self._closed:
                     raise WorkerLost("the server is shutting down")
+                if not self._busy and not self._starting:
+                    raise WorkerLost("no planner process is running (each failed to start again: see the server's log)")
                 deadline.check("queued")
                 remaining = deadline.remaining()
                 self._lock.wait(POLL_S * 5 if remaining is None else max(0.0, min(POLL_S * 5, remaining)))
@@ -197,25 +200,27 @@ class WorkerPool:
         """Start a worker in the place of a dead one (in the background; the pool runs one short meanwhile)."""
         with self._lock:
             self._busy -= 1
+            self._starting += 1
         worker.conn.close()
         worker.process.join(1)
 
         def restart() -> None:
-            if self._closed:
-                return
+            fresh = None
             try:
-                fresh, _ = self._start(worker.index)
+                if not self._closed:
+                    fresh, _ = self._start(worker.index)
             except WorkerStartFailed as e:
                 log.error("could not replace worker %d: %s", worker.index, e)
-                return
             with self._lock:
-                if not self._closed:
+                self._starting -= 1
+                if fresh is not None and not self._closed:
                     self._workers[worker.index] = fresh
                     self._idle.append(fresh)
-                    self._lock.notify()
-                    return
-            fresh.conn.send(None)
-            fresh.process.join(5)
+                    fresh = None
+                self._lock.notify_all()
+            if fresh is not None:  # the pool closed while it started
+                fresh.conn.send(None)
+                fresh.process.join(5)
 
         threading.Thread(target=restart, name=f"gacgn-restart-{worker.index}", daemon=True).start()
 

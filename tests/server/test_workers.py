@@ -186,3 +186,20 @@ def test_a_dead_worker_fails_its_call_and_is_replaced(pool):
 def test_a_worker_that_cannot_load_its_models_stops_the_start(pool_config, tmp_path):
     with pytest.raises(WorkerStartFailed, match="worker 0 could not load its models: MissingModel"):
         WorkerPool(dataclasses.replace(pool_config, weights=str(tmp_path)), 2)
+
+
+def test_no_worker_left_fails_calls_at_once(pool_config, tmp_path):
+    lone = WorkerPool(pool_config, 1)
+    try:
+        lone.config = dataclasses.replace(pool_config, weights=str(tmp_path))  # its replacement cannot load
+        with pytest.raises(WorkerLost):
+            lone.run(_die, None, Deadline())
+        end = time.monotonic() + 60
+        while lone._starting and time.monotonic() < end:
+            time.sleep(0.1)
+        t0 = time.monotonic()
+        with pytest.raises(WorkerLost, match="no planner process is running"):
+            lone.run(_spin, 0.01, Deadline())
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        lone.close()
