@@ -63,7 +63,7 @@ def _generate(args: argparse.Namespace) -> int:
     print(
         f"{args.out}: {sum(s.values())} samples (train {s['train']}, val {s['val']}, test {s['test']}) from "
         f"{manifest['scenes'].get('ok', 0)} scenes; objects {manifest['objects']['ok']} ok, "
-        f"{manifest['objects']['rejected']} rejected; scenes skipped {sum(v for k, v in manifest['scenes'].items() if k != 'ok')}; "
+        f"{manifest['objects']['rejected']} rejected, {manifest['objects'].get('unused', 0)} not drawn by any scene (never labelled); scenes skipped {sum(v for k, v in manifest['scenes'].items() if k != 'ok')}; "
         f"views skipped {manifest['skipped_views']}; unstable drops redrawn {manifest['unstable_attempts']}; "
         f"{manifest['bytes'] / 2**20:.0f} MiB; "
         f"{manifest['seconds']['total'] / 60:.1f} min (failures.jsonl lists every skip)"

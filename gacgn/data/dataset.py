@@ -2,7 +2,9 @@
 
 Layout of a dataset folder:
   manifest.json              version, configuration, seeds, software versions, counts, timings
-  objects.json               the objects used: id, category, source, split, mass, status
+  objects.json               the objects of the pool: id, category, source, split, mass, status (ok, rejected with
+                             the reason, or unused: no scene drew it, so it was never labelled)
+  objects/<id>.json          that object's record, written once it is labelled or rejected
   objects/<id>.npz           the object's grasp labels (gacgn.data.labels.GraspLabels), with their hold
                              probabilities from the shake test when DatasetConfig.physics.samples > 0
   objects/<id>_physics.json  the shake test's outcomes of that object (gacgn.data.physics.LabelPhysics)
@@ -13,8 +15,10 @@ Layout of a dataset folder:
   failures_meshes.json       with --objects: each unusable mesh file and why
   mesh_cache/                with --objects: the prepared meshes and their CoACD pieces
 
-Every file is written to a temporary name and renamed, so an interrupted run leaves only whole
-files, and a rerun with the same arguments continues where it stopped.
+Objects are labelled lazily: a scene labels the objects it draws when it first needs them, so a small run labels
+only the objects its scenes use (`--scenes 1` labels a handful, not the library). Every file is written to a
+temporary name and renamed, so an interrupted run leaves only whole files, and a rerun with the same arguments
+continues where it stopped.
 """
 
 from __future__ import annotations
@@ -158,7 +162,26 @@ def _model(spec: ObjectSpec) -> ObjectModel:
 
 
 def object_task(spec: ObjectSpec) -> dict:
-    """Build one object and write its grasp labels; returns its status record."""
+    """The object's status record, its grasp labels made first where they are not on disk: built, labelled,
+    shake-tested and written (objects/<id>.npz, <id>_physics.json), or rejected with the reason. The record is
+    kept as objects/<id>.json, so each object is labelled (or rejected) once; scene workers that want the same
+    object at the same time take its lock, and one labels it while the others wait."""
+    from filelock import FileLock
+
+    root = _worker["root"]
+    record_path = root / "objects" / f"{spec.object_id}.json"
+    if record_path.exists():
+        return json.loads(record_path.read_text())
+    with FileLock(str(root / "objects" / f".{spec.object_id}.lock")):
+        if record_path.exists():
+            return json.loads(record_path.read_text())
+        record = _label_object(spec)
+        _atomic_json(record_path, record)
+    return record
+
+
+def _label_object(spec: ObjectSpec) -> dict:
+    """Build one object and write its grasp labels (where not yet written); returns its status record."""
     root, config = _worker["root"], _worker["config"]
     path = root / "objects" / f"{spec.object_id}.npz"
     record = {"object_id": spec.object_id, "category": spec.category, "source": spec.source, "split": spec.split}
@@ -181,7 +204,7 @@ def object_task(spec: ObjectSpec) -> dict:
             if len(labels) == 0:
                 return {**record, "status": "rejected", "reason": f"{spec.object_id}: every executed label failed the shake test"}
         with atomic_path(path, ".npz") as tmp:
-            labels.save(tmp)  # last: the npz marks the object done
+            labels.save(tmp)  # last: the npz marks the labels done
     with np.load(path) as z:
         record["pairs"] = int(len(z["p1"]))
     if physics_path.exists():
@@ -189,6 +212,14 @@ def object_task(spec: ObjectSpec) -> dict:
         executed = ~result.blocked
         record["physics"] = {"executed": int(executed.sum()), "held": int(result.held[executed].sum()), "blocked": int(result.blocked.sum())}
     return {**record, "status": "ok"}
+
+
+def object_status(root: pathlib.Path, spec: ObjectSpec) -> dict:
+    """The object's record as object_task left it, or status "unused" where no scene drew it."""
+    path = root / "objects" / f"{spec.object_id}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    return {"object_id": spec.object_id, "category": spec.category, "source": spec.source, "split": spec.split, "status": "unused"}
 
 
 def physics_summary(root: pathlib.Path, objects: list[dict], config: PhysicsConfig) -> dict | None:
@@ -209,8 +240,28 @@ def physics_summary(root: pathlib.Path, objects: list[dict], config: PhysicsConf
     return summary
 
 
+def draw_objects(rng: np.random.Generator, pool: list[ObjectSpec], config: DatasetConfig) -> list[ObjectSpec]:
+    """The objects of one draw for a scene: between the scene config's min_objects and max_objects of `pool`, without
+    repeats (as many as there are, where fewer)."""
+    n = int(rng.integers(config.scene.min_objects, config.scene.max_objects + 1))
+    return [pool[i] for i in rng.choice(len(pool), min(n, len(pool)), replace=False)]
+
+
+def first_draws(config: DatasetConfig, tasks: list[tuple[int, list[ObjectSpec]]]) -> list[ObjectSpec]:
+    """The objects the scenes' first draws take (scene_task draws the same from the same seed), each once, in
+    pool order: labelled side by side before the scenes start, so that a few scenes do not wait on one worker
+    labelling their objects one after the other."""
+    wanted: dict[str, ObjectSpec] = {}
+    for index, pool in tasks:
+        if pool:
+            for spec in draw_objects(np.random.default_rng([config.seed, index]), pool, config):
+                wanted.setdefault(spec.object_id, spec)
+    return [spec for _, pool in tasks for spec in pool if wanted.pop(spec.object_id, None) is not None]
+
+
 def scene_task(args: tuple[int, list[ObjectSpec]]) -> dict:
-    """Settle, render and label one scene with all its views; returns its record (also written to scenes/)."""
+    """Settle, render and label one scene with all its views; returns its record (also written to scenes/).
+    args: the scene's index and the objects of its split it may draw (labelled here where they are not yet)."""
     index, pool = args
     root, config = _worker["root"], _worker["config"]
     record_path = root / "scenes" / f"s{index:05d}.json"
@@ -228,17 +279,27 @@ def scene_task(args: tuple[int, list[ObjectSpec]]) -> dict:
     record: dict = {"scene": index, "split": split, "views": [], "failures": []}
     t0 = time.perf_counter()
     settled = None
-    for attempt in range(config.scene_attempts):
-        n = int(rng.integers(config.scene.min_objects, config.scene.max_objects + 1))
-        chosen = [pool[i] for i in rng.choice(len(pool), min(n, len(pool)), replace=False)]
+    pool = list(pool)
+    attempt = 0
+    while attempt < config.scene_attempts and pool:
+        chosen = draw_objects(rng, pool, config)
+        # Labels are made when a scene first needs them; an object that cannot be labelled leaves the pool and
+        # the draw is made again (it costs no attempt: only an unstable pile does).
+        unusable = {r["object_id"] for r in map(object_task, chosen) if r["status"] != "ok"}
+        if unusable:
+            pool = [s for s in pool if s.object_id not in unusable]
+            continue
         models = [_model(s) for s in chosen]
         try:
             settled = _worker["sim"].settle(models, rng)
             break
         except UnstableScene as e:
             record["failures"].append(f"scene {index} attempt {attempt}: unstable: {e}")
+            attempt += 1
     if settled is None:
-        record["status"] = "unstable"
+        record["status"] = "unstable" if pool else "empty"
+        if not pool:
+            record["failures"].append(f"scene {index}: empty scene: no usable {split} object")
         _atomic_json(record_path, record)
         return record
     object_labels = [GraspLabels.load(root / "objects" / f"{m.spec.object_id}.npz") for m in settled.models]
@@ -326,18 +387,17 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
     pool_specs = object_pool(config, root)
     ctx = mp.get_context("fork")
     with ctx.Pool(workers, initializer=_init_worker, initargs=(str(root), config)) as pool:
-        objects = list(
-            tqdm(pool.imap(object_task, pool_specs, chunksize=2), total=len(pool_specs), desc="object labels", disable=not progress)
-        )
-        t_objects = time.perf_counter() - t0
-        _atomic_json(root / "objects.json", objects)
-        usable = {s: [spec for spec, rec in zip(pool_specs, objects, strict=True) if rec["status"] == "ok" and spec.split == s] for s in SPLITS}
-        tasks = [(i, usable[scene_split(i, config.scenes)]) for i in range(config.scenes)]
-        scenes = list(
-            tqdm(pool.imap_unordered(scene_task, tasks), total=len(tasks), desc="scenes", disable=not progress)
-        )
+        # Only the objects the scenes draw are labelled: those of their first draws side by side first, any
+        # redrawn ones by the scene that needs them (object_task).
+        by_split = {s: [spec for spec in pool_specs if spec.split == s] for s in SPLITS}
+        tasks = [(i, by_split[scene_split(i, config.scenes)]) for i in range(config.scenes)]
+        needed = first_draws(config, tasks)
+        list(tqdm(pool.imap_unordered(object_task, needed), total=len(needed), desc="object labels", disable=not progress))
+        scenes = list(tqdm(pool.imap_unordered(scene_task, tasks), total=len(tasks), desc="scenes", disable=not progress))
+    objects = [object_status(root, spec) for spec in pool_specs]
+    _atomic_json(root / "objects.json", objects)
     scenes.sort(key=lambda r: r["scene"])
-    failures = [f for r in scenes for f in r.get("failures", [])] + [o["reason"] for o in objects if o["status"] != "ok"]
+    failures = [f for r in scenes for f in r.get("failures", [])] + [o["reason"] for o in objects if o["status"] == "rejected"]
     (root / "failures.jsonl").write_text("".join(json.dumps({"reason": f}) + "\n" for f in failures))
     samples = {s: sum(len(r["views"]) for r in scenes if r["split"] == s) for s in SPLITS}
     manifest = {
@@ -348,7 +408,8 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         "objects": {
             "total": len(objects),
             "ok": sum(o["status"] == "ok" for o in objects),
-            "rejected": sum(o["status"] != "ok" for o in objects),
+            "rejected": sum(o["status"] == "rejected" for o in objects),
+            "unused": sum(o["status"] == "unused" for o in objects),
             "per_split": dict(Counter(o["split"] for o in objects if o["status"] == "ok")),
             "categories": dict(Counter(o["category"] for o in objects if o["status"] == "ok")),
         },
@@ -358,7 +419,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         "skipped_views": sum(" view " in f for r in scenes for f in r.get("failures", [])),
         "labelled_points": sum(v["labelled_points"] for r in scenes for v in r["views"]),
         "physics": physics_summary(root, objects, config.physics),
-        "seconds": {"objects": round(t_objects, 1), "total": round(time.perf_counter() - t0, 1)},
+        "seconds": {"total": round(time.perf_counter() - t0, 1)},
         "bytes": sum(p.stat().st_size for p in root.rglob("*.npz") if not is_temporary(p)),
     }
     _atomic_json(manifest_path, manifest)

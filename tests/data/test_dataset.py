@@ -37,7 +37,13 @@ def tiny(tmp_path_factory):
 def test_manifest_counts(tiny):
     root, manifest = tiny
     assert manifest["status"] == "complete" and manifest["version"]
-    assert manifest["objects"]["ok"] == 9
+    counts = manifest["objects"]
+    assert counts["total"] == counts["ok"] + counts["rejected"] + counts["unused"] == 9
+    drawn = {o for path in (root / "scenes").glob("*.json") for o in json.loads(path.read_text()).get("objects", [])}
+    assert drawn and counts["ok"] >= len(drawn)  # labelled lazily: the objects the scenes drew (in some attempt), not the whole pool
+    statuses = {r["object_id"]: r["status"] for r in json.loads((root / "objects.json").read_text())}
+    assert all(statuses[o] == "ok" for o in drawn)
+    assert {p.stem for p in (root / "objects").glob("*.npz")} == {o for o, st in statuses.items() if st == "ok"}
     assert sum(manifest["samples"].values()) == len(list(root.glob("samples/*/*.npz"))) > 0
     assert json.loads((root / "manifest.json").read_text())["samples"] == manifest["samples"]
     records = [r for r in json.loads((root / "objects.json").read_text()) if r["status"] == "ok"]
