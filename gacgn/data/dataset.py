@@ -393,6 +393,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         tasks = [(i, by_split[scene_split(i, config.scenes)]) for i in range(config.scenes)]
         needed = first_draws(config, tasks)
         list(tqdm(pool.imap_unordered(object_task, needed), total=len(needed), desc="object labels", disable=not progress))
+        t_objects = time.perf_counter() - t0  # the first draws' objects; redrawn ones are labelled within the scenes
         scenes = list(tqdm(pool.imap_unordered(scene_task, tasks), total=len(tasks), desc="scenes", disable=not progress))
     objects = [object_status(root, spec) for spec in pool_specs]
     _atomic_json(root / "objects.json", objects)
@@ -419,7 +420,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
         "skipped_views": sum(" view " in f for r in scenes for f in r.get("failures", [])),
         "labelled_points": sum(v["labelled_points"] for r in scenes for v in r["views"]),
         "physics": physics_summary(root, objects, config.physics),
-        "seconds": {"total": round(time.perf_counter() - t0, 1)},
+        "seconds": {"objects": round(t_objects, 1), "total": round(time.perf_counter() - t0, 1)},
         "bytes": sum(p.stat().st_size for p in root.rglob("*.npz") if not is_temporary(p)),
     }
     _atomic_json(manifest_path, manifest)
