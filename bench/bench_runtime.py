@@ -11,7 +11,7 @@ decodes the same random query points (the network's normalised cube, some beyond
   compiled   gacgn.nets.runtime.CompiledDecoder: the projected decoder compiled by AOTInductor (what the
              checker runs where a C++ compiler is found); its one-off compile time is printed
   torch.compile  the projected decoder under torch.compile (inductor, dynamic query count), compiled in-process at
-             its first calls (timed apart), as a server would recompile it at every start
+             its first calls (timed apart: a first run compiles, later processes find inductor's on-disk cache)
   onnx       the same projected decoder exported to ONNX (opset 17, the query count dynamic) and run by ONNX Runtime's
              CPU execution provider with ORT_ENABLE_ALL graph optimisations (needs the `bench` extra)
 
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"occupancy decoder, {args.threads} threads, median of {args.repeats} ({platform.processor() or platform.machine()}, "
           f"torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}); compile {compile_s:.1f} s once")
     if dynamic is not None:
-        print(f"torch.compile: {torch_compile_s:.1f} s in-process at its first calls (at every start)")
+        print(f"torch.compile: {torch_compile_s:.1f} s in-process at its first calls (inductor's on-disk cache, if warm, included)")
     print(f"{'queries':>9s}{'eager ms':>10s}{'compiled ms':>13s}{'x':>6s}{'t.compile ms':>14s}{'x':>6s}{'onnx ms':>10s}{'x':>6s}{'max diff':>10s}")
     for r in rows:
         tc = (f"{r['torch_compile_ms']:14.1f}{r['eager_ms'] / r['torch_compile_ms']:6.2f}" if "torch_compile_ms" in r
