@@ -83,8 +83,8 @@ def encoder_inputs() -> tuple[object, tuple[torch.Tensor, ...]]:
 
 
 def encoder_rows(repeats: int, threads: int, folder: pathlib.Path | None, with_torch_compile: bool, aot: bool = True) -> dict:
-    """The grasp encoder's median ms per runtime and each one's largest difference from eager's outputs (aot False:
-    without AOTInductor's compile, for the tests)."""
+    """The grasp encoder's median ms per runtime and each one's largest difference from eager's outputs, relative to
+    the output's largest magnitude (aot False: without AOTInductor's compile, for the tests)."""
     from gacgn.nets.runtime import CompiledEncoder, _EncoderModule
 
     model, inputs = encoder_inputs()
@@ -114,8 +114,9 @@ def encoder_rows(repeats: int, threads: int, folder: pathlib.Path | None, with_t
             runs["onnx"] = lambda: [torch.from_numpy(a) for a in session.run(None, {k: v for k, v in feeds.items() if k in used})]
         for name, fn in runs.items():
             got = [t.numpy() for t in fn()]
+            # relative to each output's largest magnitude: the features reach the hundreds
             out[name] = {"ms": median_ms(fn, repeats),
-                         "max_diff": float(max(np.abs(g - e).max() for g, e in zip(got, expected, strict=True)))}
+                         "max_diff": float(max(np.abs(g - e).max() / max(1.0, float(np.abs(e).max())) for g, e in zip(got, expected, strict=True)))}
     return out
 
 
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['queries']:9d}{r['eager_ms']:10.1f}{r['compiled_ms']:13.1f}{r['eager_ms'] / r['compiled_ms']:6.2f}{tc}{onnx}{diff:10.1e}")
     print(f"grasp encoder (batch 1, the config's shapes), median of {args.repeats}; AOTInductor compile {encoder['compile_s']:.1f} s once"
           + (f", torch.compile {encoder['torch_compile_s']:.1f} s at its first call" if "torch_compile_s" in encoder else ""))
-    print(f"{'runtime':>14s}{'ms':>9s}{'x eager':>9s}{'max diff':>10s}")
+    print(f"{'runtime':>14s}{'ms':>9s}{'x eager':>9s}{'rel diff':>10s}")
     for name in ("eager", "compiled", "torch.compile", "onnx"):
         if name in encoder:
             r = encoder[name]

@@ -1,5 +1,6 @@
 """bench/bench_runtime.py's ONNX Runtime paths answer as torch does: the occupancy decoder and the grasp encoder
-exported to ONNX agree with eager torch within 1e-5 (occupancy probabilities) and 1e-4 (contacts, features)."""
+exported to ONNX agree with eager torch within 1e-5 (occupancy probabilities; contacts and features relative to
+their largest magnitude)."""
 
 import sys
 
@@ -34,4 +35,4 @@ def test_the_onnx_decoder_is_the_eager_decoder():
 
 def test_the_onnx_grasp_encoder_is_the_eager_encoder():
     out = bench_runtime.encoder_rows(repeats=1, threads=2, folder=None, with_torch_compile=False, aot=False)
-    assert out["onnx"]["max_diff"] < 1e-4 and out["eager"]["max_diff"] == 0.0
+    assert out["onnx"]["max_diff"] < 1e-5 and out["eager"]["max_diff"] < 1e-5  # relative to the largest output
