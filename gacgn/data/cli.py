@@ -55,7 +55,7 @@ def _generate(args: argparse.Namespace) -> int:
         camera=dataclasses.replace(CameraConfig(), depth_noise=args.depth_noise),
     )
     try:
-        manifest = generate(args.out, config, workers=args.workers, progress=not args.quiet)
+        manifest = generate(args.out, config, workers=args.workers, progress=not args.quiet, ray_address=args.ray)
     except ValueError as e:
         print(f"gacgn-data generate: {e}", file=sys.stderr)
         return 2
@@ -200,7 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--scenes", type=int, default=base.scenes)
     g.add_argument("--views", type=int, default=base.views)
     g.add_argument("--seed", type=int, default=base.seed)
-    g.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    g.add_argument("--workers", type=int, default=None, help="processes, or Ray actors with --ray (default: all cores)")
+    g.add_argument("--ray", default="", metavar="ADDRESS",
+                   help="run the workers as Ray actors: 'local' (a Ray instance on this machine), 'auto' (the cluster this "
+                        "machine is in) or a cluster's address; the output folder must be one shared path on every node")
     g.add_argument("--points", type=int, default=base.num_points, help="points kept per view")
     g.add_argument("--pairs", type=int, default=base.labels.num_pairs, help="antipodal pairs per object (paper: 100000)")
     g.add_argument("--mu", type=float, default=base.labels.friction_coefficient, help="friction coefficient")

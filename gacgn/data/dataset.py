@@ -368,8 +368,11 @@ def _render_view(settled, meshes, labels, config: DatasetConfig, rng) -> tuple[S
 # --------------------------------------------------------------------------- the pipeline
 
 
-def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | None = None, progress: bool = True) -> dict:
-    """Generate (or resume) a dataset in `root`; returns the manifest it writes."""
+def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | None = None, progress: bool = True,
+             ray_address: str = "") -> dict:
+    """Generate (or resume) a dataset in `root`; returns the manifest it writes. workers: processes (default: the
+    cores), or Ray actors with ray_address ("local", "auto" or a cluster's address: gacgn.data.ray_workers; the
+    same dataset either way)."""
     from tqdm import tqdm
 
     root = pathlib.Path(root)
@@ -385,8 +388,13 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     pool_specs = object_pool(config, root)
-    ctx = mp.get_context("fork")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(root), config)) as pool:
+    if ray_address:
+        from gacgn.data.ray_workers import RayWorkers
+
+        runner = RayWorkers(ray_address, workers, _init_worker, (str(root.resolve()), config))
+    else:
+        runner = mp.get_context("fork").Pool(workers, initializer=_init_worker, initargs=(str(root), config))
+    with runner as pool:
         # Only the objects the scenes draw are labelled: those of their first draws side by side first, any
         # redrawn ones by the scene that needs them (object_task).
         by_split = {s: [spec for spec in pool_specs if spec.split == s] for s in SPLITS}
