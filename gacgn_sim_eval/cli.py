@@ -35,7 +35,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--trials", type=int, default=BenchmarkConfig().trials, help="trials per cell")
     r.add_argument("--grippers", default=",".join(GRIPPERS))
     r.add_argument("--methods", default=",".join(METHODS))
-    r.add_argument("--workers", type=int, default=0)
+    r.add_argument("--workers", type=int, default=0, help="processes, or Ray actors with --ray (default: all cores)")
+    r.add_argument("--ray", default="", metavar="ADDRESS",
+                   help="run the trials as Ray actors: 'local', 'auto' (this machine's cluster) or a cluster's address; "
+                        "--server must then be reachable from every node and --out one shared path")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
     r.add_argument("--opening-margin", type=float, default=None,
@@ -111,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         grippers=tuple(args.grippers.split(",")),
         methods=tuple(args.methods.split(",")),
         workers=args.workers,
+        ray_address=args.ray,
         seed=args.seed,
         proposals=20 if args.quick else BenchmarkConfig().proposals,
         objects=tuple(str(d) for d in args.objects),

@@ -58,7 +58,10 @@ class BenchmarkConfig:
     """Every registered method (gacgn_sim_eval.methods.METHODS), in the tables' row order."""
     seed: int = 0
     workers: int = 0
-    """Processes (0: all cores)."""
+    """Processes, or Ray actors with ray_address (0: all cores)."""
+    ray_address: str = ""
+    """Run the trials as Ray actors (gacgn.core.ray_workers): "local", "auto" or a cluster's address; the server must
+    be reachable from every node and the output folder shared. Empty: a local process pool."""
     proposals: int = 50
     """Grasps requested per call (coverage is measured on all of them; the top ones are executed)."""
     objects: tuple[str, ...] = ()
@@ -358,11 +361,15 @@ def run(server: str, out: pathlib.Path, config: BenchmarkConfig, progress: bool 
         write_text_atomic(out / "skipped_objects.json", json.dumps(skipped, indent=2))
     methods = [m for m in config.methods if not availability.get(m)]
     workers = config.workers or os.cpu_count() or 1
-    # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
-    ctx = mp.get_context("spawn")
     end_torn_line(path)
-    initargs = (server, config, str(out / "cache"), prov["id"], specs)
-    with ctx.Pool(workers, initializer=_init, initargs=initargs) as pool:
+    initargs = (server, config, str(out.resolve() / "cache"), prov["id"], specs)
+    if config.ray_address:
+        from gacgn.core.ray_workers import RayWorkers
+
+        runner = RayWorkers(config.ray_address, workers, _init, initargs)
+    else:  # spawn, not fork: a forked child inherits the parent's gRPC threads and can hang in them.
+        runner = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=initargs)
+    with runner as pool:
         # Rounds: a failed scene found in one round is replaced by a further index in the next.
         records = [r for r in records if r["status"] != "error"]
         while tasks := _schedule(records, config, methods):

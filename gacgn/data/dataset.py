@@ -371,7 +371,7 @@ def _render_view(settled, meshes, labels, config: DatasetConfig, rng) -> tuple[S
 def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | None = None, progress: bool = True,
              ray_address: str = "") -> dict:
     """Generate (or resume) a dataset in `root`; returns the manifest it writes. workers: processes (default: the
-    cores), or Ray actors with ray_address ("local", "auto" or a cluster's address: gacgn.data.ray_workers; the
+    cores), or Ray actors with ray_address ("local", "auto" or a cluster's address: gacgn.core.ray_workers; the
     same dataset either way)."""
     from tqdm import tqdm
 
@@ -389,7 +389,7 @@ def generate(root: str | pathlib.Path, config: DatasetConfig, workers: int | Non
     t0 = time.perf_counter()
     pool_specs = object_pool(config, root)
     if ray_address:
-        from gacgn.data.ray_workers import RayWorkers
+        from gacgn.core.ray_workers import RayWorkers
 
         runner = RayWorkers(ray_address, workers, _init_worker, (str(root.resolve()), config))
     else:

@@ -1,5 +1,7 @@
 """Running the benchmark (gacgn_sim_eval.runner and the CLI): the README's --quick command, scheduling, GIFs."""
 
+import dataclasses
+
 import pytest
 
 
@@ -251,3 +253,20 @@ def test_the_opening_margin_reaches_the_planners(eval_server, tmp_path):
         assert grasps
         for x in grasps:
             assert np.isclose(x["opening"], min(g.max_width, x["width"] + 2 * expected)) or np.isclose(x["opening"], g.max_width), x
+
+
+def test_trials_on_ray_are_the_local_pools(eval_server, tmp_path):
+    """`gacgn-sim-eval run --ray local`: the same records as the local pool (apart from measured latencies)."""
+    pytest.importorskip("ray")
+    from gacgn_sim_eval.runner import BenchmarkConfig, read_records, run
+
+    config = BenchmarkConfig(trials=2, grippers=("panda",), methods=("geometric",), workers=2, proposals=10)
+
+    def cells(out):
+        return {(r["trial"], r["gripper"], r["method"]): {k: v for k, v in r.items() if k != "latency_ms"} for r in read_records(out)}
+
+    server = f"127.0.0.1:{eval_server.port}"
+    run(server, tmp_path / "local", config, progress=False)
+    run(server, tmp_path / "ray", dataclasses.replace(config, ray_address="local"), progress=False)
+    local, on_ray = cells(tmp_path / "local" / "trials.jsonl"), cells(tmp_path / "ray" / "trials.jsonl")
+    assert on_ray == local and sum(r["status"] == "ok" for r in local.values()) == 2

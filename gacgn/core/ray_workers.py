@@ -1,11 +1,11 @@
-"""The dataset's workers as Ray actors, for generation on a cluster (`gacgn-data generate --ray ADDRESS`).
+"""A pool of workers as Ray actors, for the long jobs on a cluster (`gacgn-data generate --ray ADDRESS`,
+`gacgn-sim-eval run --ray ADDRESS`).
 
-Each actor runs the dataset's worker initialiser once (its folder, configuration, object models and simulator, as
-a local pool process does) and then the object and scene tasks it is handed; RayWorkers.imap_unordered gives
-their results as they finish, as multiprocessing.Pool.imap_unordered does, so the generation's progress bars,
-outputs and resumption are the local pool's. Every actor writes into the dataset folder, which must therefore be
-the same path on every node (a shared file system); the object labels' locks (filelock) keep two nodes from
-labelling one object at once where that file system supports locks.
+Each actor runs the job's worker initialiser once (what a multiprocessing.Pool's initializer sets up: the dataset's
+folder, configuration, object models and simulator; the benchmark's client and scenes) and then the tasks it is
+handed; RayWorkers.imap_unordered gives their results as they finish, as multiprocessing.Pool.imap_unordered
+does, so a job's progress bars, outputs and resumption are the local pool's. The actors write into the job's
+output folder, which must therefore be the same path on every node (a shared file system).
 
 address: "local" starts a Ray instance on this machine with `workers` CPUs (and stops it afterwards); "auto"
 joins the cluster this machine belongs to; anything else is a cluster's address (ray://HOST:10001 or HOST:6379).
