@@ -109,9 +109,9 @@ class _Worker:
 class WorkerPool:
     """`processes` worker processes running planner calls (gacgn_server.calls.Runner).
 
-    The workers start side by side; each loads and warms up its models before the pool is returned. run() waits for an idle worker, hands it the call and
-    waits for its answer, raising what the work raised; a worker that dies fails its call with WorkerLost and is
-    replaced in the background. threads: torch intra-op threads shared by the calls running at once (0: the cores).
+    The workers start side by side; each loads and warms up its models before the pool is returned. run() waits for
+    an idle worker, hands it the call and waits for its answer, raising what the work raised; a worker that dies
+    fails its call with WorkerLost and is replaced in the background. threads: torch intra-op threads shared by the calls running at once (0: the cores).
     """
 
     def __init__(self, config: ServerConfig, processes: int, threads: int = 0) -> None:
@@ -131,7 +131,7 @@ class WorkerPool:
         launched: list[mp.process.BaseProcess] = []
         try:
             # All at once: where a compiled network is not cached yet, one worker compiles it and the others wait
-            # for it (gacgn.nets.runtime.compiled_package locks each package).
+            # for it (gacgn.nets.runtime.compiled_package holds the cache folder's lock while it compiles).
             started = [self._launch(index) for index in range(processes)]
             launched = [process for process, _, _ in started]
             for index, (process, conn, t0) in enumerate(started):
