@@ -28,14 +28,12 @@ import platform
 import sys
 import time
 
-import numpy as np
 from gacgn_client import GraspPlannerClient
 
 from gacgn.core.files import write_json_atomic
-from gacgn.data import synthetic
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from bench_service import percentiles, planar_move, start_server  # noqa: E402
+from bench_service import bench_scene, percentiles, planar_move, start_server  # noqa: E402
 
 GRIPPERS = ["panda", "panda_large", "robotiq_2f_140"]
 
@@ -48,8 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/many.json"))
     args = parser.parse_args(argv)
 
-    sc = synthetic.table_scene(seed=0, resolution=(200, 150))
-    keep = np.sort(np.random.default_rng(0).choice(len(sc.points_world), args.points, replace=False))
+    sc, keep = bench_scene(args.points)
     points = sc.points_camera[keep]
     masks = [sc.mask(i)[keep] for i in range(len(sc.meshes))]
     moves = [planar_move(m.centroid, -0.15, -0.15, 30) for m in sc.meshes]

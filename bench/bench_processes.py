@@ -18,18 +18,15 @@ import pathlib
 import platform
 import subprocess
 import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 from gacgn_client import GraspPlannerClient
 
 from gacgn.core.files import write_json_atomic
-from gacgn.data import synthetic
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from bench_service import percentiles, planar_move, rss_mb, start_server  # noqa: E402
+from bench_service import PeakRSS, bench_scene, percentiles, planar_move, start_server  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,8 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     if not settings or min(settings) < 1:
         parser.error(f"--processes {args.processes!r}: each must be at least 1")
 
-    sc = synthetic.table_scene(seed=0, resolution=(200, 150))
-    keep = np.sort(np.random.default_rng(0).choice(len(sc.points_world), args.points, replace=False))
+    sc, keep = bench_scene(args.points)
     points, mask = sc.points_camera[keep], sc.mask(0)[keep]
     T_target = planar_move(sc.meshes[0].centroid, -0.15, -0.15, 30.0)
 
@@ -74,16 +70,6 @@ def main(argv: list[str] | None = None) -> int:
                 single[n].append(time.perf_counter() - t0)
         rows = {}
         for n, (proc, port) in servers.items():
-            peak = [rss_mb(proc.pid)]
-            stop = threading.Event()
-
-            def sample(peak=peak, stop=stop, pid=proc.pid) -> None:
-                while not stop.wait(0.05):
-                    peak[0] = max(peak[0], rss_mb(pid))
-
-            sampler = threading.Thread(target=sample)
-            sampler.start()
-
             def run(count: int, port=port) -> None:
                 with GraspPlannerClient(f"127.0.0.1:{port}", timeout=600) as c:
                     for _ in range(count):
@@ -91,17 +77,16 @@ def main(argv: list[str] | None = None) -> int:
 
             per_client = max(2, args.repeats // args.concurrency)
             total = per_client * args.concurrency
-            t0 = time.perf_counter()
-            run(total)
-            one = total / (time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            with ThreadPoolExecutor(args.concurrency) as pool:
-                list(pool.map(run, [per_client] * args.concurrency))
-            many = total / (time.perf_counter() - t0)
-            stop.set()
-            sampler.join()
+            with PeakRSS(proc.pid) as peak:
+                t0 = time.perf_counter()
+                run(total)
+                one = total / (time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                with ThreadPoolExecutor(args.concurrency) as pool:
+                    list(pool.map(run, [per_client] * args.concurrency))
+                many = total / (time.perf_counter() - t0)
             rows[str(n)] = {"processes": n, "single_call": percentiles(single[n]), "rps_1_client": one,
-                            f"rps_{args.concurrency}_clients": many, "ratio": many / one, "peak_rss_mb": peak[0],
+                            f"rps_{args.concurrency}_clients": many, "ratio": many / one, "peak_rss_mb": peak.mb,
                             "start_to_serving_s": started[n], "grasps": grasps[n]}
         for c in clients.values():
             c.close()

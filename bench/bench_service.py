@@ -69,6 +69,34 @@ def rss_mb(pid: int) -> float:
     return total
 
 
+class PeakRSS:
+    """A context that samples rss_mb(pid) every 50 ms while it is open; `mb` is the largest seen."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid, self.mb = pid, rss_mb(pid)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample)
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.05):
+            self.mb = max(self.mb, rss_mb(self.pid))
+
+    def __enter__(self) -> PeakRSS:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def bench_scene(points: int) -> tuple[synthetic.SyntheticScene, np.ndarray]:
+    """The benchmarks' scene (gacgn.data.synthetic.table_scene(seed=0), object 0 the 12 x 5 x 5 cm box) and the
+    sorted indices (points,) of the points kept of it."""
+    sc = synthetic.table_scene(seed=0, resolution=(200, 150))
+    return sc, np.sort(np.random.default_rng(0).choice(len(sc.points_world), points, replace=False))
+
+
 def percentiles(samples: list[float]) -> dict[str, float]:
     a = np.asarray(samples) * 1e3
     return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)), "mean_ms": float(a.mean())}
@@ -99,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/service.json"))
     args = parser.parse_args(argv)
 
-    sc = synthetic.table_scene(seed=0, resolution=(200, 150))
-    keep = np.sort(np.random.default_rng(0).choice(len(sc.points_world), args.points, replace=False))
+    sc, keep = bench_scene(args.points)
     points_camera = sc.points_camera[keep]
     mask = sc.mask(0)[keep]
     T_world_camera = sc.T_world_camera
@@ -175,21 +202,11 @@ def main(argv: list[str] | None = None) -> int:
                         over_grpc(c)
 
             per_client = max(2, args.repeats // args.concurrency)
-            peak = [rss_mb(proc.pid)]
-            stop = threading.Event()
-
-            def sample_rss(peak=peak, stop=stop) -> None:
-                while not stop.wait(0.05):
-                    peak[0] = max(peak[0], rss_mb(proc.pid))
-
-            sampler = threading.Thread(target=sample_rss)
-            sampler.start()
-            t0 = time.perf_counter()
-            with ThreadPoolExecutor(args.concurrency) as pool:
-                list(pool.map(worker, [per_client] * args.concurrency))
-            concurrent_rps = args.concurrency * per_client / (time.perf_counter() - t0)
-            stop.set()
-            sampler.join()
+            with PeakRSS(proc.pid) as peak:
+                t0 = time.perf_counter()
+                with ThreadPoolExecutor(args.concurrency) as pool:
+                    list(pool.map(worker, [per_client] * args.concurrency))
+                concurrent_rps = args.concurrency * per_client / (time.perf_counter() - t0)
             inproc, over = percentiles(t_inproc), percentiles(t_grpc)
             transport = np.asarray(t_grpc) - np.asarray(server_side)
             results[backend] = {
@@ -200,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                 "grpc_transport_ms_p50": float(np.percentile(transport, 50) * 1e3),
                 "grpc_transport_fraction_p50": float(np.percentile(transport / np.asarray(t_inproc), 50)),
                 "throughput_rps": {"1_client": sequential_rps, f"{args.concurrency}_clients": concurrent_rps},
-                "server_peak_rss_mb": peak[0],
+                "server_peak_rss_mb": peak.mb,
                 "server_description": described.get(name, ""),
                 "server_stage_ms_last": reply.timings_ms,
                 "rejected_last": reply.rejected,

@@ -7,7 +7,6 @@ import logging
 import pathlib
 import signal
 import threading
-import time
 from concurrent import futures
 from dataclasses import dataclass
 
@@ -25,7 +24,7 @@ from gacgn.planning.backends import MissingModel, Registry
 from gacgn_server.calls import LocalRunner, Runner, registry_for
 from gacgn_server.config import ServerConfig, parse_args
 from gacgn_server.servicer import GraspPlannerServicer
-from gacgn_server.workers import WorkerPool, WorkerStartFailed, available_cores
+from gacgn_server.workers import WorkerPool, available_cores
 
 log = logging.getLogger("gacgn.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["GraspPlannerService"].full_name
@@ -150,10 +149,8 @@ def _serve(config: ServerConfig, runner: Runner, ready: bool) -> RunningServer:
 
 def mark_ready(running: RunningServer, config: ServerConfig) -> None:
     """Warm up when configured, then accept planner calls and report SERVING."""
-    if config.warmup and config.processes == 1:  # worker processes warmed up as they started
-        t0 = time.perf_counter()
+    if config.warmup:
         running.servicer.runner.warm_up()
-        log.info("warm-up done in %.0f ms", 1e3 * (time.perf_counter() - t0))
     running.servicer.ready.set()
     running.set_serving(True)
 
@@ -164,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     try:
         running = create_server(config, ready=False)
-    except (MissingModel, ModelIntegrityError, InvalidInput, WorkerStartFailed, RuntimeError, ValueError, OSError) as e:
+    except (MissingModel, ModelIntegrityError, InvalidInput, RuntimeError, ValueError, OSError) as e:  # WorkerStartFailed is a RuntimeError
         log.error("not starting: %s", e)
         return 2
     info = running.servicer.runner.info

@@ -8,6 +8,7 @@ What crosses a process boundary is only these values, so both ways answer a requ
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from gacgn.planning.planner import ManyPlans, PlanOptions, Scene, plan_grasps, p
 from gacgn_server.config import ServerConfig
 from gacgn_server.convert import CollisionCall, ProposeCall
 
+log = logging.getLogger("gacgn.server")
 Call = TypeVar("Call")
 Outcome = TypeVar("Outcome")
 
@@ -157,7 +159,9 @@ class LocalRunner:
         return work(self.registry, call, deadline)
 
     def warm_up(self) -> None:
+        t0 = time.perf_counter()
         warm_up(self.registry)
+        log.info("warm-up done in %.0f ms", 1e3 * (time.perf_counter() - t0))
 
     def close(self) -> None:
         pass

@@ -34,6 +34,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
+from filelock import FileLock
 
 from gacgn.core.files import atomic_path, is_temporary, remove_stale_temporaries, write_text_atomic
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
@@ -166,8 +167,6 @@ def object_task(spec: ObjectSpec) -> dict:
     shake-tested and written (objects/<id>.npz, <id>_physics.json), or rejected with the reason. The record is
     kept as objects/<id>.json, so each object is labelled (or rejected) once; scene workers that want the same
     object at the same time take its lock, and one labels it while the others wait."""
-    from filelock import FileLock
-
     root = _worker["root"]
     record_path = root / "objects" / f"{spec.object_id}.json"
     if record_path.exists():
@@ -248,15 +247,15 @@ def draw_objects(rng: np.random.Generator, pool: list[ObjectSpec], config: Datas
 
 
 def first_draws(config: DatasetConfig, tasks: list[tuple[int, list[ObjectSpec]]]) -> list[ObjectSpec]:
-    """The objects the scenes' first draws take (scene_task draws the same from the same seed), each once, in
-    pool order: labelled side by side before the scenes start, so that a few scenes do not wait on one worker
-    labelling their objects one after the other."""
+    """The objects the scenes' first draws take (scene_task draws the same from the same seed), each once: labelled
+    side by side before the scenes start, so that a few scenes do not wait on one worker labelling their objects
+    one after the other."""
     wanted: dict[str, ObjectSpec] = {}
     for index, pool in tasks:
         if pool:
             for spec in draw_objects(np.random.default_rng([config.seed, index]), pool, config):
                 wanted.setdefault(spec.object_id, spec)
-    return [spec for _, pool in tasks for spec in pool if wanted.pop(spec.object_id, None) is not None]
+    return list(wanted.values())
 
 
 def scene_task(args: tuple[int, list[ObjectSpec]]) -> dict:
@@ -268,11 +267,6 @@ def scene_task(args: tuple[int, list[ObjectSpec]]) -> dict:
     if record_path.exists():
         return json.loads(record_path.read_text())
     split = scene_split(index, config.scenes)
-    if not pool:
-        record = {"scene": index, "split": split, "views": [], "status": "empty"}
-        record["failures"] = [f"scene {index}: empty scene: no usable {split} object"]
-        _atomic_json(record_path, record)
-        return record
     if _worker["sim"] is None:
         _worker["sim"] = Simulator(root / "objects", config.scene)
     rng = np.random.default_rng([config.seed, index])
