@@ -2,12 +2,14 @@
 
   gacgn-train grasp --data DIR --out runs/grasp [--minutes 90] [--batch-size 2] [--label-filter panda]
                     [--seed 0] [--network-like W.pt] [--no-width-bins] [--init-from RUN/checkpoint.pt]
-                    [--bundle gacgn_grasp]
-  gacgn-train occupancy --data DIR --out runs/occupancy [--minutes 60] [--bundle gacgn_occupancy]
+                    [--nproc 1] [--bundle gacgn_grasp]
+  gacgn-train occupancy --data DIR --out runs/occupancy [--minutes 60] [--nproc 1] [--bundle gacgn_occupancy]
   gacgn-train evaluate --weights W.pt --data DIR [--label-filter panda] [--out metrics.json]
                     the grasp metrics of any weights on a dataset's val and test samples (before / after)
 
-Training resumes from OUT/checkpoint.pt. With --bundle NAME the final weights are copied to
+Training resumes from OUT/checkpoint.pt. --nproc N trains data-parallel on N local processes (each computes
+1/N of every --batch-size global batch; gacgn.training.distributed); on several machines start it with
+torchrun instead (`torchrun --nnodes M --nproc-per-node N --rdzv-endpoint HOST:PORT -m gacgn.training.cli grasp ...`). With --bundle NAME the final weights are copied to
 gacgn/weights/NAME.pt with a model card NAME.md (data version, the exact command, metrics, sha256).
 """
 
@@ -27,6 +29,7 @@ from gacgn.core.grippers import PRESETS
 from gacgn.nets.grasp_network import NetworkConfig, parameter_count
 from gacgn.nets.occupancy_network import OccupancyConfig
 from gacgn.nets.weights import WEIGHTS_DIR, pin_checksum, sha256_of
+from gacgn.training.distributed import from_environment, launch
 from gacgn.training.grasp import TrainConfig, train
 from gacgn.training.occupancy import OccupancyTrainConfig
 
@@ -111,13 +114,47 @@ def _bundle(args: argparse.Namespace, argv: list[str] | None) -> tuple[pathlib.P
     return target, "gacgn-train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
 
 
-def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
+def _trainer(kind: str):
+    """The train function of "grasp" or "occupancy" (both take data, out, network config, config, progress, world)."""
+    if kind == "grasp":
+        return train
     from gacgn.training.occupancy import train as train_occupancy
 
+    return train_occupancy
+
+
+def _process_share(kind: str, *args: object) -> None:
+    """One of --nproc's processes: its share of the run (gacgn.training.distributed.launch)."""
+    _trainer(kind)(*args, world=from_environment())
+
+
+def run_training(kind: str, nproc: int, data: pathlib.Path, out: pathlib.Path, network: object, config: object, progress: bool) -> dict | None:
+    """Train on this process, on `nproc` local ones it spawns, or (under torchrun) as this process's share; returns
+    the run's summary where this process is rank 0, None elsewhere."""
+    world = from_environment()
+    if world is not None:
+        summary = _trainer(kind)(data, out, network, config, progress, world=world)
+        return summary if world.is_main else None
+    if nproc > 1:
+        launch(nproc, _process_share, kind, data, out, network, config, progress)
+        return json.loads((out / "validation.json").read_text())
+    return _trainer(kind)(data, out, network, config, progress)
+
+
+def _check_processes(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.nproc < 1:
+        parser.error(f"--nproc {args.nproc}: must be at least 1")
+    if args.batch_size % args.nproc:
+        parser.error(f"--batch-size {args.batch_size} is not a multiple of --nproc {args.nproc} (each process computes an equal share)")
+
+
+def _occupancy(args: argparse.Namespace, argv: list[str] | None) -> int:
     config = dataclasses.replace(OccupancyTrainConfig(), minutes=args.minutes, max_steps=args.max_steps, batch_size=args.batch_size, seed=args.seed)
     sizes = {k: getattr(args, k) for k in ("resolution", "channels", "hidden", "encoder_blocks", "decoder_blocks", "unet_depth")}
     model_config = OccupancyConfig(**{k: v for k, v in sizes.items() if v is not None})
-    summary = train_occupancy(args.data, args.out, model_config, config, progress=not args.quiet)
+    summary = run_training("occupancy", args.nproc, args.data, args.out, model_config, config, not args.quiet)
+    if summary is None:
+        return 0
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:
         target, command = _bundle(args, argv)
@@ -233,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="start a new run from these weights or checkpoint (tensors whose name and shape match; the rest start fresh)",
     )
+    g.add_argument("--nproc", type=int, default=1, help="training processes on this machine (data-parallel, gloo on CPUs)")
     g.add_argument("--quiet", action="store_true")
     o = sub.add_parser("occupancy", help="the occupancy network (learned collision checker)")
     o.add_argument("--data", required=True, type=pathlib.Path)
@@ -252,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         ("unet_depth", "U-Net levels"),
     ):
         o.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help=f"{help_text} (default {getattr(defaults, name)})")
+    o.add_argument("--nproc", type=int, default=1, help="training processes on this machine (data-parallel, gloo on CPUs)")
     o.add_argument("--quiet", action="store_true")
     e = sub.add_parser("evaluate", help="the grasp metrics of a weights file on a dataset's held-out samples")
     e.add_argument("--weights", required=True, type=pathlib.Path)
@@ -260,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--samples", type=int, default=0, help="per split (0: all)")
     e.add_argument("--out", type=pathlib.Path, default=None, help="also write the metrics here (JSON)")
     args = parser.parse_args(argv)
+    if args.model in ("grasp", "occupancy"):
+        _check_processes(parser, args)
     if args.model == "occupancy":
         return _occupancy(args, argv)
     if args.model == "evaluate":
@@ -279,7 +320,9 @@ def main(argv: list[str] | None = None) -> int:
     network = NetworkConfig() if args.network_like is None else _network_of(args.network_like)
     if args.no_width_bins:
         network = dataclasses.replace(network, width_edges=())
-    summary = train(args.data, args.out, network, config, progress=not args.quiet)
+    summary = run_training("grasp", args.nproc, args.data, args.out, network, config, not args.quiet)
+    if summary is None:
+        return 0
     print(json.dumps({k: summary[k] for k in ("steps", "minutes", "val", "test")}, indent=2))
     if args.bundle:
         target, command = _bundle(args, argv)

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import pathlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,7 @@ from gacgn.nets.grasp_network import (
     widths_for_range,
 )
 from gacgn.planning.planner import PlanOptions
+from gacgn.training.distributed import SINGLE, World
 from gacgn.training.loop import LoopConfig, run, training_device
 
 
@@ -180,7 +182,12 @@ def confidence_targets(positive: torch.Tensor, quality: torch.Tensor | None, flo
     return positive.float() * (floor + (1.0 - floor) * quality.to(positive.device))
 
 
-def confidence_loss(logit: torch.Tensor, target: torch.Tensor, topk: int) -> torch.Tensor:
+def batch_mean(values: torch.Tensor) -> torch.Tensor:
+    """The mean of `values` (any shape); 0 (still part of the graph) where it is empty."""
+    return values.sum() / max(values.numel(), 1)
+
+
+def confidence_loss(logit: torch.Tensor, target: torch.Tensor, topk: int, mean: Callable[[torch.Tensor], torch.Tensor] = batch_mean) -> torch.Tensor:
     """Mean over the top-k hardest points plus the mean over all, of the KL divergence between Bernoulli(target) and
     Bernoulli(sigmoid(logit)) (B, C): the BCE less the target's entropy, so that a soft target's irreducible loss
     does not count as hardness. Its gradient is the BCE's."""
@@ -188,28 +195,27 @@ def confidence_loss(logit: torch.Tensor, target: torch.Tensor, topk: int) -> tor
     t = target.clamp(1e-6, 1.0 - 1e-6)
     entropy = -(t * t.log() + (1.0 - t) * (1.0 - t).log())
     kl = bce - torch.where((target > 0) & (target < 1), entropy, torch.zeros_like(entropy))
-    return kl.topk(min(topk, kl.shape[1]), dim=1).values.mean() + kl.mean()
+    return mean(kl.topk(min(topk, kl.shape[1]), dim=1).values) + mean(kl)
 
 
 def losses(out: dict[str, torch.Tensor], batch: Batch, topk: int, edges: tuple[float, ...] = (),
-           quality_floor: float = TrainConfig.quality_floor) -> dict[str, torch.Tensor]:
-    """The training losses (scalars); edges: the network's width bins (NetworkConfig.width_edges)."""
+           quality_floor: float = TrainConfig.quality_floor,
+           mean: Callable[[torch.Tensor], torch.Tensor] = batch_mean) -> dict[str, torch.Tensor]:
+    """The training losses (scalars); edges: the network's width bins (NetworkConfig.width_edges). mean: how a
+    term averages its values (batch_mean; on several processes World.mean, the global batch's mean, so every
+    process calls it for every term, positives or not)."""
     pos = batch.positive
-    conf = confidence_loss(out["confidence_logit"], confidence_targets(pos, batch.quality, quality_floor), topk)
-    zero = out["width"].sum() * 0.0
-    if pos.any():
-        cos = (out["baseline"][pos] * batch.baseline[pos]).sum(dim=1)
-        baseline = (1.0 - cos).mean()
-        if "width_logit" in out:
-            target = width_targets(batch.width[pos], edges)
-            width = -(target * F.log_softmax(out["width_logit"][pos], dim=1)).sum(dim=1).mean()
-        else:
-            width = F.smooth_l1_loss(out["width"][pos] / 0.01, batch.width[pos] / 0.01)
-        approach = F.binary_cross_entropy_with_logits(out["approach_logit"][pos], batch.valid_bins[pos].float())
-        valid = batch.valid_bins[pos]
-        depth = F.smooth_l1_loss(out["depth"][pos][valid] / 0.01, batch.depth[pos][valid] / 0.01) if valid.any() else zero
+    conf = confidence_loss(out["confidence_logit"], confidence_targets(pos, batch.quality, quality_floor), topk, mean)
+    cos = (out["baseline"][pos] * batch.baseline[pos]).sum(dim=1)
+    baseline = mean(1.0 - cos)
+    if "width_logit" in out:
+        target = width_targets(batch.width[pos], edges)
+        width = mean(-(target * F.log_softmax(out["width_logit"][pos], dim=1)).sum(dim=1))
     else:
-        baseline = width = approach = depth = zero
+        width = mean(F.smooth_l1_loss(out["width"][pos] / 0.01, batch.width[pos] / 0.01, reduction="none"))
+    approach = mean(F.binary_cross_entropy_with_logits(out["approach_logit"][pos], batch.valid_bins[pos].float(), reduction="none"))
+    valid = batch.valid_bins[pos]
+    depth = mean(F.smooth_l1_loss(out["depth"][pos][valid] / 0.01, batch.depth[pos][valid] / 0.01, reduction="none"))
     total = conf + baseline + 0.5 * width + approach + 0.5 * depth
     return {"total": total, "confidence": conf, "baseline": baseline, "width": width, "approach": approach, "depth": depth}
 
@@ -296,11 +302,16 @@ def validate(model: GACGN, paths: list[pathlib.Path], net: NetworkConfig, train:
     }
 
 
-def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkConfig(), config: TrainConfig = TrainConfig(), progress: bool = True) -> dict:
-    """Train (or resume from out/checkpoint.pt) and write out/metrics.jsonl, out/loss.png, out/weights.pt, out/validation.json."""
+def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkConfig(), config: TrainConfig = TrainConfig(),
+          progress: bool = True, world: World = SINGLE) -> dict:
+    """Train (or resume from out/checkpoint.pt) and write out/metrics.jsonl, out/loss.png, out/weights.pt, out/validation.json.
+
+    On several processes (`world`) each computes its share of every global batch of config.batch_size samples
+    (a multiple of world.size); rank 0 writes and returns the summary, the others return {}."""
     out.mkdir(parents=True, exist_ok=True)
+    world.shard(config.batch_size)
     torch.manual_seed(config.seed)
-    device = training_device()
+    device = training_device(world)
     train_paths = sample_paths(data, "train")
     val_paths = sample_paths(data, "val")[: config.val_samples]
     if not train_paths:
@@ -309,21 +320,25 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
 
     def step_losses(model: GACGN, rng: np.random.Generator, device: torch.device) -> dict[str, torch.Tensor]:
         picks = rng.choice(len(train_paths), config.batch_size)
-        batch = collate([prepare_sample(train_paths[i], net, config, rng, augment=True) for i in picks])
+        streams = rng.spawn(config.batch_size)  # one generator per sample: a process draws only its share
+        batch = collate([prepare_sample(train_paths[picks[j]], net, config, streams[j], augment=True) for j in world.shard(config.batch_size)])
         # Pool the cylinders around the label baseline where there is one, the prediction elsewhere.
         teacher = (batch.baseline.to(device), batch.positive.to(device))
         result = model(batch.xyz.to(device), batch.grouping.to(device), teacher=teacher)
-        return losses(result, _to(batch, device), config.topk_negatives, net.width_edges, config.quality_floor)
+        return losses(result, _to(batch, device), config.topk_negatives, net.width_edges, config.quality_floor, world.mean)
 
     loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
                       config.seed, clip_norm=10.0, desc="train grasp")
-    init = (lambda m: _start_from(pathlib.Path(config.init_from), m, out)) if config.init_from else None
+    init = (lambda m: _start_from(pathlib.Path(config.init_from), m, out, world.is_main)) if config.init_from else None
     step, t_start = run(model, out, loop, step_losses, (lambda m, d: validate(m, val_paths, net, config, d)) if val_paths else None,
-                        device, start_fresh=init, progress=progress)
+                        device, start_fresh=init, progress=progress, world=world)
+    if not world.is_main:
+        return {}
     torch.save({"config": net.as_dict(), "state_dict": model.state_dict()}, out / "weights.pt")
     val = validate(model, sample_paths(data, "val"), net, config, device) if sample_paths(data, "val") else {}
     test = validate(model, sample_paths(data, "test"), net, config, device) if sample_paths(data, "test") else {}
-    summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
+    summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test,
+               "train_config": config.as_dict(), "processes": world.size}
     if (out / "init_from.json").exists():
         summary["init_from_sha256"] = json.loads((out / "init_from.json").read_text())["sha256"]
     write_text_atomic(out / "validation.json", json.dumps(summary, indent=2))
@@ -331,12 +346,14 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
     return summary
 
 
-def _start_from(path: pathlib.Path, model: GACGN, out: pathlib.Path) -> None:
-    """initialise_from, recording the starting file's sha256 in out/init_from.json (the file may be replaced later,
-    e.g. when a fine-tuned model is bundled over the weights it started from)."""
+def _start_from(path: pathlib.Path, model: GACGN, out: pathlib.Path, record: bool = True) -> None:
+    """initialise_from, recording (where `record`: rank 0) the starting file's sha256 in out/init_from.json (the file
+    may be replaced later, e.g. when a fine-tuned model is bundled over the weights it started from)."""
     from gacgn.nets.weights import sha256_of
 
     initialise_from(path, model)
+    if not record:
+        return
     write_text_atomic(out / "init_from.json", json.dumps({"path": str(path), "sha256": sha256_of(path)}))
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from gacgn.core.files import append_jsonl, atomic_path, read_jsonl, write_text_atomic
+from gacgn.training.distributed import SINGLE, World
 
 
 @dataclass(frozen=True)
@@ -38,8 +39,9 @@ class LoopConfig:
     """The progress bar's label."""
 
 
-def training_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+def training_device(world: World = SINGLE) -> torch.device:
+    """A process's device: its local GPU where CUDA is present, else the CPU."""
+    return torch.device("cuda", world.local_rank) if torch.cuda.is_available() else torch.device("cpu")
 
 
 def resume(path: pathlib.Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, device: torch.device) -> tuple[int, float]:
@@ -75,10 +77,16 @@ def run(
     device: torch.device,
     start_fresh: Callable[[torch.nn.Module], object] | None = None,
     progress: bool = True,
+    world: World = SINGLE,
 ) -> tuple[int, float]:
     """Train `model` (on `device`) in `out`, resuming from out/checkpoint.pt; `start_fresh(model)` runs when there
     is no checkpoint (e.g. to copy weights in). Returns (steps done, t_start): time.perf_counter() - t_start is
-    the run's training time, resumed runs included."""
+    the run's training time, resumed runs included.
+
+    On several processes (`world`, gacgn.training.distributed) every process runs the loop with the same
+    per-step generator; step_losses gets the module to call (DistributedDataParallel around `model`) and
+    computes its process's share of the step's global batch; rank 0 alone logs, validates (on `model` itself)
+    and writes; its clock is every process's, so all stop at the same step."""
     from tqdm import tqdm
 
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
@@ -86,33 +94,42 @@ def run(
     step, elapsed = resume(ckpt_path, model, optimizer, device)
     if step == 0 and start_fresh is not None:
         start_fresh(model)
+    stepped = world.wrap(model, device)
     budget = config.minutes * 60.0
     metrics_path = out / "metrics.jsonl"
-    _truncate_metrics(metrics_path, step)
-    bar = tqdm(total=config.max_steps, initial=step, desc=config.desc, disable=not progress)
+    if world.is_main:
+        _truncate_metrics(metrics_path, step)
+    bar = tqdm(total=config.max_steps, initial=step, desc=config.desc, disable=not (progress and world.is_main))
     t_start = time.perf_counter() - elapsed
-    while step < config.max_steps and (time.perf_counter() - t_start) < budget:
-        lr = set_cosine_lr(optimizer, config.learning_rate, max((time.perf_counter() - t_start) / budget, step / config.max_steps))
+    while step < config.max_steps:
+        seconds = world.agree(time.perf_counter() - t_start)
+        if seconds >= budget:
+            break
+        lr = set_cosine_lr(optimizer, config.learning_rate, max(seconds / budget, step / config.max_steps))
         # Per step: a resumed run draws the batches, augmentations and dropout masks an uninterrupted one does.
         rng = np.random.default_rng([config.seed, step])
         torch.manual_seed(int(rng.integers(2**62)))
-        parts = step_losses(model, rng, device)
+        parts = step_losses(stepped, rng, device)
         optimizer.zero_grad()
         parts["total"].backward()
         if config.clip_norm is not None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_norm)
         optimizer.step()
         step += 1
+        logged = world.average(parts)
         bar.update(1)
-        bar.set_postfix(loss=f"{parts['total'].item():.3f}")
-        record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, **{k: float(v.detach()) for k, v in parts.items()}}
+        bar.set_postfix(loss=f"{logged['total']:.3f}")
+        if not world.is_main:
+            continue
+        record = {"step": step, "seconds": round(time.perf_counter() - t_start, 1), "lr": lr, **logged}
         if step % config.validate_every == 0 and validate is not None:
             record["val"] = validate(model, device)
         append_jsonl(metrics_path, [record])
         if step % config.checkpoint_every == 0:
             save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
     bar.close()
-    save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
+    if world.is_main:
+        save_checkpoint(ckpt_path, model, optimizer, step, time.perf_counter() - t_start)
     return step, t_start
 
 

@@ -24,6 +24,7 @@ from gacgn.core.files import write_text_atomic
 from gacgn.core.pointcloud import FreeSpaceIndex, viewing_frame
 from gacgn.data.samples import load_sample, sample_paths
 from gacgn.nets.occupancy_network import ConvOccupancyNetwork, OccupancyConfig
+from gacgn.training.distributed import SINGLE, World
 from gacgn.training.grasp import plot_losses
 from gacgn.training.loop import LoopConfig, run, training_device
 
@@ -107,32 +108,42 @@ def validate(model: ConvOccupancyNetwork, paths: list[pathlib.Path], config: Occ
     }
 
 
-def train(data: pathlib.Path, out: pathlib.Path, model_config: OccupancyConfig = OccupancyConfig(), config: OccupancyTrainConfig = OccupancyTrainConfig(), progress: bool = True) -> dict:
-    """Train (or resume) and write metrics.jsonl, loss.png, weights.pt (with the threshold), validation.json."""
+def train(data: pathlib.Path, out: pathlib.Path, model_config: OccupancyConfig = OccupancyConfig(), config: OccupancyTrainConfig = OccupancyTrainConfig(),
+          progress: bool = True, world: World = SINGLE) -> dict:
+    """Train (or resume) and write metrics.jsonl, loss.png, weights.pt (with the threshold), validation.json.
+
+    On several processes (`world`) each computes its share of every global batch (config.batch_size, a multiple
+    of world.size); rank 0 writes and returns the summary, the others return {}."""
     out.mkdir(parents=True, exist_ok=True)
+    world.shard(config.batch_size)
     torch.manual_seed(config.seed)
-    device = training_device()
+    device = training_device(world)
     train_paths, val_paths = sample_paths(data, "train"), sample_paths(data, "val")
     if not train_paths:
         raise ValueError(f"{data} has no training samples (samples/train/*.npz)")
     model = ConvOccupancyNetwork(model_config).to(device)
 
     def step_losses(model: ConvOccupancyNetwork, rng: np.random.Generator, device: torch.device) -> dict[str, torch.Tensor]:
-        items = [prepare(train_paths[i], config, model_config, rng, augment=True) for i in rng.choice(len(train_paths), config.batch_size)]
+        picks = rng.choice(len(train_paths), config.batch_size)
+        streams = rng.spawn(config.batch_size)  # one generator per sample: a process draws only its share
+        items = [prepare(train_paths[picks[j]], config, model_config, streams[j], augment=True) for j in world.shard(config.batch_size)]
         pts = torch.from_numpy(np.stack([it["points"] for it in items])).to(device)
         q = torch.from_numpy(np.stack([it["queries"] for it in items])).to(device)
         y = torch.from_numpy(np.stack([it["occupancy"] for it in items])).to(device)
-        return {"total": F.binary_cross_entropy_with_logits(model(pts, q), y)}
+        return {"total": world.mean(F.binary_cross_entropy_with_logits(model(pts, q), y, reduction="none"))}
 
     loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
                       config.seed, desc="train occupancy")
     periodic = (lambda m, d: validate(m, val_paths[: config.val_samples], config, d)) if val_paths else None
-    step, t_start = run(model, out, loop, step_losses, periodic, device, progress=progress)
+    step, t_start = run(model, out, loop, step_losses, periodic, device, progress=progress, world=world)
+    if not world.is_main:
+        return {}
     val = validate(model, val_paths, config, device) if val_paths else {"threshold": 0.5}
     test_paths = sample_paths(data, "test")
     test = validate(model, test_paths, config, device, threshold=val["threshold"]) if test_paths else {}
     torch.save({"config": model_config.as_dict(), "state_dict": model.state_dict(), "threshold": val["threshold"]}, out / "weights.pt")
-    summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test, "train_config": config.as_dict()}
+    summary = {"steps": step, "minutes": round((time.perf_counter() - t_start) / 60, 1), "val": val, "test": test,
+               "train_config": config.as_dict(), "processes": world.size}
     write_text_atomic(out / "validation.json", json.dumps(summary, indent=2))
     plot_losses(out / "metrics.jsonl", out / "loss.png", ("total",), ("iou", "iou_occluded", "accuracy"))
     return summary
