@@ -34,11 +34,12 @@ WARM_STEPS = 2
 """Steps left out of the timing."""
 
 
-def timed_run(model: str, nproc: int, data: pathlib.Path, out: pathlib.Path, steps: int, batch_size: int) -> dict:
+def timed_run(model: str, nproc: int, data: pathlib.Path, out: pathlib.Path, steps: int, batch_size: int,
+              global_batchnorm: bool = True) -> dict:
     """One run of `steps` steps; seconds per step over the steps after WARM_STEPS, and the wall time in all."""
     if model == "grasp":
         network, config = NetworkConfig(), TrainConfig(max_steps=steps, minutes=1e4, batch_size=batch_size, validate_every=10**9,
-                                                      checkpoint_every=10**9, val_samples=0)
+                                                      checkpoint_every=10**9, val_samples=0, global_batchnorm=global_batchnorm)
     else:
         network, config = OccupancyConfig(), OccupancyTrainConfig(max_steps=steps, minutes=1e4, batch_size=batch_size,
                                                                  validate_every=10**9, checkpoint_every=10**9, val_samples=0)
@@ -65,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--steps {args.steps}: must be more than {WARM_STEPS + 1} (the first {WARM_STEPS} are not timed)")
     if args.batch_size % args.nproc:
         parser.error(f"--batch-size {args.batch_size} is not a multiple of --nproc {args.nproc}")
-    settings = {"1 process": 1, f"{args.nproc} processes": args.nproc}
+    settings = {"1 process": (1, True), f"{args.nproc} processes": (args.nproc, True)}
+    if args.model == "grasp":
+        settings[f"{args.nproc}, local BN"] = (args.nproc, False)
     runs: dict[str, list[dict]] = {name: [] for name in settings}
     with tempfile.TemporaryDirectory() as tmp:
         # The training split alone (a link), so that no run ends with a validation of the held-out splits.
@@ -73,9 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         (train_only / "samples").mkdir(parents=True)
         (train_only / "samples" / "train").symlink_to((args.data / "samples" / "train").resolve())
         for repeat in range(args.repeats):
-            for name, nproc in settings.items():
-                out = pathlib.Path(tmp) / f"{nproc}_{repeat}"
-                runs[name].append(timed_run(args.model, nproc, train_only, out, args.steps, args.batch_size))
+            for i, (name, (nproc, global_bn)) in enumerate(settings.items()):
+                out = pathlib.Path(tmp) / f"{i}_{repeat}"
+                runs[name].append(timed_run(args.model, nproc, train_only, out, args.steps, args.batch_size, global_bn))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     manifest = args.data / "manifest.json"
     version = json.loads(manifest.read_text()).get("version", "?") if manifest.exists() else "?"

@@ -271,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
         help="start a new run from these weights or checkpoint (tensors whose name and shape match; the rest start fresh)",
     )
     g.add_argument("--nproc", type=int, default=1, help="training processes on this machine (data-parallel, gloo on CPUs)")
+    g.add_argument("--local-batchnorm", action="store_true",
+                   help="on several processes, BatchNorm statistics of each process's share (plain DDP: faster where the "
+                   "processes share cores, but not the one-process result)")
     g.add_argument("--quiet", action="store_true")
     o = sub.add_parser("occupancy", help="the occupancy network (learned collision checker)")
     o.add_argument("--data", required=True, type=pathlib.Path)
@@ -316,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         validate_every=args.validate_every,
         init_from=str(args.init_from) if args.init_from else "",
+        global_batchnorm=not args.local_batchnorm,
     )
     network = NetworkConfig() if args.network_like is None else _network_of(args.network_like)
     if args.no_width_bins:

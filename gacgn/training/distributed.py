@@ -5,7 +5,7 @@ order: every process draws the same global batch (the loop's per-step generator,
 sample) and computes its share of it (`World.shard`); DistributedDataParallel averages the gradients; and the
 three things a batch couples across its samples are made global:
 
-- BatchNorm statistics: `GlobalBatchNorm1d` normalises with the mean and variance of the whole global batch
+- BatchNorm statistics (unless the run asks for local ones): `GlobalBatchNorm1d` normalises with the mean and variance of the whole global batch
   (torch's SyncBatchNorm refuses CPU tensors, so this one is written from differentiable all-reduces, whose
   backward is the all-reduce of the gradients: a BatchNorm's statistics need no more than two sums);
 - dropout masks: `ShardedDropout` draws the global batch's mask, as one process would, and keeps its rows;
@@ -94,12 +94,14 @@ class World:
         if self.distributed:
             dist.barrier(group=self.group)
 
-    def wrap(self, model: nn.Module, device: torch.device) -> nn.Module:
-        """The module a training step calls: on one process `model` itself; on several, its BatchNorms and
-        dropouts made global (in place: the state dict keeps its names) inside DistributedDataParallel."""
+    def wrap(self, model: nn.Module, device: torch.device, global_batchnorm: bool = True) -> nn.Module:
+        """The module a training step calls: on one process `model` itself; on several, its dropouts (and, with
+        global_batchnorm, its BatchNorms) made global (in place: the state dict keeps its names) inside
+        DistributedDataParallel. Without global_batchnorm each process normalises with its own share's statistics
+        (plain DDP): no collective per layer, but not one process's result."""
         if not self.distributed:
             return model
-        globalise(model, self)
+        globalise(model, self, global_batchnorm)
         ids = [device.index] if device.type == "cuda" else None
         return nn.parallel.DistributedDataParallel(model, device_ids=ids, forward_sync_buffers=False)
 
@@ -137,22 +139,29 @@ class GlobalBatchNorm1d(nn.BatchNorm1d):
             return super().forward(x)
         if x.dim() != 2:
             raise ValueError(f"GlobalBatchNorm1d expects (rows, C), got {tuple(x.shape)}")
-        group = self.world.group
-        count = torch.tensor(float(x.shape[0]), dtype=torch.float64)
-        dist.all_reduce(count, group=group)
-        n = float(count)
-        mean = _AllReduceSum.apply(x.sum(dim=0), group) / n
+        # One collective each way: every process's row count, sum and centred sum of squares (from its own mean,
+        # in float32), summed in float64 (Chan et al.'s pairwise update: M2 = sum(M2_i + n_i m_i^2) - n m^2).
+        rows = float(x.shape[0])
+        local_mean = x.mean(dim=0)
+        local_m2 = ((x - local_mean) ** 2).sum(dim=0)
+        m = local_mean.double()
+        packed = torch.cat([torch.full((1,), rows, dtype=torch.float64, device=x.device), rows * m, local_m2.double() + rows * m * m])
+        total = _AllReduceSum.apply(packed, self.world.group)
+        channels = x.shape[1]
+        n = float(total[0])
+        mean64 = total[1 : 1 + channels] / n
+        var64 = (total[1 + channels :] / n - mean64 * mean64).clamp_min(0.0)
+        mean, var = mean64.to(x.dtype), var64.to(x.dtype)
         centred = x - mean
-        var = _AllReduceSum.apply((centred * centred).sum(dim=0), group) / n
         y = centred * torch.rsqrt(var + self.eps)
         if self.affine:
             y = y * self.weight + self.bias
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
-                m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
-                self.running_mean.mul_(1.0 - m).add_(mean.detach(), alpha=m)
-                self.running_var.mul_(1.0 - m).add_(var.detach() * (n / max(n - 1.0, 1.0)), alpha=m)
+                rate = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+                self.running_mean.mul_(1.0 - rate).add_(mean.detach(), alpha=rate)
+                self.running_var.mul_(1.0 - rate).add_(var.detach() * (n / max(n - 1.0, 1.0)), alpha=rate)
         return y
 
 
@@ -171,11 +180,11 @@ class ShardedDropout(nn.Dropout):
         return x * mask / (1.0 - self.p)
 
 
-def globalise(model: nn.Module, world: World) -> None:
-    """Turn every nn.BatchNorm1d of `model` into a GlobalBatchNorm1d and every nn.Dropout into a ShardedDropout of
-    `world`, in place, keeping parameters, buffers and names."""
+def globalise(model: nn.Module, world: World, batchnorm: bool = True) -> None:
+    """Turn every nn.Dropout of `model` into a ShardedDropout of `world` and (with `batchnorm`) every nn.BatchNorm1d
+    into a GlobalBatchNorm1d, in place, keeping parameters, buffers and names."""
     for module in model.modules():
-        if type(module) is nn.BatchNorm1d:
+        if type(module) is nn.BatchNorm1d and batchnorm:
             module.__class__ = GlobalBatchNorm1d
             module.world = world
         elif type(module) is nn.Dropout:

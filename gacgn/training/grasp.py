@@ -80,6 +80,10 @@ class TrainConfig:
     val_samples: int = 40
     init_from: str = ""
     """Weights or checkpoint file to start a new run from (matching tensors only); ignored on resume."""
+    global_batchnorm: bool = True
+    """On several processes: BatchNorm statistics over the global batch, so that the run is one process's (one
+    collective per layer each way); False: each process's own share's (plain DDP, faster where the processes share
+    cores, see the README)."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -328,7 +332,7 @@ def train(data: pathlib.Path, out: pathlib.Path, net: NetworkConfig = NetworkCon
         return losses(result, _to(batch, device), config.topk_negatives, net.width_edges, config.quality_floor, world.mean)
 
     loop = LoopConfig(config.max_steps, config.minutes, config.learning_rate, config.validate_every, config.checkpoint_every,
-                      config.seed, clip_norm=10.0, desc="train grasp")
+                      config.seed, clip_norm=10.0, desc="train grasp", global_batchnorm=config.global_batchnorm)
     init = (lambda m: _start_from(pathlib.Path(config.init_from), m, out, world.is_main)) if config.init_from else None
     step, t_start = run(model, out, loop, step_losses, (lambda m, d: validate(m, val_paths, net, config, d)) if val_paths else None,
                         device, start_fresh=init, progress=progress, world=world)

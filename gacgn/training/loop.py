@@ -37,6 +37,8 @@ class LoopConfig:
     """Largest gradient norm (None: no clipping)."""
     desc: str = "train"
     """The progress bar's label."""
+    global_batchnorm: bool = True
+    """On several processes: BatchNorm statistics of the global batch (World.wrap)."""
 
 
 def training_device(world: World = SINGLE) -> torch.device:
@@ -94,7 +96,7 @@ def run(
     step, elapsed = resume(ckpt_path, model, optimizer, device)
     if step == 0 and start_fresh is not None:
         start_fresh(model)
-    stepped = world.wrap(model, device)
+    stepped = world.wrap(model, device, config.global_batchnorm)
     budget = config.minutes * 60.0
     metrics_path = out / "metrics.jsonl"
     if world.is_main:

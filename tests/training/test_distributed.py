@@ -73,6 +73,17 @@ def test_two_processes_train_the_grasp_network_as_one(trained, tmp_path):
     assert json.loads((tmp_path / "two" / "validation.json").read_text())["processes"] == 2
 
 
+def test_local_batchnorm_normalises_each_share_apart(trained, tmp_path):
+    """--local-batchnorm: plain DDP, each process's BatchNorm statistics its own share's (not one process's run)."""
+    root = trained[0]
+    run_training("grasp", 1, root, tmp_path / "one", SMALL, GRASP, False)
+    run_training("grasp", 2, root, tmp_path / "local", SMALL, dataclasses.replace(GRASP, global_batchnorm=False), False)
+    assert np.isfinite(_losses(tmp_path / "local")["total"]).all()
+    a, b = _weights(tmp_path / "one"), _weights(tmp_path / "local")
+    apart = max(float((a[k] - b[k]).abs().max()) for k in a if k.endswith("running_var"))
+    assert apart > 1e-2
+
+
 def test_two_processes_train_the_occupancy_network_as_one(trained, tmp_path):
     """Three steps (no BatchNorm or dropout here, and every sample has as many queries): the same losses and weights."""
     root = trained[0]
