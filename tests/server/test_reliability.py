@@ -152,16 +152,20 @@ def test_a_taken_port_fails_loudly(server_config, running_server):
 
 @pytest.mark.parametrize("backend", ["gacgn", "geometric"])
 def test_a_cloud_of_the_target_alone_is_planned(client, table_scene, backend):
-    """The mask selects every point and the object moves: the goal scene is empty and has nothing to hit."""
+    """The mask selects every point and the object moves: the goal scene is empty and has nothing to hit. Checked at
+    the goal alone, every candidate is free there (the start check of a lone box without its table is the occupancy
+    network's guess at what the camera did not see, and may reject them all); with both checks it is answered too."""
     target = table_scene.points_world[table_scene.mask(0)]
     T_target = np.eye(4)
     T_target[0, 3] = 0.2
-    grasps = client.propose_grasps(target, np.ones(len(target), bool), T_target, gripper="panda", backend=backend,
-                                   camera_pose=table_scene.T_world_camera, points_in_world=True, max_grasps=4)
-    assert grasps.rejected["candidates"] > 0, "answered, not INTERNAL"
-    if backend == "gacgn":  # (the geometric sampler's candidates all fail the occupancy start check on a lone box)
-        assert len(grasps) > 0 and grasps.start_checked and grasps.goal_checked
-    assert np.all(grasps.goal_collision_scores == 0.0), "nothing to hit at the goal"
+    common = dict(gripper="panda", backend=backend, camera_pose=table_scene.T_world_camera, points_in_world=True, max_grasps=4)
+    goal = client.propose_grasps(target, np.ones(len(target), bool), T_target, collision_checks="goal", **common)
+    assert len(goal) == 4 and goal.goal_checked and not goal.start_checked
+    assert np.all(goal.goal_collision_scores == 0.0) and goal.rejected["goal_collision"] == 0, "nothing to hit at the goal"
+    both = client.propose_grasps(target, np.ones(len(target), bool), T_target, **common)
+    assert both.rejected["candidates"] > 0, "answered, not INTERNAL"
+    assert len(both) + sum(n for stage, n in both.rejected.items() if stage != "candidates") == both.rejected["candidates"]
+    assert np.all(both.goal_collision_scores == 0.0) and both.rejected["goal_collision"] == 0
 
 
 def test_check_collision_with_every_point_ignored(client):
