@@ -5,9 +5,10 @@ order: every process draws the same global batch (the loop's per-step generator,
 sample) and computes its share of it (`World.shard`); DistributedDataParallel averages the gradients; and the
 three things a batch couples across its samples are made global:
 
-- BatchNorm statistics (unless the run asks for local ones): `GlobalBatchNorm1d` normalises with the mean and variance of the whole global batch
-  (torch's SyncBatchNorm refuses CPU tensors, so this one is written from differentiable all-reduces, whose
-  backward is the all-reduce of the gradients: a BatchNorm's statistics need no more than two sums);
+- BatchNorm statistics (unless the run asks for local ones): `GlobalBatchNorm1d` normalises with the mean and
+  variance of the whole global batch (torch's SyncBatchNorm refuses CPU tensors, so this one is written from one
+  differentiable all-reduce of each process's count, sum and centred sum of squares, whose backward is the
+  all-reduce of the gradients);
 - dropout masks: `ShardedDropout` draws the global batch's mask, as one process would, and keeps its rows;
 - means over a batch of varying size (the positives' losses): `World.mean` divides by the global count.
 
@@ -89,10 +90,6 @@ class World:
         t = torch.tensor([value if self.is_main else 0.0], dtype=torch.float64)
         dist.broadcast(t, src=0, group=self.group)
         return float(t[0])
-
-    def barrier(self) -> None:
-        if self.distributed:
-            dist.barrier(group=self.group)
 
     def wrap(self, model: nn.Module, device: torch.device, global_batchnorm: bool = True) -> nn.Module:
         """The module a training step calls: on one process `model` itself; on several, its dropouts (and, with
