@@ -8,6 +8,8 @@ grasps of the target's true mesh (Observation.target_model, ground truth only or
 the planner's own pipeline on them (gacgn.planning.planner.plan_grasps: the gripper's width and depth
 filters, duplicate suppression, batches checked at start and goal with the learned occupancy
 checker, the insertion fallback) until as many pass as a planner is asked for, or the labels run out.
+Its labels are the pad-checked ones in a random order; the row Labels (shake-tested) + CON takes them after
+the training data's shake test (failed pairs dropped), walked by hold probability.
 """
 
 from __future__ import annotations
@@ -27,8 +29,10 @@ from scipy.spatial import cKDTree
 from gacgn.core.files import atomic_path
 from gacgn.core.grippers import PRESETS, GripperSpec, base_poses
 from gacgn.core.transforms import approach_directions
+from gacgn.data.dataset import PHYSICS_SAMPLES
 from gacgn.data.labels import GraspLabels, LabelConfig, generate_labels
 from gacgn.data.objects import ObjectModel
+from gacgn.data.physics import PhysicsConfig, check_labels, with_physics
 from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene, grasp_frames, plan_grasps
 from gacgn_sim_eval.robot import FLANGE_TO_BASE_RPY, HOME, ROBOT_BASE
 from gacgn_sim_eval.trial import Observation, TrialConfig
@@ -134,24 +138,34 @@ class BeyondPandaMethod(PlannerMethod):
         return proposal.subset(np.flatnonzero(keep))
 
 
-def object_labels(model: ObjectModel, cache: pathlib.Path, num_pairs: int = 5000) -> GraspLabels:
+def object_labels(model: ObjectModel, cache: pathlib.Path, num_pairs: int = 5000, physics: PhysicsConfig | None = None) -> GraspLabels:
     """The label pairs of an object, computed once and cached (atomically, so workers may share the cache), under a
-    name that carries a hash of the label settings: labels made with other settings are never reused."""
+    name that carries a hash of the label settings: labels made with other settings are never reused.
+
+    With `physics`, the pairs are also shake-tested as `gacgn-data generate` does (gacgn.data.physics.check_labels on
+    physics.samples of them, seed 0): the pairs that failed are dropped and every other pair carries its hold
+    probability (GraspLabels.physics), cached under a name that hashes both settings."""
     cache.mkdir(parents=True, exist_ok=True)
     config = LabelConfig(num_pairs=num_pairs)
-    digest = hashlib.sha256(json.dumps(config.as_dict(), sort_keys=True).encode()).hexdigest()[:10]
+    settings = config.as_dict() if physics is None else {"labels": config.as_dict(), "physics": dataclasses.asdict(physics)}
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
     path = cache / f"{model.spec.object_id}_{digest}.npz"
     if path.exists():
         return GraspLabels.load(path)
-    labels = generate_labels(model.mesh, config, seed=0)
+    if physics is None:
+        labels = generate_labels(model.mesh, config, seed=0)
+    else:
+        pads = object_labels(model, cache, num_pairs)
+        labels = with_physics(pads, check_labels(model, pads, cache, physics, seed=0), physics)
     with atomic_path(path, ".npz") as tmp:
         labels.save(tmp)
     return labels
 
 
-def label_grasps(labels: GraspLabels, T_world_object: np.ndarray) -> GraspCandidates:
+def label_grasps(labels: GraspLabels, T_world_object: np.ndarray, scored: bool = False) -> GraspCandidates:
     """Every label grasp (contact, approach bin with a finite depth) in the world frame, for any gripper;
-    contact_indices are 0 (callers that pass them to the planner set them)."""
+    contact_indices are 0 (callers that pass them to the planner set them). Scores are 1, or with `scored` each
+    pair's GraspLabels.score() (its hold probability where the labels were shake-tested)."""
     contacts, baselines, widths, depths = labels.directed()
     K = depths.shape[1]
     rows, bins = np.nonzero(np.isfinite(depths))
@@ -164,7 +178,7 @@ def label_grasps(labels: GraspLabels, T_world_object: np.ndarray) -> GraspCandid
         approaches=a_obj @ R.T,
         widths=widths[rows],
         depths=depths[rows, bins],
-        scores=np.ones(len(rows)),
+        scores=labels.directed_quality()[rows].astype(np.float64) if scored else np.ones(len(rows)),
         width_verified=np.ones(len(rows), bool),
     )
 
@@ -181,15 +195,17 @@ def label_candidates(labels: GraspLabels, T_world_object: np.ndarray, gripper: G
 @dataclass
 class LabelGenerator:
     """A planner backend (gacgn.planning.planner.GraspGenerator) that proposes an object's label grasps in a random
-    order: the oracle's candidates, each tied to the observed target point nearest its contact."""
+    order: the oracle's candidates, each tied to the observed target point nearest its contact. With `scored`, each
+    carries its pair's GraspLabels.score(), so the planner's ranking walks them best first (random among equals)."""
 
     labels: GraspLabels
     T_world_object: np.ndarray
+    scored: bool = False
     name: str = "labels"
     description: str = "label grasps of the true mesh (oracle)"
 
     def generate(self, scene: Scene, gripper: GripperSpec, rng: np.random.Generator) -> GraspCandidates:
-        cands = label_grasps(self.labels, self.T_world_object)
+        cands = label_grasps(self.labels, self.T_world_object, self.scored)
         target = np.flatnonzero(scene.target_mask)
         if len(cands) == 0 or len(target) == 0:
             return GraspCandidates.empty()
@@ -201,10 +217,12 @@ class LabelGenerator:
 @dataclass
 class LabelsConMethod:
     """Labels + CON: the planner's pipeline on the target's label grasps with the learned occupancy checker
-    (the server's CON, loaded here from the same bundled weights)."""
+    (the server's CON, loaded here from the same bundled weights). With `physics`, the labels are shake-tested first
+    (object_labels) and walked by hold probability, as the training data's labels are made and scored."""
 
     cache: pathlib.Path
     title: str = "Labels + CON"
+    physics: PhysicsConfig | None = None
     _checker: object = dataclasses.field(default=None, repr=False)
     """The occupancy checker, loaded on the first proposal (in the worker process that uses it)."""
 
@@ -223,9 +241,9 @@ class LabelsConMethod:
     def propose(self, client: GraspPlannerClient, observation: Observation, gripper: GripperSpec, rng: np.random.Generator) -> Proposal:
         if observation.target_model is None or observation.T_world_object is None:
             raise ValueError("Labels + CON needs the target's true model and pose (Observation.target_model)")
-        labels = object_labels(observation.target_model, self.cache / "labels")
+        labels = object_labels(observation.target_model, self.cache / "labels", physics=self.physics)
         scene = Scene.create(observation.points_world, observation.mask, observation.T_world_camera[:3, 3])
-        generator = LabelGenerator(labels, observation.T_world_object)
+        generator = LabelGenerator(labels, observation.T_world_object, scored=self.physics is not None)
         t0 = time.perf_counter()
         result = plan_grasps(scene, observation.T_target, gripper, generator, self.checker(),
                              PlanOptions(max_grasps=observation.max_grasps, seed=int(rng.integers(1 << 31)),
@@ -239,6 +257,7 @@ def registry(cache: pathlib.Path) -> dict[str, Method]:
     """Every method by name, in the tables' row order; `cache` holds what methods compute once (labels)."""
     return {
         "labels_con": LabelsConMethod(cache),
+        "labels_physics_con": LabelsConMethod(cache, "Labels (shake-tested) + CON", PhysicsConfig(samples=PHYSICS_SAMPLES)),
         "gacgn": PlannerMethod("GACGN", "gacgn"),
         "gacgn_reach": PlannerMethod("GACGN + reach", "gacgn", simulated_arm()),
         "gacgn_beyond_panda": BeyondPandaMethod("GACGN (>Panda)", "gacgn"),
