@@ -14,6 +14,9 @@ gacgn.data.synthetic.table_scene(seed=0), 20,000 points):
   4 calls            the same four as one call each
 
 and prints p50 / p95 with the ratios the API's issue sets (3 grippers / 1 gripper, 4 targets / 1 target).
+Then the same three questions in-process (gacgn.planning.planner.plan_many, no server), interleaved, with the
+(target, gripper) pairs walked on one lane against on --lanes lanes (gacgn.planning.lanes), to show what
+walking the pairs side by side buys on this machine.
 It also prints, per target, what the shared network pass costs in grasps: grasps found and best score in
 the 4-target call against that target's own call (the learned backend gives each target its share of one
 input; see gacgn.planning.learned.LearnedGraspGenerator.generate_many). Writes JSON.
@@ -43,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=20_000)
     parser.add_argument("--repeats", type=int, default=15, help="timed calls per path")
     parser.add_argument("--backend", default="gacgn")
+    parser.add_argument("--lanes", type=int, default=0, help="lanes of the in-process comparison (0: torch's threads, the server's choice)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/many.json"))
     args = parser.parse_args(argv)
 
@@ -75,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         proc.terminate()
         proc.wait(30)
 
+    lanes_result = compare_lanes(sc.points_world[keep], sc.T_world_camera[:3, 3], masks, moves, args.backend, args.repeats, args.lanes)
     stats = {name: percentiles(t) for name, t in times.items()}
     one = stats["1 gripper"]["p50_ms"]
     ratios = {
@@ -96,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": args.backend, "points": args.points, "repeats": args.repeats,
         "paths": stats, "ratios_p50": ratios, "per_target": per_target, "per_gripper": per_gripper,
         "best_gripper": last["3 grippers"].targets[0].best_gripper_name,
+        "in_process_lanes": lanes_result,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
     }
     print(f"ProposeGrasps over gRPC, backend {args.backend}, {args.points} points, {args.repeats} calls per path (interleaved)")
@@ -107,9 +113,53 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'target':8s}{'own call: grasps':>18s}{'best':>7s}{'4-target call: grasps':>23s}{'best':>7s}")
     for t in per_target:
         print(f"{t['target']:<8d}{t['one_call_grasps']:18d}{t['one_call_best_score']:7.3f}{t['shared_grasps']:23d}{t['shared_best_score']:7.3f}")
+    lanes = lanes_result["lanes"]
+    print(f"in-process (plan_many), the pairs on 1 lane and on {lanes}, {args.repeats} calls each (interleaved)")
+    print(f"{'question':14s}{'1 lane p50':>12s}{f'{lanes} lanes p50':>14s}{'ratio':>8s}{'x 1 gripper':>13s}")
+    base = lanes_result["paths"]["1 gripper"][str(lanes)]["p50_ms"]
+    for name, by in lanes_result["paths"].items():
+        a, b = by["1"]["p50_ms"], by[str(lanes)]["p50_ms"]
+        print(f"{name:14s}{a:12.1f}{b:14.1f}{b / a:8.2f}{b / base:13.2f}")
     write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0
+
+
+def compare_lanes(points_world, camera_position, masks, moves, backend: str, repeats: int, lanes: int) -> dict:
+    """p50 / p95 of plan_many in this process for 1 gripper, 3 grippers and 4 targets, each on 1 lane and on `lanes`
+    (0: torch's intra-op threads), interleaved; asserts that both give the same grasps."""
+    import numpy as np
+    import torch
+
+    from gacgn.core.grippers import PRESETS
+    from gacgn.planning.backends import default_registry
+    from gacgn.planning.planner import PlanOptions, PlanTarget, plan_many
+
+    lanes = lanes or torch.get_num_threads()
+    registry = default_registry(backend)
+    generator, checker = registry.backend(backend), registry.checker("")
+    options = PlanOptions(max_grasps=20, seed=0)
+    grippers = [PRESETS[g] for g in GRIPPERS]
+    questions = {
+        "1 gripper": ([PlanTarget(masks[0], moves[0])], grippers[:1]),
+        "3 grippers": ([PlanTarget(masks[0], moves[0])], grippers),
+        "4 targets": ([PlanTarget(m, T) for m, T in zip(masks, moves, strict=True)], grippers[:1]),
+    }
+    times = {name: {1: [], lanes: []} for name in questions}
+    answers: dict = {}
+    for repeat in range(repeats + 1):  # the first round warms up
+        for name, (targets, gs) in questions.items():
+            for n in (1, lanes):
+                t0 = time.perf_counter()
+                many = plan_many(points_world, camera_position, targets, gs, generator, checker, options, lanes=n)
+                if repeat:
+                    times[name][n].append(time.perf_counter() - t0)
+                answers[name, n] = [[p.grasps.T_world_base for p in row] for row in many.plans]
+        for name in questions:
+            for a, b in zip(answers[name, 1], answers[name, lanes], strict=True):
+                for x, y in zip(a, b, strict=True):
+                    np.testing.assert_array_equal(x, y)  # the lanes change when, not what
+    return {"lanes": lanes, "paths": {name: {str(n): percentiles(t) for n, t in by.items()} for name, by in times.items()}}
 
 
 if __name__ == "__main__":

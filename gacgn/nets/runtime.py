@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from filelock import FileLock
 from torch import nn
+from torch._inductor.package import load_package
 
 from gacgn.nets.grasp_network import GACGN, Grouping
 from gacgn.nets.occupancy_network import PLANES, ConvOccupancyNetwork
@@ -141,6 +142,9 @@ def project_planes(model: ConvOccupancyNetwork, planes: torch.Tensor) -> torch.T
         return (planes @ weight.T).contiguous()
 
 
+DECODER_RUNNERS = 4
+"""Threads the compiled occupancy decoder serves at once: the lanes of a planner call (gacgn.planning.lanes.MAX_LANES)
+each check their grasps with it."""
 COMPILE_LOCK = ".compile.lock"
 """The file in the cache folder that processes hold while one of them compiles."""
 
@@ -151,12 +155,13 @@ def cache_dir() -> pathlib.Path:
 
 
 def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | None, stem: str,
-                     folder: pathlib.Path | None = None) -> tuple[Callable, pathlib.Path]:
+                     folder: pathlib.Path | None = None, runners: int = 1) -> tuple[Callable, pathlib.Path]:
     """(the loaded package, its path) of `module` exported on `example` and compiled by AOTInductor for this CPU,
     compiled only when folder (default cache_dir()) has no package of this stem, torch version and CPU capability.
     stem: what the package is and the weights it holds (their sha256). Raises whatever the export or the compiler
     raises (no C++ compiler, say); a failed compile leaves nothing in folder. Processes starting together (the
-    server's workers) take the folder's COMPILE_LOCK to compile: one compiles, the others wait and load what it wrote."""
+    server's workers) take the folder's COMPILE_LOCK to compile: one compiles, the others wait and load what it wrote.
+    runners: how many threads the loaded package serves at once (more wait for a free one)."""
     folder = pathlib.Path(folder) if folder is not None else cache_dir()
     path = folder / f"{stem}_torch{torch.__version__}_{torch.backends.cpu.get_cpu_capability()}.pt2"
     if not path.exists():
@@ -164,7 +169,7 @@ def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | 
         with FileLock(str(folder / COMPILE_LOCK)):
             if not path.exists():
                 _compile(module, example, dynamic_shapes, path)
-    return torch._inductor.aoti_load_package(str(path)), path
+    return load_package(str(path), num_runners=runners), path
 
 
 def _compile(module: nn.Module, example: tuple, dynamic_shapes: tuple | None, path: pathlib.Path) -> None:
@@ -193,7 +198,7 @@ class CompiledDecoder:
         example = (torch.zeros(3 * R * R, width), torch.zeros(16, 3))
         queries = torch.export.Dim("queries", min=2)
         self.compiled, self.path = compiled_package(self.module, example, ({}, {0: queries}),
-                                                    f"occupancy_decoder_{weights_sha256[:16]}", folder)
+                                                    f"occupancy_decoder_{weights_sha256[:16]}", folder, DECODER_RUNNERS)
 
     def prepare(self, planes: torch.Tensor) -> torch.Tensor:
         return project_planes(self.model, planes)

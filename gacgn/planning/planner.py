@@ -39,6 +39,7 @@ from gacgn.core.grippers import CONTACT_FRACTIONS, GripperSpec, base_poses
 from gacgn.core.pointcloud import check_mask, check_points, kdtree
 from gacgn.core.transforms import check_rigid, frames_from_axes
 from gacgn.planning.collision import CollisionChecker, SceneCollisionModel
+from gacgn.planning.lanes import run_lanes
 from gacgn.planning.reach import FLIP, Robot, check_reach
 
 REJECTION_STAGES = (
@@ -616,6 +617,7 @@ def plan_many(
     options: PlanOptions = PlanOptions(),
     robot: Robot | None = None,
     deadline: Deadline = NO_DEADLINE,
+    lanes: int = 0,
 ) -> ManyPlans:
     """Plan grasps for several targets of one scene (points_world (N, 3) m and the camera position (3,), world
     frame) and several grippers at once: the backend runs once for all of them (generate_many), the start scene
@@ -628,6 +630,10 @@ def plan_many(
     Raises InvalidInput for a non-rigid T_target, an invalid gripper or options (naming targets[t] / grippers[g]
     when there are several); gacgn.core.deadline.Stopped when `deadline` fires (checked before the candidates,
     after them, before each pair and inside each collision walk).
+
+    lanes: how many (target, gripper) pairs are walked at once (gacgn.planning.lanes: the calling thread and a
+    pool the process shares; the answer is the same whatever the lanes); 0 takes torch's intra-op threads of the
+    calling thread, the share of the cores the server gives each call.
     """
     single = len(targets) == 1
     T_targets = [check_rigid(t.T_target, "target_transform" if single else f"targets[{i}].target_transform") for i, t in enumerate(targets)]
@@ -676,9 +682,15 @@ def plan_many(
         return _plan_one(scenes[i], T_targets[i], grippers[j], cands[row][j], SceneModels(start_model, goal_model), target_hits_goal,
                          check_goal and goal_is_start[i], options, robot, deadline)
 
+    if lanes <= 0:
+        import torch
+
+        lanes = torch.get_num_threads()
+    pairs = [(row, j) for row in range(len(live)) for j in range(len(grippers))]
+    answers = iter(run_lanes(lambda pair: one(*pair), pairs, lanes))
     plans: list[list[PlanResult]] = [[] for _ in targets]
-    for row, i in enumerate(live):
-        plans[i] = [one(row, j) for j in range(len(grippers))]
+    for i in live:
+        plans[i] = [next(answers) for _ in grippers]
     return ManyPlans(plans, errors, timings)
 
 

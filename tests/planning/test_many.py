@@ -124,3 +124,23 @@ def test_summary_of_a_plan(table_scene, registry):
     assert s.grasps_found == len(result.grasps) > 0 and s.feasible
     assert s.best_score == pytest.approx(float(result.grasps.scores.max()))
     assert s.best_goal_score == pytest.approx(float(result.grasps.goal_score[0]))
+
+
+def test_the_pairs_answer_the_same_on_any_number_of_lanes(table_scene, registry):
+    """Two targets x three grippers walked on one lane and on four (gacgn.planning.lanes): the same plans, in the same
+    places, the robot's reach included."""
+    from gacgn.planning.robots import make_robot
+
+    generator, checker = registry.backend("gacgn"), registry.checker("")
+    options = PlanOptions(max_grasps=6, seed=2)
+    targets = [PlanTarget(table_scene.mask(0), move(0.0, -0.25)), PlanTarget(table_scene.mask(2), move(0.1, 0.0))]
+    T_world_robot = np.eye(4)
+    T_world_robot[:3, 3] = (-0.45, 0.0, 0.0)
+    robot = make_robot("panda", T_world_robot=T_world_robot)
+    args = (table_scene.points_world, table_scene.T_world_camera[:3, 3], targets, GRIPPERS, generator, checker, options, robot)
+    one, four = plan_many(*args, lanes=1), plan_many(*args, lanes=4)
+    for t in range(len(targets)):
+        for a, b in zip(one.plans[t], four.plans[t], strict=True):
+            assert_same_plan(a, b)
+            np.testing.assert_array_equal(a.grasps.q_grasp, b.grasps.q_grasp)
+    assert sum(len(r.grasps) for row in one.plans for r in row) > 0
