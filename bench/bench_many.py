@@ -28,12 +28,14 @@ import argparse
 import os
 import pathlib
 import platform
+import subprocess
 import sys
 import time
 
 from gacgn_client import GraspPlannerClient
 
 from gacgn.core.files import write_json_atomic
+from gacgn.nets.weights import read_checksums
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_service import bench_scene, percentiles, planar_move, start_server  # noqa: E402
@@ -96,15 +98,20 @@ def main(argv: list[str] | None = None) -> int:
     ]
     per_gripper = [{"gripper": p.gripper_name, "grasps": p.grasps_found, "best_score": p.best_score, "feasible": p.feasible}
                    for p in last["3 grippers"].targets[0].plans]
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip())
+    weights = pathlib.Path(__file__).resolve().parents[1] / "gacgn" / "weights"
     result = {
         "benchmark": "ProposeGrasps, several grippers / targets per call",
+        "commit": commit, "dirty": dirty, "models": read_checksums(weights),
         "backend": args.backend, "points": args.points, "repeats": args.repeats,
         "paths": stats, "ratios_p50": ratios, "per_target": per_target, "per_gripper": per_gripper,
         "best_gripper": last["3 grippers"].targets[0].best_gripper_name,
         "in_process_lanes": lanes_result,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
     }
-    print(f"ProposeGrasps over gRPC, backend {args.backend}, {args.points} points, {args.repeats} calls per path (interleaved)")
+    print(f"ProposeGrasps over gRPC, backend {args.backend}, {args.points} points, {args.repeats} calls per path (interleaved); "
+          f"commit {commit[:7]}{' (dirty)' if dirty else ''}, {os.cpu_count()} CPUs")
     print(f"{'path':14s}{'p50 ms':>9s}{'p95 ms':>9s}{'x 1 gripper':>13s}")
     for name, s in stats.items():
         print(f"{name:14s}{s['p50_ms']:9.1f}{s['p95_ms']:9.1f}{s['p50_ms'] / one:13.2f}")
