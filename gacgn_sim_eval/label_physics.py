@@ -16,6 +16,7 @@ from gacgn.core.files import write_text_atomic
 from gacgn.data.labels import LabelConfig, generate_labels
 from gacgn.data.objects import build_with_mass, library
 from gacgn.data.physics import LabelPhysics, PhysicsConfig, check_labels, summarise
+from gacgn_sim_eval.runner import git_state
 
 BEFORE_PADS = {"pad_radius": 0.0, "friction_coefficient": 0.5}
 """The label settings before the pad check (the bundled models' data), for the before / after comparison."""
@@ -68,6 +69,8 @@ def run_label_physics(out, split: str = "test", count: int = 30, config: Physics
     summary = {setting: summarise(r, categories, config) for setting, r in results.items()}
     summary["failures"] = failures
     summary["split"], summary["objects"] = split, [s.object_id for s in picked]
+    summary["commit"], summary["dirty"] = git_state()
+    summary["config"], summary["seed"] = dataclasses.asdict(config), seed
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     write_text_atomic(out / "report.md", _report(summary))
     return summary

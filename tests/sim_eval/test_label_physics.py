@@ -13,6 +13,7 @@ def test_the_report_counts_every_executed_label_and_a_rerun_resumes(tmp_path):
     config = PhysicsConfig(samples=3)
     summary = run_label_physics(tmp_path, "test", count=1, config=config, workers=1)
     assert summary["failures"] == {} and len(summary["objects"]) == 1
+    assert len(summary["commit"]) in (0, 40) and summary["config"]["samples"] == 3 and summary["seed"] == 0
     for setting in ("pads", "before"):
         overall = summary[setting]["overall"]
         assert 0 < overall["executed"] <= 3 and overall["held"] <= overall["executed"]
