@@ -16,7 +16,8 @@ gacgn.data.synthetic.table_scene(seed=0), 20,000 points):
 and prints p50 / p95 with the ratios the API's issue sets (3 grippers / 1 gripper, 4 targets / 1 target).
 Then the same three questions in-process (gacgn.planning.planner.plan_many, no server), interleaved, with the
 (target, gripper) pairs walked on one lane against on --lanes lanes (gacgn.planning.lanes), to show what
-walking the pairs side by side buys on this machine.
+walking the pairs side by side buys on this machine, with the pairs' own walk times summed (each PlanResult's
+"collision" stage: on lanes that contend for the cores or the interpreter's lock, each walk takes longer).
 It also prints, per target, what the shared network pass costs in grasps: grasps found and best score in
 the 4-target call against that target's own call (the learned backend gives each target its share of one
 input; see gacgn.planning.learned.LearnedGraspGenerator.generate_many). Writes JSON.
@@ -122,11 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{t['target']:<8d}{t['one_call_grasps']:18d}{t['one_call_best_score']:7.3f}{t['shared_grasps']:23d}{t['shared_best_score']:7.3f}")
     lanes = lanes_result["lanes"]
     print(f"in-process (plan_many), the pairs on 1 lane and on {lanes}, {args.repeats} calls each (interleaved)")
-    print(f"{'question':14s}{'1 lane p50':>12s}{f'{lanes} lanes p50':>14s}{'ratio':>8s}{'x 1 gripper':>13s}")
+    print(f"{'question':14s}{'1 lane p50':>12s}{f'{lanes} lanes p50':>14s}{'ratio':>8s}{'x 1 gripper':>13s}"
+          f"{'walks, 1 lane':>15s}{f'walks, {lanes} lanes':>16s}")
     base = lanes_result["paths"]["1 gripper"][str(lanes)]["p50_ms"]
     for name, by in lanes_result["paths"].items():
         a, b = by["1"]["p50_ms"], by[str(lanes)]["p50_ms"]
-        print(f"{name:14s}{a:12.1f}{b:14.1f}{b / a:8.2f}{b / base:13.2f}")
+        w = lanes_result["walks_sum_ms_p50"][name]
+        print(f"{name:14s}{a:12.1f}{b:14.1f}{b / a:8.2f}{b / base:13.2f}{w['1']:15.1f}{w[str(lanes)]:16.1f}")
     write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0
@@ -153,6 +156,7 @@ def compare_lanes(points_world, camera_position, masks, moves, backend: str, rep
         "4 targets": ([PlanTarget(m, T) for m, T in zip(masks, moves, strict=True)], grippers[:1]),
     }
     times = {name: {1: [], lanes: []} for name in questions}
+    walks = {name: {1: [], lanes: []} for name in questions}  # the pairs' own walk times (PlanResult "collision"), summed
     answers: dict = {}
     for repeat in range(repeats + 1):  # the first round warms up
         for name, (targets, gs) in questions.items():
@@ -161,12 +165,14 @@ def compare_lanes(points_world, camera_position, masks, moves, backend: str, rep
                 many = plan_many(points_world, camera_position, targets, gs, generator, checker, options, lanes=n)
                 if repeat:
                     times[name][n].append(time.perf_counter() - t0)
+                    walks[name][n].append(sum(p.timings_ms["collision"] for row in many.plans for p in row))
                 answers[name, n] = [[p.grasps.T_world_base for p in row] for row in many.plans]
         for name in questions:
             for a, b in zip(answers[name, 1], answers[name, lanes], strict=True):
                 for x, y in zip(a, b, strict=True):
                     np.testing.assert_array_equal(x, y)  # the lanes change when, not what
-    return {"lanes": lanes, "paths": {name: {str(n): percentiles(t) for n, t in by.items()} for name, by in times.items()}}
+    return {"lanes": lanes, "paths": {name: {str(n): percentiles(t) for n, t in by.items()} for name, by in times.items()},
+            "walks_sum_ms_p50": {name: {str(n): float(np.median(t)) for n, t in by.items()} for name, by in walks.items()}}
 
 
 if __name__ == "__main__":
