@@ -29,7 +29,6 @@ import argparse
 import os
 import pathlib
 import platform
-import subprocess
 import sys
 import time
 
@@ -37,6 +36,7 @@ from gacgn_client import GraspPlannerClient
 
 from gacgn.core.files import write_json_atomic
 from gacgn.nets.weights import read_checksums
+from gacgn_sim_eval.runner import git_state
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_service import bench_scene, percentiles, planar_move, start_server  # noqa: E402
@@ -99,8 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     per_gripper = [{"gripper": p.gripper_name, "grasps": p.grasps_found, "best_score": p.best_score, "feasible": p.feasible}
                    for p in last["3 grippers"].targets[0].plans]
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip())
+    commit, dirty = git_state()
     weights = pathlib.Path(__file__).resolve().parents[1] / "gacgn" / "weights"
     result = {
         "benchmark": "ProposeGrasps, several grippers / targets per call",
