@@ -9,6 +9,7 @@ geometry, which is what the learned occupancy checker adds.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -45,8 +46,35 @@ def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[int, np.
     return out
 
 
+OCTANTS = np.array(list(np.ndindex(2, 2, 2)))
+"""(8, 3) 0/1: which half of each axis each octant of a cell takes."""
+
+
+@dataclass(frozen=True)
+class TiledCells:
+    """box_cells of one set of boxes as arrays: box (C,) the box of each cell, lo / hi (C, 3) the cell (base frame, m)."""
+
+    box: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def _tiled_cells(boxes: np.ndarray) -> TiledCells:
+    """box_cells(boxes) as TiledCells, computed once per set of boxes (B, 2, 3)."""
+    boxes = np.ascontiguousarray(boxes, dtype=np.float64)
+    return _tiled_cells_cached(boxes.tobytes(), boxes.shape)
+
+
+@functools.lru_cache(maxsize=64)
+def _tiled_cells_cached(data: bytes, shape: tuple[int, ...]) -> TiledCells:
+    boxes = np.frombuffer(data, dtype=np.float64).reshape(shape)
+    cells = box_cells(boxes)
+    return TiledCells(np.array([c[0] for c in cells]), np.array([c[3] for c in cells]), np.array([c[4] for c in cells]))
+
+
 def _in_box_and_cell(local: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray) -> np.ndarray:
-    """(P,) bool: which points (P, 3) lie inside the open box (lo, hi) and the half-open cell [cell_lo, cell_hi)."""
+    """(P,) bool: which points (P, 3) lie inside the open box (lo, hi) and the half-open cell [cell_lo, cell_hi)
+    (each (3,), or (P, 3) per point)."""
     return np.all((local > lo) & (local < hi) & (local >= cell_lo) & (local < cell_hi), axis=1)
 
 
@@ -130,8 +158,9 @@ class PointCloudScene:
         own half-open cell, the body mesh only those inside no box. Cells are visited from the palm
         out to the fingertips (the palm, the largest box, is what candidates in clutter hit most:
         every colliding learned candidate of the bench scene), so that stop_at drops poses early; with
-        stop_at=1 each whole box needs only to know whether it holds a point (PointCloudScene._any_in_cell:
-        mostly one query of a few nearest neighbours per pose and box, a fraction of listing the points)."""
+        stop_at=1 each box needs only to know whether it holds a point (PointCloudScene._any_in_boxes: a query
+        of a few nearest neighbours per cell, octants where that does not decide, a fraction of listing the
+        points; about 1.3x faster than one query per whole box split in halves, on the bench scene's walks)."""
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
@@ -141,9 +170,12 @@ class PointCloudScene:
         boxes = gripper.boxes(gripper.max_width)
         half_shift = 0.5 * (openings - gripper.max_width)  # (K,) m
         active = np.arange(K)
-        # Counting lists the points near each cell: small cells keep those lists short. The existence test
-        # (stop_at=1) decides most poses with one query per box and splits the rest itself.
-        cells = box_cells(boxes, max_aspect=np.inf) if stop_at == 1 else box_cells(boxes)
+        # Counting lists the points near each cell: small cells keep those lists short.
+        cells = []
+        if stop_at == 1:
+            counts += self._any_in_boxes(T, half_shift, boxes)
+        else:
+            cells = box_cells(boxes)
         for b, lo, hi, cell_lo, cell_hi in sorted(cells, key=lambda cell: cell[4][2]):
             if stop_at > 0:
                 active = active[counts[active] < stop_at]
@@ -151,9 +183,6 @@ class PointCloudScene:
                     return counts
             offset = np.zeros((len(active), 3))
             offset[:, 0] = BOX_SIDES[b] * half_shift[active]
-            if stop_at == 1:
-                counts[active] += self._any_in_cell(T[active], offset, lo, hi, cell_lo, cell_hi)
-                continue
             centres = 0.5 * (cell_lo + cell_hi) + offset
             pose_idx, local = self._near(T[active], centres, float(np.linalg.norm(0.5 * (cell_hi - cell_lo))))
             local -= offset[pose_idx]
@@ -173,48 +202,70 @@ class PointCloudScene:
             counts[active] += np.bincount(pose_idx[keep], minlength=len(active))
         return counts
 
-    def _any_in_cell(
-        self, T: np.ndarray, offset: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray,
-        splits: int = 1, k: int = 6,
-    ) -> np.ndarray:
-        """(K,) bool: whether any observed point lies in box (lo, hi) and half-open cell [cell_lo, cell_hi)
-        (all (3,), base frame) at poses T (K, 4, 4), each moved by offset (K, 3) in its base frame.
+    def _any_in_boxes(self, T: np.ndarray, half_shift: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """(K,) bool: whether any observed point lies inside the open boxes (B, 2, 3) (base frame, at max_width; finger
+        boxes moved along x by BOX_SIDES * half_shift (K,) m) at poses T (K, 4, 4).
 
-        Exact, and cheaper than listing the points near each pose: one query for the k points nearest
-        the cell's centre within its circumscribed ball decides most poses (one of them inside the cell:
-        a hit; fewer than k in the ball: those are all there are, and none is inside). The undecided
-        poses split the cell in two along its longest side, `splits` times, and then list the points
-        in the cell's ball."""
-        out = np.zeros(len(T), dtype=bool)
-        if not len(T):
-            return out
-        half = 0.5 * (cell_hi - cell_lo)
-        radius = float(np.linalg.norm(half))
-        centre_base = 0.5 * (cell_lo + cell_hi) + offset
-        centres = np.einsum("kij,kj->ki", T[:, :3, :3], centre_base) + T[:, :3, 3]
-        dist, index = self.tree.query(centres, k=k, distance_upper_bound=radius)
-        found = np.isfinite(np.reshape(dist, (len(T), k)))
-        pose_idx, slot = np.nonzero(found)
-        points = self.points[np.reshape(index, (len(T), k))[pose_idx, slot]]
-        local = np.einsum("pji,pj->pi", T[pose_idx, :3, :3], points - T[pose_idx, :3, 3]) - offset[pose_idx]
-        out[pose_idx[_in_box_and_cell(local, lo, hi, cell_lo, cell_hi)]] = True
-        todo = np.flatnonzero(~out & found[:, -1])
-        if not len(todo):
-            return out
-        if splits > 0:
-            axis = int(np.argmax(half))
-            middle = cell_lo[axis] + half[axis]
-            lower_hi, upper_lo = cell_hi.copy(), cell_lo.copy()
-            lower_hi[axis] = upper_lo[axis] = middle
-            hit = self._any_in_cell(T[todo], offset[todo], lo, hi, cell_lo, lower_hi, splits - 1, k)
-            rest = todo[~hit]
-            out[todo[hit]] = True
-            out[rest] = self._any_in_cell(T[rest], offset[rest], lo, hi, upper_lo, cell_hi, splits - 1, k)
-            return out
-        pose_idx, local = self._near(T[todo], centre_base[todo], radius)
-        local -= offset[todo][pose_idx]
-        out[todo[np.unique(pose_idx[_in_box_and_cell(local, lo, hi, cell_lo, cell_hi)])]] = True
-        return out
+        Box by box in their order (the palm first: what candidates in clutter hit most), each for the poses no
+        box before it has decided, all of a box's cells (box_cells) at once (PointCloudScene._any_in_cells)."""
+        cells = _tiled_cells(boxes)
+        hit = np.zeros(len(T), dtype=bool)
+        for b in range(len(boxes)):
+            todo = np.flatnonzero(~hit)
+            ids = np.flatnonzero(cells.box == b)
+            if not len(todo):
+                break
+            pose, cell = np.repeat(todo, len(ids)), np.tile(ids, len(todo))
+            hit[self._any_in_cells(T, pose, cells.lo[cell], cells.hi[cell], boxes[b], BOX_SIDES[b] * half_shift[pose])] = True
+        return hit
+
+    def _any_in_cells(self, T: np.ndarray, pose: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray, box: np.ndarray,
+                      shift: np.ndarray, k: int = 8, levels: int = 3) -> np.ndarray:
+        """The poses (indices into T (K, 4, 4)) with an observed point inside the open box (2, 3) and one of the
+        half-open cells [cell_lo, cell_hi) (P, 3) of it, base frame, of the pairs (pose (P,), cell), each moved by
+        shift (P,) m along the base x axis.
+
+        Exact, in a few vectorised queries: each cell asks the tree for its k points nearest the cell's centre
+        within its circumscribed ball; a point inside decides a hit, fewer than k in the ball decide the cell
+        empty. The cells left undecided (of poses not yet hit) split into their eight octants (tighter balls),
+        `levels` times, and then list the points in their balls."""
+        found = np.zeros(len(T), dtype=bool)
+        for level in range(levels + 1):
+            if not len(pose):
+                break
+            half = 0.5 * (cell_hi - cell_lo)
+            centre = cell_lo + half
+            centre[:, 0] += shift
+            radius = np.linalg.norm(half, axis=1)
+            R, t = T[pose, :3, :3], T[pose, :3, 3]
+            world = np.einsum("pij,pj->pi", R, centre) + t
+            if level < levels:
+                dist, index = self.tree.query(world, k=k, distance_upper_bound=float(radius.max()))
+                within = dist <= radius[:, None]
+                pair, slot = np.nonzero(within)
+                point = self.points[index[pair, slot]]
+            else:
+                balls = self.tree.query_ball_point(world, radius, return_sorted=False)
+                lengths = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
+                pair = np.repeat(np.arange(len(balls)), lengths)
+                point = self.points[np.concatenate([np.asarray(b, dtype=np.int64) for b in balls]) if lengths.sum() else np.zeros(0, np.int64)]
+            local = np.einsum("pji,pj->pi", R[pair], point - t[pair])
+            local[:, 0] -= shift[pair]
+            inside = _in_box_and_cell(local, box[0], box[1], cell_lo[pair], cell_hi[pair])
+            found[pose[pair[inside]]] = True
+            if level == levels:
+                break
+            pair_hit = np.zeros(len(pose), dtype=bool)
+            pair_hit[pair[inside]] = True
+            todo = np.flatnonzero(~pair_hit & within[:, -1] & ~found[pose])
+            # The octants of each undecided cell: lower halves end where upper halves start, the upper ones at
+            # the cell's own end, so they tile it exactly as half-open cells.
+            upper = OCTANTS[None].astype(bool)  # (1, 8, 3)
+            mid = (cell_lo[todo] + half[todo])[:, None]
+            cell_lo = np.where(upper, mid, cell_lo[todo][:, None]).reshape(-1, 3)
+            cell_hi = np.where(upper, cell_hi[todo][:, None], mid).reshape(-1, 3)
+            pose, shift = np.repeat(pose[todo], 8), np.repeat(shift[todo], 8)
+        return np.flatnonzero(found)
 
     def _near(self, T: np.ndarray, centre_base: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Observed points within radius (m) of each pose's centre_base (K, 3), base frame, at poses

@@ -164,7 +164,9 @@ class OccupancyScene:
             if not len(pending) or not len(part):
                 break
             rot = rotations[pending]
-            normalised = np.einsum("qj,kjl->kql", part, rot) + offsets[pending, None, :]
+            # (K, Q, 3) = part @ rot_k for every k as one matrix product (einsum here is ~30x slower).
+            normalised = (part @ rot.transpose(1, 0, 2).reshape(3, -1)).reshape(len(part), len(rot), 3).transpose(1, 0, 2)
+            normalised = normalised + offsets[pending, None, :]
             normalised += (half_shift[pending, None] * part_side[None, :])[..., None] * rot[:, None, 0, :]  # finger x moves
             occ = self.decode(normalised.reshape(-1, 3)).reshape(len(pending), len(part)).max(axis=1)
             out[pending] = np.maximum(out[pending], occ)

@@ -53,21 +53,29 @@ def test_point_cloud_checker_counts_exactly_the_points_inside(gripper):
     assert counts.tolist() == expected and min(expected) > 0
 
 
-@pytest.mark.parametrize("cloud", ["sparse", "plane"])
+@pytest.mark.parametrize("cloud", ["sparse", "plane", "lattice"])
 @pytest.mark.parametrize("gripper", ["panda", "robotiq_2f_140"])
 def test_early_stopping_count_decides_collisions_as_the_full_count(gripper, cloud):
     """count_inside(stop_at=k) agrees with the full count up to k (stop_at=1: the existence test of each
     box), on clouds with free and colliding poses alike: sparse points in a cube (mostly decided by the
-    nearest neighbours) and a dense patch of a plane (many poses left to the split and the point lists)."""
+    nearest neighbours), a dense patch of a plane (many poses left to the octants and the point lists), and
+    a 1 mm lattice seen by poses on the lattice's axes and shifted by whole millimetres, so that points lie
+    exactly on box faces (outside: the boxes are open) and on the planes between cells and octants."""
     rng = np.random.default_rng(3)
     g = PRESETS[gripper]
-    if cloud == "sparse":
-        points = rng.uniform(-0.15, 0.15, (40, 3))
-    else:
-        points = np.c_[rng.uniform(-0.15, 0.15, (3000, 2)), np.zeros(3000)]
     poses = np.repeat(np.eye(4)[None], 400, axis=0)
     poses[:, :3, :3] = Rotation.random(400, random_state=4).as_matrix()
     poses[:, :3, 3] = rng.uniform(-0.1, 0.1, (400, 3))
+    if cloud == "sparse":
+        points = rng.uniform(-0.15, 0.15, (40, 3))
+    elif cloud == "plane":
+        points = np.c_[rng.uniform(-0.15, 0.15, (3000, 2)), np.zeros(3000)]
+    else:
+        grid = np.arange(-30, 31) * 1e-3
+        points = np.stack(np.meshgrid(grid, grid, np.array([0.0, 0.066, 0.129])), axis=-1).reshape(-1, 3)
+        points = points[rng.random(len(points)) < 0.3]
+        poses[:, :3, :3] = Rotation.from_euler("z", rng.integers(0, 4, (400, 1)) * 90, degrees=True).as_matrix()
+        poses[:, :3, 3] = rng.integers(-120, 120, (400, 3)) * 1e-3
     openings = rng.uniform(g.min_width, g.max_width, 400)
     scene = PointCloudCollisionChecker().encode(points, np.zeros(3))
     full = scene.count_inside(poses, g, openings)
@@ -75,3 +83,27 @@ def test_early_stopping_count_decides_collisions_as_the_full_count(gripper, clou
     for stop in (1, 3):
         early = scene.count_inside(poses, g, openings, stop_at=stop)
         assert np.array_equal(np.minimum(early, stop), np.minimum(full, stop))
+
+
+@pytest.mark.parametrize("gripper", ["panda", "panda_large", "robotiq_2f_140"])
+def test_a_lone_point_on_a_face_between_cells_counts_once(gripper):
+    """A point exactly on a face shared by two cells of a box (box_cells), or on a cell's mid-plane (where its
+    octants meet), lies in exactly one cell (half-open cells): a cloud of that one point collides, counted once."""
+    from gacgn.planning.collision import box_cells
+
+    g = PRESETS[gripper]
+    pose = np.eye(4)[None]
+    planes = []
+    for _, lo, hi, cell_lo, cell_hi in box_cells(g.boxes(g.max_width)):
+        centre = 0.5 * (cell_lo + cell_hi)
+        for axis in range(3):
+            for value in (cell_lo[axis], centre[axis]):  # a cell's face, its octants' plane
+                if lo[axis] < value < hi[axis]:
+                    point = centre.copy()
+                    point[axis] = value
+                    planes.append(point)
+    assert len(planes) > 10
+    for point in planes:
+        scene = PointCloudCollisionChecker().encode(point[None], np.zeros(3))
+        assert scene.count_inside(pose, g, g.max_width).tolist() == [1], point
+        assert scene.count_inside(pose, g, g.max_width, stop_at=1).tolist() == [1], point
