@@ -58,6 +58,9 @@ class ServerConfig:
     """Where the grasp network's encoder and the occupancy checker's decoder run (gacgn.nets.runtime): eager torch,
     compiled by AOTInductor (once per weights, torch version and CPU, cached under $GACGN_CACHE_DIR or
     ~/.cache/gacgn; needs a C++ compiler the first time), or auto: compiled where it can be, else eager."""
+    target_contacts: int = 0
+    """Prediction points on the target of the learned backends (gacgn.planning.learned.LearnedGraspGenerator
+    .target_contacts): fewer make a call cheaper and offer fewer grasps per target; 0: the backends' own (768)."""
     device: str = "auto"
     """Where the networks run (gacgn.nets.runtime.DEVICES): a CUDA device (eager there), the CPU, or auto: the first
     CUDA device torch sees, else the CPU. The collision checks' geometry stays on the CPU."""
@@ -125,6 +128,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("weights", "folder of model weights (default: bundled)"),
         ("runtime", "how the networks run on the CPU: auto, eager or compiled (AOTInductor, cached)"),
         ("device", "where the networks run: auto (CUDA when torch sees a device), cpu or cuda"),
+        ("target_contacts", "prediction points on the target of the learned backends (0 = their own, 768)"),
         ("grace_s", "SIGTERM grace period in seconds"),
         ("log_level", "logging level"),
     ):
@@ -159,4 +163,6 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
             parser.error(f"--{name} {getattr(args, name)}: must be at least 1")
     if args.threads < 0:
         parser.error(f"--threads {args.threads}: must be at least 0 (0 = the cores)")
+    if args.target_contacts < 0:
+        parser.error(f"--target-contacts {args.target_contacts}: must be at least 0 (0 = the backends' own)")
     return ServerConfig(**vars(args))

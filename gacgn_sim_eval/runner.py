@@ -103,6 +103,8 @@ def provenance(info, config: BenchmarkConfig) -> dict:
         "package_version": package,
         "server_version": info.version,
         "models": {m.name: m.sha256 for m in info.models},
+        # how the server runs its backends (runtime, device, prediction points on the target)
+        "backends": {b.name: b.description for b in getattr(info, "backends", ())},
         "trial": dataclasses.asdict(config.trial),
         "seed": config.seed,
         "proposals": config.proposals,

@@ -50,7 +50,7 @@ class MissingModel(RuntimeError):
 
 
 def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True,
-                     runtime: str = "auto", device: str = "cpu") -> Registry:
+                     runtime: str = "auto", device: str = "cpu", target_contacts: int = 0) -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
     backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
@@ -61,7 +61,8 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     checker whose weights are missing, raises MissingModel naming the file instead of falling back to the
     geometric backend or the point-cloud checker. runtime: where the grasp network's encoder and the occupancy
     checker's decoder run (gacgn.nets.runtime.RUNTIMES); device: the torch device of both networks ("cpu" or "cuda",
-    as gacgn.nets.runtime.resolve_device gives it).
+    as gacgn.nets.runtime.resolve_device gives it); target_contacts: the learned backends' prediction points on the
+    target (LearnedGraspGenerator.target_contacts), 0 their own default.
     """
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.learned import LearnedGraspGenerator
@@ -83,7 +84,8 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     for name, stem in LEARNED_BACKENDS.items():
         path = bundled_weights(stem, folder)
         if path is not None:
-            backends[name] = LearnedGraspGenerator(path, name=name, runtime=runtime, device=device)
+            own = {"target_contacts": target_contacts} if target_contacts else {}
+            backends[name] = LearnedGraspGenerator(path, name=name, runtime=runtime, device=device, **own)
     checkers: dict[str, CollisionChecker] = {pointcloud.name: pointcloud}
     occupancy_path = bundled_weights(OCCUPANCY_WEIGHTS, folder)
     if occupancy_path is not None:

@@ -92,6 +92,9 @@ class LearnedGraspGenerator:
     description: str = field(default="", init=False)
     """DESCRIPTION and where the encoder runs."""
     target_contacts: int = 768
+    """Prediction points on the target: its farthest-point samples at which the network predicts grasps (the rest
+    of the network's num_contacts come from the whole cloud), at least 1 and at most num_contacts. Fewer make a
+    call cheaper and offer fewer grasps per target (`python bench/bench_network_work.py`)."""
     approach_threshold: float = 0.3
     """Approach bins with at least this probability become candidates (the best bin always does)."""
     max_approaches: int = 3
@@ -128,9 +131,13 @@ class LearnedGraspGenerator:
     def __post_init__(self) -> None:
         self.weights = pathlib.Path(self.weights)
         self._model = load_network(self.weights, self.device, fuse=True)
+        if not 1 <= self.target_contacts <= self._model.config.num_contacts:
+            raise ValueError(f"target_contacts {self.target_contacts}: must lie in [1, {self._model.config.num_contacts}] (the network's "
+                             "prediction points)")
         digest = sha256_of(self.weights)
         self._encoder = make_encoder(self._model, self.runtime if self.device == "cpu" else "eager", digest)
-        self.description = f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)})"
+        self.description = (f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)}; "
+                            f"{self.target_contacts} prediction points on the target)")
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     @property

@@ -1,7 +1,12 @@
 """The registry (gacgn.planning.backends): defaults with and without the bundled weights."""
 
+import numpy as np
+import pytest
+
+from gacgn.core.grippers import PRESETS
 from gacgn.nets.weights import WEIGHTS_DIR, sha256_of
 from gacgn.planning.backends import default_registry
+from gacgn.planning.learned import LearnedGraspGenerator
 
 WEIGHTS = WEIGHTS_DIR / "gacgn_grasp.pt"
 
@@ -24,3 +29,21 @@ def test_occupancy_is_the_default_checker(client):
     info = client.server_info()
     assert [c.name for c in info.collision_checkers if c.is_default] == ["occupancy"]
     assert any(m.sha256 == sha256_of(OCCUPANCY) for m in info.models)
+
+
+def test_the_learned_backends_take_fewer_prediction_points_on_the_target(table_scene):
+    """default_registry(target_contacts=N) gives every learned backend N prediction points on the target (named in
+    its description), fewer than the default's 768 on a target of more points, and still candidates; a count
+    outside [1, num_contacts] is refused by name."""
+    from gacgn.planning.planner import Scene
+
+    few = default_registry(target_contacts=64)
+    assert all(few.backend(name).target_contacts == 64 and "64 prediction points" in few.backend(name).description
+               for name in ("gacgn", "gacgn_panda"))
+    scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
+    on_target = [len(g.prepare(scene, np.random.default_rng(0)).on_target) for g in (default_registry().backend("gacgn"), few.backend("gacgn"))]
+    assert 64 <= on_target[1] < on_target[0], on_target
+    assert len(few.backend("gacgn").generate(scene, PRESETS["panda"], np.random.default_rng(0))) > 0
+    for bad in (0, 5000):
+        with pytest.raises(ValueError, match=f"target_contacts {bad}"):
+            LearnedGraspGenerator(WEIGHTS, target_contacts=bad)

@@ -87,7 +87,8 @@ def test_processes_and_threads_flags():
     config = parse_args(["--processes", "1", "--threads", "3"])
     assert (config.processes, config.threads) == (1, 3)
     assert (parse_args([]).device, parse_args(["--device", "cpu"]).device) == ("auto", "cpu")
-    for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"], ["--device", "gpu"]):
+    assert (parse_args([]).target_contacts, parse_args(["--target-contacts", "256"]).target_contacts) == (0, 256)
+    for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"], ["--device", "gpu"], ["--target-contacts", "-1"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
 

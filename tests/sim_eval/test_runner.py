@@ -206,9 +206,10 @@ def test_a_killed_run_resumes_to_the_records_of_an_uninterrupted_one(eval_server
     assert len(logged) == 1 and logged[0]["new_records"] == len(uninterrupted) - before, "the killed run logged nothing"
 
 
-def test_finger_speed_and_opening_margin_are_checked_and_name_their_own_version():
+def test_finger_speed_opening_margin_and_backends_name_their_own_version():
     """--finger-speed (refused outside (0, 2] m/s) and --opening-margin (outside [0, 0.1] m): a run with either is
-    another protocol, so another version id; without them, the id of a run before they existed."""
+    another protocol, so another version id; without them, no key of theirs in the provenance. So is a server whose
+    backends run otherwise (their descriptions: runtime, device, prediction points on the target)."""
     import dataclasses
     import subprocess
     import sys
@@ -226,6 +227,8 @@ def test_finger_speed_and_opening_margin_are_checked_and_name_their_own_version(
     assert out.returncode == 2 and "--opening-margin must lie in [0, 0.1] m" in out.stderr
     wide = dataclasses.replace(base, opening_margin=0.02)
     assert provenance(info, wide)["id"] != provenance(info, base)["id"] and "opening_margin" not in provenance(info, base)
+    few = SimpleNamespace(version="v", models=[], backends=[SimpleNamespace(name="gacgn", description="... 256 prediction points on the target)")])
+    assert provenance(few, base)["id"] != provenance(info, base)["id"] and "256" in provenance(few, base)["backends"]["gacgn"]
 
 
 @pytest.mark.slow
