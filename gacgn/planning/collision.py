@@ -236,7 +236,7 @@ class PointCloudScene:
             half = 0.5 * (cell_hi - cell_lo)
             centre = cell_lo + half
             centre[:, 0] += shift
-            radius = np.linalg.norm(half, axis=1)
+            radius = np.linalg.norm(half, axis=1) * (1.0 + 1e-9) + 1e-12  # a point on the sphere (a cell's corner) rounds in
             R, t = T[pose, :3, :3], T[pose, :3, 3]
             world = np.einsum("pij,pj->pi", R, centre) + t
             if level < levels:
