@@ -93,8 +93,8 @@ class LearnedGraspGenerator:
     """DESCRIPTION and where the encoder runs."""
     target_contacts: int = 768
     """Prediction points on the target: its farthest-point samples at which the network predicts grasps (the rest
-    of the network's num_contacts come from the whole cloud), at least 1 and at most num_contacts. Fewer make a
-    call cheaper and offer fewer grasps per target (`python bench/bench_network_work.py`)."""
+    of the network's num_contacts come from the whole cloud), at least 1; at most num_contacts of them are used.
+    Fewer make a call cheaper and offer fewer grasps per target (`python bench/bench_network_work.py`)."""
     approach_threshold: float = 0.3
     """Approach bins with at least this probability become candidates (the best bin always does)."""
     max_approaches: int = 3
@@ -131,13 +131,12 @@ class LearnedGraspGenerator:
     def __post_init__(self) -> None:
         self.weights = pathlib.Path(self.weights)
         self._model = load_network(self.weights, self.device, fuse=True)
-        if not 1 <= self.target_contacts <= self._model.config.num_contacts:
-            raise ValueError(f"target_contacts {self.target_contacts}: must lie in [1, {self._model.config.num_contacts}] (the network's "
-                             "prediction points)")
+        if self.target_contacts < 1:
+            raise ValueError(f"target_contacts {self.target_contacts}: must be at least 1 (prediction points on the target)")
         digest = sha256_of(self.weights)
         self._encoder = make_encoder(self._model, self.runtime if self.device == "cpu" else "eager", digest)
         self.description = (f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)}; "
-                            f"{self.target_contacts} prediction points on the target)")
+                            f"up to {min(self.target_contacts, self._model.config.num_contacts)} prediction points on the target)")
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     @property
@@ -199,7 +198,7 @@ class LearnedGraspGenerator:
         seed = int(rng.integers(2**31))
         if masks is None or len(masks) == 1:
             t_local = np.flatnonzero(on_target)
-            n_t = min(self.target_contacts, len(t_local))
+            n_t = min(self.target_contacts, cfg.num_contacts, len(t_local))
             on_targets = t_local[farthest_point_indices(xyz[t_local], n_t, seed)] if n_t else np.zeros(0, np.int64)
         else:
             each = min(self.target_contacts, (3 * cfg.num_contacts // 4) // len(masks))

@@ -33,17 +33,18 @@ def test_occupancy_is_the_default_checker(client):
 
 def test_the_learned_backends_take_fewer_prediction_points_on_the_target(table_scene):
     """default_registry(target_contacts=N) gives every learned backend N prediction points on the target (named in
-    its description), fewer than the default's 768 on a target of more points, and still candidates; a count
-    outside [1, num_contacts] is refused by name."""
+    its description), fewer than the default's 768 on a target of more points, and still candidates; more than the
+    network's num_contacts use them all; fewer than 1 is refused by name."""
     from gacgn.planning.planner import Scene
 
     few = default_registry(target_contacts=64)
-    assert all(few.backend(name).target_contacts == 64 and "64 prediction points" in few.backend(name).description
+    assert all(few.backend(name).target_contacts == 64 and "up to 64 prediction points" in few.backend(name).description
                for name in ("gacgn", "gacgn_panda"))
     scene = Scene.create(table_scene.points_world, table_scene.mask(0), table_scene.T_world_camera[:3, 3])
     on_target = [len(g.prepare(scene, np.random.default_rng(0)).on_target) for g in (default_registry().backend("gacgn"), few.backend("gacgn"))]
     assert 64 <= on_target[1] < on_target[0], on_target
     assert len(few.backend("gacgn").generate(scene, PRESETS["panda"], np.random.default_rng(0))) > 0
-    for bad in (0, 5000):
-        with pytest.raises(ValueError, match=f"target_contacts {bad}"):
+    assert "up to 2048 prediction points" in LearnedGraspGenerator(WEIGHTS, target_contacts=5000).description
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match=f"target_contacts {bad}: must be at least 1"):
             LearnedGraspGenerator(WEIGHTS, target_contacts=bad)
