@@ -46,8 +46,8 @@ def box_cells(boxes: np.ndarray, max_aspect: float = 2.5) -> list[tuple[int, np.
     return out
 
 
-OCTANTS = np.array(list(np.ndindex(2, 2, 2)))
-"""(8, 3) 0/1: which half of each axis each octant of a cell takes."""
+OCTANTS = np.array(list(np.ndindex(2, 2, 2)), dtype=bool)
+"""(8, 3): which half of each axis each octant of a cell takes (True: the upper one)."""
 
 
 @dataclass(frozen=True)
@@ -245,10 +245,8 @@ class PointCloudScene:
                 pair, slot = np.nonzero(within)
                 point = self.points[index[pair, slot]]
             else:
-                balls = self.tree.query_ball_point(world, radius, return_sorted=False)
-                lengths = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
-                pair = np.repeat(np.arange(len(balls)), lengths)
-                point = self.points[np.concatenate([np.asarray(b, dtype=np.int64) for b in balls]) if lengths.sum() else np.zeros(0, np.int64)]
+                pair, index = self._in_balls(world, radius)
+                point = self.points[index]
             local = np.einsum("pji,pj->pi", R[pair], point - t[pair])
             local[:, 0] -= shift[pair]
             inside = _in_box_and_cell(local, box[0], box[1], cell_lo[pair], cell_hi[pair])
@@ -260,10 +258,9 @@ class PointCloudScene:
             todo = np.flatnonzero(~pair_hit & within[:, -1] & ~found[pose])
             # The octants of each undecided cell: lower halves end where upper halves start, the upper ones at
             # the cell's own end, so they tile it exactly as half-open cells.
-            upper = OCTANTS[None].astype(bool)  # (1, 8, 3)
             mid = (cell_lo[todo] + half[todo])[:, None]
-            cell_lo = np.where(upper, mid, cell_lo[todo][:, None]).reshape(-1, 3)
-            cell_hi = np.where(upper, cell_hi[todo][:, None], mid).reshape(-1, 3)
+            cell_lo = np.where(OCTANTS, mid, cell_lo[todo][:, None]).reshape(-1, 3)
+            cell_hi = np.where(OCTANTS, cell_hi[todo][:, None], mid).reshape(-1, 3)
             pose, shift = np.repeat(pose[todo], 8), np.repeat(shift[todo], 8)
         return np.flatnonzero(found)
 
@@ -271,14 +268,18 @@ class PointCloudScene:
         """Observed points within radius (m) of each pose's centre_base (K, 3), base frame, at poses
         T (K, 4, 4): (P,) the pose index of each hit and (P, 3) the point in that pose's base frame."""
         centres = np.einsum("kij,kj->ki", T[:, :3, :3], centre_base) + T[:, :3, 3]
-        neighbours = self.tree.query_ball_point(centres, radius, return_sorted=False)  # one thread: small queries
-        lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(T))
-        if lengths.sum() == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-        pose_idx = np.repeat(np.arange(len(T)), lengths)
-        point_idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if len(n)])
+        pose_idx, point_idx = self._in_balls(centres, radius)
         local = np.einsum("pji,pj->pi", T[pose_idx, :3, :3], self.points[point_idx] - T[pose_idx, :3, 3])
         return pose_idx, local
+
+    def _in_balls(self, centres: np.ndarray, radius: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The observed points within radius (m; scalar or (M,)) of each of M world-frame centres (M, 3): (P,) the
+        centre of each hit and (P,) the point's index, one single-threaded query (the queries are small)."""
+        balls = self.tree.query_ball_point(centres, radius, return_sorted=False)
+        lengths = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
+        if lengths.sum() == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return np.repeat(np.arange(len(balls)), lengths), np.concatenate([np.asarray(b, dtype=np.int64) for b in balls if len(b)])
 
     def points_in_collision(
         self, points_world: np.ndarray, clearance: float = 0.004, min_fraction: float = 0.02
