@@ -140,20 +140,14 @@ def compare_lanes(points_world, camera_position, masks, moves, backend: str, rep
     import numpy as np
     import torch
 
-    from gacgn.core.grippers import PRESETS
     from gacgn.planning.backends import default_registry
-    from gacgn.planning.planner import PlanOptions, PlanTarget, plan_many
+    from gacgn.planning.planner import PlanOptions, plan_many
 
     lanes = lanes or torch.get_num_threads()
     registry = default_registry(backend)
     generator, checker = registry.backend(backend), registry.checker("")
     options = PlanOptions(max_grasps=20, seed=0)
-    grippers = [PRESETS[g] for g in GRIPPERS]
-    questions = {
-        "1 gripper": ([PlanTarget(masks[0], moves[0])], grippers[:1]),
-        "3 grippers": ([PlanTarget(masks[0], moves[0])], grippers),
-        "4 targets": ([PlanTarget(m, T) for m, T in zip(masks, moves, strict=True)], grippers[:1]),
-    }
+    questions = in_process_questions(masks, moves)
     times = {name: {1: [], lanes: []} for name in questions}
     walks = {name: {1: [], lanes: []} for name in questions}  # the pairs' own walk times (PlanResult "collision"), summed
     answers: dict = {}
@@ -172,6 +166,21 @@ def compare_lanes(points_world, camera_position, masks, moves, backend: str, rep
                     np.testing.assert_array_equal(x, y)  # the lanes change when, not what
     return {"lanes": lanes, "paths": {name: {str(n): percentiles(t) for n, t in by.items()} for name, by in times.items()},
             "walks_sum_ms_p50": {name: {str(n): float(np.median(t)) for n, t in by.items()} for name, by in walks.items()}}
+
+
+def in_process_questions(masks: list, moves: list) -> dict[str, tuple[list, list]]:
+    """The three questions of the in-process comparisons, as plan_many's (targets, grippers): the Panda on target 0
+    with its move (masks (N,) bool and moves (4, 4) world frame, one per object), the three grippers on it, the Panda
+    on every target."""
+    from gacgn.core.grippers import PRESETS
+    from gacgn.planning.planner import PlanTarget
+
+    grippers = [PRESETS[g] for g in GRIPPERS]
+    return {
+        "1 gripper": ([PlanTarget(masks[0], moves[0])], grippers[:1]),
+        "3 grippers": ([PlanTarget(masks[0], moves[0])], grippers),
+        "4 targets": ([PlanTarget(m, T) for m, T in zip(masks, moves, strict=True)], grippers[:1]),
+    }
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import numpy as np
 
 from gacgn.core.files import write_json_atomic
 from gacgn.core.grippers import PRESETS
-from gacgn.core.pointcloud import kdtree
+from gacgn.core.neighbours import kdtree
 from gacgn.data.samples import load_sample, sample_paths
 from gacgn.planning.backends import default_registry
 from gacgn.planning.planner import PlanOptions, Scene, plan_grasps

@@ -4,18 +4,9 @@ from __future__ import annotations
 
 import fpsample
 import numpy as np
-from scipy.spatial import cKDTree
 
 from gacgn.core.errors import InvalidInput
-
-
-def kdtree(points: np.ndarray) -> cKDTree:
-    """A KD-tree over (N, 3) points for nearest-neighbour and ball queries (exact, whatever the build).
-
-    Built with the sliding-midpoint rule and uncompacted nodes: about half the time of scipy's default
-    (median splits, 7 ms for 20,000 points here), with queries as fast on scene clouds; the planner
-    builds several trees per request."""
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+from gacgn.core.neighbours import kdtree
 
 
 def check_points(points: np.ndarray, field: str = "points") -> np.ndarray:

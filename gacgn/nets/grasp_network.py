@@ -24,11 +24,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 
-from gacgn.core.pointcloud import kdtree
+from gacgn.core.neighbours import NeighbourIndex, kdtree
 from gacgn.core.transforms import approach_directions
 from gacgn.nets.pointnet2 import (
     FeaturePropagation,
@@ -102,13 +101,13 @@ class Grouping:
 
 
 def group_cloud(
-    xyz: np.ndarray, config: NetworkConfig, seed: int = 0, contacts: np.ndarray | None = None, tree: cKDTree | None = None
+    xyz: np.ndarray, config: NetworkConfig, seed: int = 0, contacts: np.ndarray | None = None, tree: NeighbourIndex | None = None
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Sampling and grouping indices of one cloud (N, 3).
 
     contacts: optional (num_contacts,) indices to use as the first level's centres (e.g. to put
     more predictions on a target object); by default farthest-point samples. tree: a KD-tree over xyz
-    (gacgn.core.pointcloud.kdtree) for the first level's ball query, e.g. shared with surface_index.
+    (gacgn.core.neighbours.kdtree) for the first level's ball query, e.g. shared with surface_index.
     """
     centres, groups = [], []
     level_xyz, level_index = xyz, np.arange(len(xyz))
@@ -199,11 +198,11 @@ class GACGN(nn.Module):
         return torch.from_numpy(np.stack(out)).to(contacts.device)
 
     def surface_index(
-        self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, trees: list[cKDTree] | None = None
+        self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, trees: list[NeighbourIndex] | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, M, S * k) indices into the input points xyz (B, N, 3) of the k nearest within surface_radius
         of each axis position c + t b, and (B, M, S * k) bool: the slot is empty. trees: B KD-trees over
-        the input points to reuse (gacgn.core.pointcloud.kdtree), else they are built."""
+        the input points to reuse (gacgn.core.neighbours.kdtree), else they are built."""
         cfg = self.config
         t = np.asarray(cfg.cylinder_positions)
         k = cfg.surface_neighbours
@@ -212,7 +211,7 @@ class GACGN(nn.Module):
         trees = trees if trees is not None else [kdtree(x) for x in points]
         for tree, c, b in zip(trees, contacts.detach().cpu().numpy(), axis.detach().cpu().numpy(), strict=True):
             centres = (c[:, None, :] + t[None, :, None] * b[:, None, :]).reshape(-1, 3)
-            dist, idx = tree.query(centres, k=k, distance_upper_bound=cfg.surface_radius, workers=-1)
+            dist, idx = tree.query(centres, k=k, distance_upper_bound=cfg.surface_radius)
             missing = ~np.isfinite(dist)
             idx_out.append(np.where(missing, 0, idx).reshape(len(c), -1))
             miss_out.append(missing.reshape(len(c), -1))
@@ -220,7 +219,7 @@ class GACGN(nn.Module):
         return torch.from_numpy(np.stack(idx_out)).to(device), torch.from_numpy(np.stack(miss_out)).to(device)
 
     def surface_features(
-        self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, trees: list[cKDTree] | None = None
+        self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, trees: list[NeighbourIndex] | None = None
     ) -> torch.Tensor:
         """(B, M, surface_channels): max-pooled grasp-frame geometry of the points near each grasp axis
         (trees: as surface_index)."""
@@ -266,7 +265,7 @@ class GACGN(nn.Module):
         feat: torch.Tensor,
         axis: torch.Tensor,
         select: torch.Tensor | None = None,
-        trees: list[cKDTree] | None = None,
+        trees: list[NeighbourIndex] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Stage two: input points xyz (B, N, 3), all contacts (B, M, 3) with their features (B, M, F);
         select (B, M') the contacts to predict for (default all) and axis (B, M', 3) their grasp axes

@@ -1,10 +1,10 @@
 """PointNet++ building blocks for the CPU: farthest-point sampling with fpsample, ball queries with a
 KD-tree, set abstraction and feature propagation in plain PyTorch (no CUDA-only ops).
 
-Sampling and grouping produce integer indices only, so they run outside autograd on numpy/scipy:
-fpsample's bucket FPS takes ~9 ms for 20,000 -> 2,048 points and a scipy KD-tree ~14 ms for the
-first ball query here (build included), far faster than the usual pure-torch versions (distance
-matrix + sort).
+Sampling and grouping produce integer indices only, so they run outside autograd on numpy:
+fpsample's bucket FPS takes ~9 ms for 20,000 -> 2,048 points and the ball queries are k-nearest queries
+within the radius (gacgn.core.neighbours), far faster than the usual pure-torch versions (distance matrix
++ sort).
 Shapes: xyz (B, N, 3) metres; features (B, N, C) (channels last).
 """
 
@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.fusion import fuse_linear_bn_eval
 
+from gacgn.core.neighbours import NeighbourIndex, kdtree
 from gacgn.core.pointcloud import farthest_point_indices as fps_subset
-from gacgn.core.pointcloud import kdtree
 
 
 def farthest_point_indices(xyz: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
@@ -31,15 +30,15 @@ def farthest_point_indices(xyz: np.ndarray, count: int, seed: int = 0) -> np.nda
 
 
 def ball_query(
-    xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill: np.ndarray | None = None, tree: cKDTree | None = None
+    xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, fill: np.ndarray | None = None, tree: NeighbourIndex | None = None
 ) -> np.ndarray:
     """(M, k) indices into xyz (N, 3) of up to k neighbours within radius of each centre (M, 3).
 
     Missing neighbours repeat `fill` (M,) when given, else the centre's nearest point (PointNet++).
-    tree: a KD-tree over xyz to reuse (gacgn.core.pointcloud.kdtree), else one is built.
+    tree: a KD-tree over xyz to reuse (gacgn.core.neighbours.kdtree), else one is built.
     """
     tree = kdtree(xyz) if tree is None else tree
-    dist, idx = tree.query(centres, k=k, distance_upper_bound=radius, workers=-1)
+    dist, idx = tree.query(centres, k=k, distance_upper_bound=radius)
     idx = np.asarray(idx).reshape(len(centres), k)
     missing = ~np.isfinite(np.asarray(dist).reshape(len(centres), k))
     if fill is None:

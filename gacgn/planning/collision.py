@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 
 from gacgn.core.grippers import GripperSpec
-from gacgn.core.pointcloud import kdtree
+from gacgn.core.neighbours import kdtree
 
 MAX_CELLS_PER_BOX = 64
 """Most cells box_cells splits one box into: a box far thinner than it is long (a 1 um finger) gets longer cells

@@ -2,7 +2,7 @@
 
 plan_many walks each (target, gripper) pair of a request on its own (filter, rank, the reach and collision
 walk); the pairs only read what the call encoded, so they can run side by side. Part of a walk releases the
-GIL (scipy's KD-tree queries, numpy's large array operations, the occupancy decoder), so on a machine with free
+GIL (the k-nearest queries, numpy's large array operations, the occupancy decoder), so on a machine with free
 cores a request for three grippers costs less than three walks one after the other; much of it is Python and
 small numpy operations that hold the GIL, so two lanes buy far less than 2x (`bench/bench_many.py` prints both
 lanes' times and the walks' summed time). No library does this small thing (concurrent.futures maps over a pool, but a

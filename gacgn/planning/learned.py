@@ -34,7 +34,8 @@ from scipy.special import softmax
 from torch.nn import functional as F
 
 from gacgn.core.grippers import GripperSpec
-from gacgn.core.pointcloud import estimate_normals, from_camera_side, kdtree, viewing_frame
+from gacgn.core.neighbours import kdtree
+from gacgn.core.pointcloud import estimate_normals, from_camera_side, viewing_frame
 from gacgn.nets.grasp_network import (
     FIT_THRESHOLD,
     GACGN,

@@ -36,7 +36,8 @@ import numpy as np
 from gacgn.core.deadline import NO_DEADLINE, Deadline
 from gacgn.core.errors import InvalidInput
 from gacgn.core.grippers import CONTACT_FRACTIONS, GripperSpec, base_poses
-from gacgn.core.pointcloud import check_mask, check_points, kdtree
+from gacgn.core.neighbours import kdtree
+from gacgn.core.pointcloud import check_mask, check_points
 from gacgn.core.transforms import check_rigid, frames_from_axes
 from gacgn.planning.collision import CollisionChecker, SceneCollisionModel
 from gacgn.planning.lanes import run_lanes
