@@ -24,6 +24,7 @@ from gacgn_server.launch import serve_until_ready
 from gacgn_sim_eval.methods import METHODS
 from gacgn_sim_eval.report import MixedVersions, write_report
 from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
+from gacgn_sim_eval.trial import RELEASES
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--finger-speed", type=float, default=None,
                    help="m/s per finger while the fingers close and open, then a squeeze with the full force (default: "
                         "unbounded, the README's protocol; 0.05 is the Panda hand's speed)")
+    r.add_argument("--release", choices=RELEASES, default="gentle",
+                   help="how the fingers let go of the placed object: gentle (2 cm per finger beyond their hold, at the "
+                        "Panda hand's 0.05 m/s; the default) or wide (fully open, unbounded: the protocol of runs before it)")
     r.add_argument("--objects", type=pathlib.Path, action="append", default=[],
                    help="a folder of .obj / .stl / .ply meshes to draw the scenes' objects from (repeatable)")
     r.add_argument("--object-scale", type=float, default=1.0, help="metres per mesh unit of --objects (0.001 for millimetres)")
@@ -119,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         proposals=20 if args.quick else BenchmarkConfig().proposals,
         objects=tuple(str(d) for d in args.objects),
         object_scale=args.object_scale,
-        trial=dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed),
+        trial=dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed, **RELEASES[args.release]),
         opening_margin=args.opening_margin,
     )
     for d in args.objects:

@@ -28,7 +28,7 @@ from gacgn_sim_eval.ground_truth import GroundTruthChecker
 from gacgn_sim_eval.motion import CollisionWorld, follow, plan_joint_path
 from gacgn_sim_eval.reach import Chain, ReachConfig, plan_chain
 from gacgn_sim_eval.recording import step
-from gacgn_sim_eval.robot import HOME, Robot
+from gacgn_sim_eval.robot import FINGER_SPEED, HOME, Robot
 
 FAILURES = ("no_grasp", "start_collision", "goal_collision", "unreachable", "no_path", "slipped", "dropped", "misplaced")
 """Failure causes, in protocol order (unreachable: no kinematic chain, never executed; no_path: OMPL found no
@@ -55,8 +55,23 @@ class TrialConfig:
     gacgn_sim_eval.robot.FINGER_SPEED is the Panda hand's); None: PyBullet's unbounded position motor (nearly
     2 m/s), the protocol of the README's tables. A run at 0.05 m/s squeezed with a third of the force (since
     fixed) and lost grasps to slips and drops (docs/decisions.md, 2026-12-17)."""
+    release_speed: float | None = FINGER_SPEED
+    """m/s per finger while the fingers open to let go of the placed object (`--release`); None: as they close
+    (finger_speed). Opened by the unbounded motor, the fingers kicked objects the hand had set down within 1-2 cm
+    of their goal 4-6 cm away (docs/decisions.md, 2026-12-17: the release)."""
+    release_gap: float | None = 0.02
+    """Metres per finger the fingers open beyond where they hold the object to let go (at most max_width), before
+    the hand backs off along its approach; None: fully open (max_width), which can push a neighbour."""
     camera: CameraConfig = field(default_factory=lambda: CameraConfig(width=320, height=240, fx=270.0, fy=270.0))
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(min_objects=4, max_objects=7))
+
+
+RELEASES = {
+    "gentle": {"release_speed": TrialConfig.release_speed, "release_gap": TrialConfig.release_gap},
+    "wide": {"release_speed": None, "release_gap": None},
+}
+"""TrialConfig's release settings by name (`gacgn-sim-eval run --release`): gentle, the default; wide, fully open under
+the unbounded motor (with the default finger_speed), the protocol of the runs before it."""
 
 
 @dataclass
@@ -102,6 +117,9 @@ class GraspOutcome:
     """Where it stopped: for unreachable a gacgn_sim_eval.reach.STAGES entry; for no_path pre_grasp_plan or carry_plan."""
     position_error: float = float("nan")
     angle_error_deg: float = float("nan")
+    placed_position_error: float = float("nan")
+    """m: the object's distance from its goal with the hand at the place pose, before the fingers let go (what the
+    grasp and carry left; position_error is after the release and the retreat)."""
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -239,8 +257,10 @@ class TrialWorld:
             outcome.failure = "dropped"
             return
         follow(robot, chain.place, steps_per_waypoint=8)
-        robot.command_fingers(self.gripper.max_width, speed=cfg.finger_speed)  # release wide, so that no finger drags the object along
-        step(c, 120)
+        T_goal_obj = T_target @ T_obj0
+        T_placed = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        outcome.placed_position_error = float(np.linalg.norm(T_placed[:3, 3] - T_goal_obj[:3, 3]))
+        self._release()
         back = np.eye(4)
         back[2, 3] = -cfg.pre_grasp
         away = robot.kinematics.straight_line(robot.arm_q(), robot.base_pose() @ back)
@@ -248,7 +268,6 @@ class TrialWorld:
             follow(robot, away, steps_per_waypoint=8)
         step(c, 120)
         T_final = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
-        T_goal_obj = T_target @ T_obj0
         outcome.position_error = float(np.linalg.norm(T_final[:3, 3] - T_goal_obj[:3, 3]))
         cos = (np.trace(T_final[:3, :3].T @ T_goal_obj[:3, :3]) - 1) / 2
         outcome.angle_error_deg = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
@@ -257,3 +276,15 @@ class TrialWorld:
                                   and outcome.angle_error_deg < cfg.strict_angle_tolerance_deg)
         if not outcome.success:
             outcome.failure = "misplaced"
+
+    def _release(self) -> None:
+        """Open the fingers to let go of the placed object: release_gap per finger beyond their opening (or fully
+        open), at release_speed (or as they close), stepping the physics until they are there."""
+        cfg, robot = self.config, self.robot
+        opening = self.gripper.max_width if cfg.release_gap is None else min(self.gripper.max_width, robot.opening() + 2 * cfg.release_gap)
+        speed = cfg.release_speed if cfg.release_speed is not None else cfg.finger_speed
+        if speed is None:
+            robot.command_fingers(opening)
+            step(self.client, 120)
+        else:
+            robot.move_fingers(opening, speed=speed)

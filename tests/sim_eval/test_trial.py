@@ -65,3 +65,29 @@ def test_bounded_finger_speed_closes_on_an_object_and_squeezes(tmp_path):
         assert min(abs(f) for f in forces) > 0.5 * 70.0, forces
     finally:
         sim.close()
+
+
+def test_the_release_opens_by_the_gap_at_the_hands_speed_or_wide(tmp_path):
+    """TrialWorld._release: gentle opens 2 cm per finger beyond where the fingers are (the default), wide opens them
+    fully (the runs before it)."""
+    import dataclasses
+
+    from gacgn.data.scenes import SceneConfig, Simulator
+    from gacgn_sim_eval.trial import RELEASES, TrialConfig, TrialWorld
+
+    sim = Simulator(tmp_path, SceneConfig())
+    g = PRESETS["panda_large"]
+    specs = {s.object_id: s for s in objects.library()}
+    model = objects.build_with_mass(specs["proc_box_035"])
+    try:
+        for name, want in (("gentle", lambda held: held + 2 * 0.02), ("wide", lambda held: g.max_width)):
+            tw = TrialWorld(sim, [model], g, np.random.default_rng(3), dataclasses.replace(TrialConfig(), **RELEASES[name]))
+            tw.robot.set_opening(0.03)
+            held = tw.robot.opening()
+            tw._release()
+            assert abs(tw.robot.opening() - want(held)) < 0.003, (name, held, tw.robot.opening())
+            for body in (*tw.objects, tw.robot.body):
+                p.removeBody(body, physicsClientId=sim.client)
+        assert RELEASES["gentle"] == {"release_speed": TrialConfig().release_speed, "release_gap": TrialConfig().release_gap}
+    finally:
+        sim.close()
