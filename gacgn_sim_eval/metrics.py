@@ -106,6 +106,14 @@ def cell_metrics(records: list[dict]) -> dict:
         "flagged_succeeded": sum(g["approach_flagged"] and success(g) for g in executed),
         "failed": sum(not success(g) for g in executed),
     }
+    misplaced = [g for g in grasps if g["failure"] == "misplaced"]
+    placed = [g.get("placed_position_error", math.nan) for g in misplaced]
+    out["misplaced_where"] = {  # by the object's distance from its goal with the hand at the place pose
+        "misplaced": len(misplaced),
+        "set_down_off": sum(math.isfinite(e) and e >= CRITERIA["paper"][0] for e in placed),
+        "moved_after": sum(math.isfinite(e) and e < CRITERIA["paper"][0] for e in placed),
+        "not_recorded": sum(not math.isfinite(e) for e in placed),
+    }
     out["no_grasp_rejected"] = {}
     for r in ok:
         if r.get("failure") == "no_grasp":

@@ -119,6 +119,15 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(str(cell["failures"].get(f, 0)) for f in FAILURES) + " |")
+    lines += ["", "## Misplaced grasps: set down off the goal, or moved after (the object's distance from its goal with the "
+              "hand at the place pose, before the fingers let go, against the paper's 5 cm; not recorded before fa3b77c)", "",
+              "| method | gripper | misplaced | set down off the goal | moved after (release, retreat) | not recorded |",
+              "|---|---|---|---|---|---|"]
+    for m in methods:
+        for g, cell in summary.get(m, {}).items():
+            w = cell.get("misplaced_where", {})
+            lines.append(f"| {METHODS[m]} | {g} | {w.get('misplaced', 0)} | {w.get('set_down_off', 0)} | {w.get('moved_after', 0)} | "
+                         f"{w.get('not_recorded', 0)} |")
     lines += ["", "## Where feasible grasps are unreachable (kinematic chain stage)", "",
               "| method | gripper | " + " | ".join(STAGES) + " |", "|---|---|" + "---|" * len(STAGES)]
     for m in methods:

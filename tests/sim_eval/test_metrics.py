@@ -53,3 +53,17 @@ def test_trials_with_a_feasible_grasp_and_where_candidates_went():
     cell = cell_metrics(records)
     assert cell["trial_feasible"][0] == 1 / 5
     assert cell["no_grasp_rejected"] == {"candidates": 45, "width": 35, "start_collision": 10}
+
+
+def test_misplaced_grasps_split_by_where_they_went_off():
+    """misplaced_where: a misplaced grasp set down 5 cm or more from its goal went off before the release; one set
+    down nearer moved after it (release, retreat); records without placed_position_error are counted apart."""
+    from gacgn_sim_eval.metrics import cell_metrics
+
+    off = {"executed": True, "failure": "misplaced", "position_error": 0.08, "angle_error_deg": 3.0, "start_feasible": True,
+           "goal_feasible": True, "reachable": True, "width": 0.03, "stage": "", "placed_position_error": 0.07}
+    after = {**off, "placed_position_error": 0.012}
+    old = {k: v for k, v in off.items() if k != "placed_position_error"}
+    good = {**off, "failure": "", "position_error": 0.01, "placed_position_error": 0.004}
+    records = [{"status": "ok", "coverage": 0.0, "latency_ms": 1.0, "failure": "", "grasps": [off, after, after, old, good]}]
+    assert cell_metrics(records)["misplaced_where"] == {"misplaced": 4, "set_down_off": 1, "moved_after": 2, "not_recorded": 1}
