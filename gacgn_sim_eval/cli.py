@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--gripper", default=GRIPPERS[0], choices=GRIPPERS)
     t.add_argument("--method", default="gacgn", choices=list(METHODS))
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--release", choices=RELEASES, default="gentle", help="how the fingers let go of the placed object (as run's)")
     t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
     t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
     t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")
@@ -162,7 +163,7 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")
-    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed)
+    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=dataclasses.replace(BenchmarkConfig().trial, **RELEASES[args.release]))
     proc = None
     server = args.server
     if not server:
@@ -179,7 +180,8 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     for i, g in enumerate(grasps):
         twin = ", as its 180 deg twin" if g["flipped"] else ""
         print(f"grasp {i}: width {g['width']:.3f} m{twin}, " + ("success" if g["success"] else f"failed: {g['failure']} {g['stage']}".rstrip())
-              + (f" ({100 * g['position_error']:.1f} cm, {g['angle_error_deg']:.0f} deg from the goal)" if g["executed"] and g["failure"] in ("", "misplaced") else ""))
+              + (f" ({100 * g['position_error']:.1f} cm, {g['angle_error_deg']:.0f} deg from the goal; set down "
+                 f"{100 * g['placed_position_error']:.1f} cm from it)" if g["executed"] and g["failure"] in ("", "misplaced") else ""))
     return 0
 
 
