@@ -181,7 +181,11 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         twin = ", as its 180 deg twin" if g["flipped"] else ""
         print(f"grasp {i}: width {g['width']:.3f} m{twin}, " + ("success" if g["success"] else f"failed: {g['failure']} {g['stage']}".rstrip())
               + (f" ({100 * g['position_error']:.1f} cm, {g['angle_error_deg']:.0f} deg from the goal; set down "
-                 f"{100 * g['placed_position_error']:.1f} cm from it)" if g["executed"] and g["failure"] in ("", "misplaced") else ""))
+                 f"{100 * g['placed_position_error']:.1f} cm, {g['placed_angle_error_deg']:.0f} deg from it; moved in the hand "
+                 f"{100 * g['carry_shift']:.1f} cm, {g['carry_turn_deg']:.0f} deg in the carry and {100 * g['place_shift']:.1f} cm, "
+                 f"{g['place_turn_deg']:.0f} deg in the place; fingers opened from {100 * g['held_opening']:.1f} to {100 * g['released_opening']:.1f} cm"
+                 + ("; the hand still held it after the retreat)" if g["held_after_retreat"] else ")")
+                 if g["executed"] and g["failure"] in ("", "misplaced") else ""))
     return 0
 
 

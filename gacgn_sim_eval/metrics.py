@@ -25,6 +25,8 @@ from gacgn_sim_eval.robot import ROBOT_BASE
 
 CRITERIA = {"paper": (0.05, 30.0), "strict": (0.02, 15.0)}
 """Criterion -> (position tolerance m, angle tolerance deg) of the object's resting pose at its goal."""
+IN_HAND = (0.01, 10.0)
+"""(m, deg): an object moved in the hand by this much or more during the carry or the place counts as moved there."""
 WIDTH_BINS = (0.0, 0.02, 0.04, 0.06, 0.08, math.inf)
 """Edges (m) of the grasp-width bins of the success-by-width table."""
 SOURCES = ("procedural", "named", "random_urdfs", "objects_dir")
@@ -69,6 +71,54 @@ def success(g: dict, criterion: str = "paper") -> bool:
     return bool(math.isfinite(e) and math.isfinite(a) and e < pos and a < ang)
 
 
+def _finite(g: dict, key: str) -> float | None:
+    v = g.get(key)
+    return v if v is not None and math.isfinite(v) else None
+
+
+def misplaced_where(misplaced: list[dict]) -> dict:
+    """Where misplaced grasps went off, from the object's pose with the hand at the place pose (before the fingers let
+    go) against the paper's tolerances: set down off the goal (of those, moved in the hand during the carry or during
+    the place by more than IN_HAND), or set down within them and moved after, by the release or the retreat (of
+    those, still touching the hand after the retreat: not let go). Records before the placed angle was recorded are
+    split by position alone (`angle_not_recorded` counts them); records without a placed position are `not_recorded`;
+    moves_recorded and release_recorded count the records that carry the moves in the hand and the release's outcome."""
+    pos_tol, ang_tol = CRITERIA["paper"]
+    out = dict.fromkeys(("misplaced", "set_down_off", "moved_in_carry", "moved_at_place", "moved_after", "not_let_go",
+                         "angle_not_recorded", "not_recorded", "moves_recorded", "release_recorded"), 0)
+    moved = lambda g, shift, turn: ((_finite(g, shift) or 0.0) >= IN_HAND[0]  # noqa: E731
+                                    or (_finite(g, turn) or 0.0) >= IN_HAND[1])
+    for g in misplaced:
+        out["misplaced"] += 1
+        pos, ang = _finite(g, "placed_position_error"), _finite(g, "placed_angle_error_deg")
+        if pos is None:
+            out["not_recorded"] += 1
+            continue
+        out["angle_not_recorded"] += ang is None
+        if pos >= pos_tol or (ang is not None and ang >= ang_tol):
+            out["set_down_off"] += 1
+            out["moves_recorded"] += _finite(g, "carry_shift") is not None
+            out["moved_in_carry"] += moved(g, "carry_shift", "carry_turn_deg")
+            out["moved_at_place"] += moved(g, "place_shift", "place_turn_deg")
+        else:
+            out["moved_after"] += 1
+            out["release_recorded"] += "held_after_retreat" in g
+            out["not_let_go"] += bool(g.get("held_after_retreat", False))
+    return out
+
+
+def misplaced_by_error(misplaced: list[dict]) -> dict:
+    """What was off in misplaced grasps' resting poses against the paper's tolerances: only the angle, only the
+    position, or both (every record has them)."""
+    pos_tol, ang_tol = CRITERIA["paper"]
+    out = dict.fromkeys(("angle", "position", "both"), 0)
+    for g in misplaced:
+        far, turned = g["position_error"] >= pos_tol, g["angle_error_deg"] >= ang_tol
+        if far or turned:
+            out["both" if far and turned else "position" if far else "angle"] += 1
+    return out
+
+
 def cell_metrics(records: list[dict]) -> dict:
     """The metrics of one cell's records (see the module docstring)."""
     ok = [r for r in records if r.get("status") == "ok"]
@@ -106,14 +156,8 @@ def cell_metrics(records: list[dict]) -> dict:
         "flagged_succeeded": sum(g["approach_flagged"] and success(g) for g in executed),
         "failed": sum(not success(g) for g in executed),
     }
-    misplaced = [g for g in grasps if g["failure"] == "misplaced"]
-    placed = [g.get("placed_position_error", math.nan) for g in misplaced]
-    out["misplaced_where"] = {  # by the object's distance from its goal with the hand at the place pose
-        "misplaced": len(misplaced),
-        "set_down_off": sum(math.isfinite(e) and e >= CRITERIA["paper"][0] for e in placed),
-        "moved_after": sum(math.isfinite(e) and e < CRITERIA["paper"][0] for e in placed),
-        "not_recorded": sum(not math.isfinite(e) for e in placed),
-    }
+    out["misplaced_where"] = misplaced_where([g for g in grasps if g["failure"] == "misplaced"])
+    out["misplaced_by_error"] = misplaced_by_error([g for g in grasps if g["failure"] == "misplaced"])
     out["no_grasp_rejected"] = {}
     for r in ok:
         if r.get("failure") == "no_grasp":

@@ -119,15 +119,27 @@ def write_report(out: pathlib.Path, records: list[dict], config: BenchmarkConfig
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(str(cell["failures"].get(f, 0)) for f in FAILURES) + " |")
-    lines += ["", "## Misplaced grasps: set down off the goal, or moved after (the object's distance from its goal with the "
-              "hand at the place pose, before the fingers let go, against the paper's 5 cm; not recorded before fa3b77c)", "",
-              "| method | gripper | misplaced | set down off the goal | moved after (release, retreat) | not recorded |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "## Misplaced grasps: set down off the goal, or moved after (the object's pose with the hand at the place "
+              "pose, before the fingers let go, against the paper's 5 cm and 30 deg; older records without the placed angle are "
+              "split by position alone, those without the placed position are not recorded)", "",
+              "| method | gripper | misplaced | set down off the goal | of them moved in the hand: carry | : place | "
+              "moved after (release, retreat) | of them not let go | split by position alone | not recorded |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         for g, cell in summary.get(m, {}).items():
             w = cell.get("misplaced_where", {})
-            lines.append(f"| {METHODS[m]} | {g} | {w.get('misplaced', 0)} | {w.get('set_down_off', 0)} | {w.get('moved_after', 0)} | "
-                         f"{w.get('not_recorded', 0)} |")
+            shown = lambda k, recorded, w=w: str(w.get(k, 0)) if w.get(recorded, 0) else "–"  # noqa: E731
+            lines.append(f"| {METHODS[m]} | {g} | {w.get('misplaced', 0)} | {w.get('set_down_off', 0)} | "
+                         f"{shown('moved_in_carry', 'moves_recorded')} | {shown('moved_at_place', 'moves_recorded')} | "
+                         f"{w.get('moved_after', 0)} | {shown('not_let_go', 'release_recorded')} | "
+                         f"{w.get('angle_not_recorded', 0)} | {w.get('not_recorded', 0)} |")
+    lines += ["", "## Misplaced grasps: what was off at rest (against the paper's 5 cm and 30 deg)", "",
+              "| method | gripper | misplaced | the angle only | the position only | both |", "|---|---|---|---|---|---|"]
+    for m in methods:
+        for g, cell in summary.get(m, {}).items():
+            e = cell.get("misplaced_by_error", {})
+            lines.append(f"| {METHODS[m]} | {g} | {cell.get('misplaced_where', {}).get('misplaced', 0)} | "
+                         + " | ".join(str(e.get(k, 0)) for k in ("angle", "position", "both")) + " |")
     lines += ["", "## Where feasible grasps are unreachable (kinematic chain stage)", "",
               "| method | gripper | " + " | ".join(STAGES) + " |", "|---|---|" + "---|" * len(STAGES)]
     for m in methods:

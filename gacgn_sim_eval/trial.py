@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pybullet as p
+from scipy.spatial.transform import Rotation
 
 from gacgn.core.transforms import pose_from_pq, pq_from_pose
 from gacgn.data.objects import ObjectModel
@@ -120,9 +121,28 @@ class GraspOutcome:
     placed_position_error: float = float("nan")
     """m: the object's distance from its goal with the hand at the place pose, before the fingers let go (what the
     grasp and carry left; position_error is after the release and the retreat)."""
+    placed_angle_error_deg: float = float("nan")
+    """The object's rotation from its goal pose at that moment (deg)."""
+    carry_shift: float = float("nan")
+    carry_turn_deg: float = float("nan")
+    """How far (m) and by how much (deg) the object moved in the hand during the carry (lifted to above the goal)."""
+    place_shift: float = float("nan")
+    place_turn_deg: float = float("nan")
+    """The same during the place (above the goal down to the place pose), where the table can push it."""
+    held_opening: float = float("nan")
+    released_opening: float = float("nan")
+    """m: the fingers' opening holding the object at the place pose, and after the release, before the retreat (the
+    hold plus 2 release_gap, or max_width, where nothing stops them)."""
+    held_after_retreat: bool = False
+    """The object still touched the hand after the retreat: the hand could not let go of it."""
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+def rotation_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """The angle (deg) of the rotation between two poses (4, 4), in [0, 180]."""
+    return float(np.degrees(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude()))
 
 
 class TrialWorld:
@@ -253,24 +273,30 @@ class TrialWorld:
         T_hold = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         follow(robot, carry, steps_per_waypoint=16)
         T_now = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
-        if np.linalg.norm(T_now[:3, 3] - T_hold[:3, 3]) > 0.03:
+        outcome.carry_shift, outcome.carry_turn_deg = float(np.linalg.norm(T_now[:3, 3] - T_hold[:3, 3])), rotation_deg(T_now, T_hold)
+        if outcome.carry_shift > 0.03:
             outcome.failure = "dropped"
             return
         follow(robot, chain.place, steps_per_waypoint=8)
+        T_in_hand = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        outcome.place_shift, outcome.place_turn_deg = float(np.linalg.norm(T_in_hand[:3, 3] - T_now[:3, 3])), rotation_deg(T_in_hand, T_now)
         T_goal_obj = T_target @ T_obj0
         T_placed = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         outcome.placed_position_error = float(np.linalg.norm(T_placed[:3, 3] - T_goal_obj[:3, 3]))
+        outcome.placed_angle_error_deg = rotation_deg(T_placed, T_goal_obj)
+        outcome.held_opening = robot.opening()
         self._release()
+        outcome.released_opening = robot.opening()
         back = np.eye(4)
         back[2, 3] = -cfg.pre_grasp
         away = robot.kinematics.straight_line(robot.arm_q(), robot.base_pose() @ back)
         if away is not None:
             follow(robot, away, steps_per_waypoint=8)
+        outcome.held_after_retreat = bool(p.getContactPoints(bodyA=robot.body, bodyB=body, physicsClientId=c))
         step(c, 120)
         T_final = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
         outcome.position_error = float(np.linalg.norm(T_final[:3, 3] - T_goal_obj[:3, 3]))
-        cos = (np.trace(T_final[:3, :3].T @ T_goal_obj[:3, :3]) - 1) / 2
-        outcome.angle_error_deg = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        outcome.angle_error_deg = rotation_deg(T_final, T_goal_obj)
         outcome.success = outcome.position_error < cfg.position_tolerance and outcome.angle_error_deg < cfg.angle_tolerance_deg
         outcome.success_strict = (outcome.position_error < cfg.strict_position_tolerance
                                   and outcome.angle_error_deg < cfg.strict_angle_tolerance_deg)

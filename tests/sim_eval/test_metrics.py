@@ -56,14 +56,27 @@ def test_trials_with_a_feasible_grasp_and_where_candidates_went():
 
 
 def test_misplaced_grasps_split_by_where_they_went_off():
-    """misplaced_where: a misplaced grasp set down 5 cm or more from its goal went off before the release; one set
-    down nearer moved after it (release, retreat); records without placed_position_error are counted apart."""
+    """misplaced_where: a misplaced grasp set down 5 cm or more from its goal, or turned 30 deg or more, went off
+    before the release (and is counted by where it moved in the hand: the carry, the place); one set down within both
+    moved after it (release, retreat), and one the hand still touched after the retreat was not let go. Records
+    without the placed angle are split by position alone, those without the placed position counted apart."""
     from gacgn_sim_eval.metrics import cell_metrics
 
     off = {"executed": True, "failure": "misplaced", "position_error": 0.08, "angle_error_deg": 3.0, "start_feasible": True,
-           "goal_feasible": True, "reachable": True, "width": 0.03, "stage": "", "placed_position_error": 0.07}
-    after = {**off, "placed_position_error": 0.012}
-    old = {k: v for k, v in off.items() if k != "placed_position_error"}
+           "goal_feasible": True, "reachable": True, "width": 0.03, "stage": "", "placed_position_error": 0.07,
+           "placed_angle_error_deg": 2.0, "carry_shift": 0.002, "carry_turn_deg": 1.0, "place_shift": 0.03, "place_turn_deg": 4.0}
+    turned = {**off, "placed_position_error": 0.01, "placed_angle_error_deg": 45.0, "carry_turn_deg": 40.0, "place_shift": 0.0}
+    after = {**off, "placed_position_error": 0.012, "place_shift": 0.0}
+    stuck = {**after, "held_after_retreat": True}
+    no_angle = {k: v for k, v in after.items() if k != "placed_angle_error_deg"}
+    old = {k: v for k, v in off.items() if k not in ("placed_position_error", "placed_angle_error_deg")}
     good = {**off, "failure": "", "position_error": 0.01, "placed_position_error": 0.004}
-    records = [{"status": "ok", "coverage": 0.0, "latency_ms": 1.0, "failure": "", "grasps": [off, after, after, old, good]}]
-    assert cell_metrics(records)["misplaced_where"] == {"misplaced": 4, "set_down_off": 1, "moved_after": 2, "not_recorded": 1}
+    records = [{"status": "ok", "coverage": 0.0, "latency_ms": 1.0, "failure": "",
+                "grasps": [off, turned, after, stuck, no_angle, old, good]}]
+    assert cell_metrics(records)["misplaced_where"] == {
+        "misplaced": 6, "set_down_off": 2, "moved_in_carry": 1, "moved_at_place": 1, "moved_after": 3, "not_let_go": 1,
+        "angle_not_recorded": 1, "not_recorded": 1, "moves_recorded": 2, "release_recorded": 1}
+    turned_at_rest = {**off, "position_error": 0.01, "angle_error_deg": 45.0}
+    both = {**off, "angle_error_deg": 31.0}
+    records[0]["grasps"] += [turned_at_rest, both]
+    assert cell_metrics(records)["misplaced_by_error"] == {"angle": 1, "position": 6, "both": 1}

@@ -37,6 +37,13 @@ def test_label_grasp_executes_in_simulation(world, tmp_path):
         if outcome.success:
             break
     assert any(o.success for o in outcomes), [(o.failure, o.stage, o.position_error, o.angle_error_deg) for o in outcomes]
+    # A successful grasp held the box still in the hand, set it down at its goal, opened and let go of it.
+    done = next(o for o in outcomes if o.success)
+    assert done.carry_shift < 0.01 and done.carry_turn_deg < 10 and done.place_shift < 0.01 and done.place_turn_deg < 10
+    assert done.placed_position_error < 0.05 and done.placed_angle_error_deg < 30
+    assert done.held_opening < done.opening
+    assert done.released_opening > min(g.max_width, done.held_opening + 2 * tw.config.release_gap) - 2e-3
+    assert not done.held_after_retreat
     # The scene is restored after every execution.
     np.testing.assert_allclose(p.getBasePositionAndOrientation(body, physicsClientId=sim.client)[0], pos, atol=1e-6)
 
