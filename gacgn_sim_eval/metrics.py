@@ -156,8 +156,8 @@ def cell_metrics(records: list[dict]) -> dict:
         "flagged_succeeded": sum(g["approach_flagged"] and success(g) for g in executed),
         "failed": sum(not success(g) for g in executed),
     }
-    out["misplaced_where"] = misplaced_where([g for g in grasps if g["failure"] == "misplaced"])
-    out["misplaced_by_error"] = misplaced_by_error([g for g in grasps if g["failure"] == "misplaced"])
+    misplaced = [g for g in grasps if g["failure"] == "misplaced"]
+    out["misplaced_where"], out["misplaced_by_error"] = misplaced_where(misplaced), misplaced_by_error(misplaced)
     out["no_grasp_rejected"] = {}
     for r in ok:
         if r.get("failure") == "no_grasp":

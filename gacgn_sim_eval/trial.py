@@ -140,6 +140,11 @@ class GraspOutcome:
         return asdict(self)
 
 
+def in_hand(robot: Robot, body: int) -> np.ndarray:
+    """The body's pose (4, 4) in the hand's base frame."""
+    return np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=robot.client))
+
+
 def rotation_deg(A: np.ndarray, B: np.ndarray) -> float:
     """The angle (deg) of the rotation between two poses (4, 4), in [0, 180]."""
     return float(np.degrees(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude()))
@@ -270,15 +275,15 @@ class TrialWorld:
         if carry is None:
             outcome.failure, outcome.stage = "no_path", "carry_plan"
             return
-        T_hold = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_hold = in_hand(robot, body)
         follow(robot, carry, steps_per_waypoint=16)
-        T_now = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_now = in_hand(robot, body)
         outcome.carry_shift, outcome.carry_turn_deg = float(np.linalg.norm(T_now[:3, 3] - T_hold[:3, 3])), rotation_deg(T_now, T_hold)
         if outcome.carry_shift > 0.03:
             outcome.failure = "dropped"
             return
         follow(robot, chain.place, steps_per_waypoint=8)
-        T_in_hand = np.linalg.inv(robot.base_pose()) @ pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+        T_in_hand = in_hand(robot, body)
         outcome.place_shift, outcome.place_turn_deg = float(np.linalg.norm(T_in_hand[:3, 3] - T_now[:3, 3])), rotation_deg(T_in_hand, T_now)
         T_goal_obj = T_target @ T_obj0
         T_placed = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=c))
