@@ -27,6 +27,14 @@ from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
 from gacgn_sim_eval.trial import RELEASES
 
 
+def _finger_speed(text: str) -> float:
+    """--finger-speed's value (m/s per finger), in (0, 2]."""
+    speed = float(text)
+    if not 0.0 < speed <= 2.0:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 2] m/s, got {speed}")
+    return speed
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gacgn-sim-eval", description="PyBullet pick-and-place benchmark")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -44,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
     r.add_argument("--opening-margin", type=float, default=None,
                    help="m per finger beyond each grasp's width that the planners open, in [0, 0.1] (default: the planner's)")
-    r.add_argument("--finger-speed", type=float, default=None,
+    r.add_argument("--finger-speed", type=_finger_speed, default=None,
                    help="m/s per finger while the fingers close and open, then a squeeze with the full force (default: "
                         "unbounded, the README's protocol; 0.05 is the Panda hand's speed)")
     r.add_argument("--release", choices=RELEASES, default="gentle",
@@ -72,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--method", default="gacgn", choices=list(METHODS))
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--release", choices=RELEASES, default="gentle", help="how the fingers let go of the placed object (as run's)")
+    t.add_argument("--finger-speed", type=_finger_speed, default=None, help="m/s per finger while the fingers close (as run's)")
     t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
     t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
     t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")
@@ -134,8 +143,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--object-scale must be > 0, got {args.object_scale}")
     if args.opening_margin is not None and not 0.0 <= args.opening_margin <= 0.1:
         parser.error(f"--opening-margin must lie in [0, 0.1] m, got {args.opening_margin}")
-    if args.finger_speed is not None and not 0.0 < args.finger_speed <= 2.0:
-        parser.error(f"--finger-speed must lie in (0, 2] m/s, got {args.finger_speed}")
     proc = None
     server = args.server
     if not server:
@@ -163,7 +170,8 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")
-    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=dataclasses.replace(BenchmarkConfig().trial, **RELEASES[args.release]))
+    trial = dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed, **RELEASES[args.release])
+    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=trial)
     proc = None
     server = args.server
     if not server:

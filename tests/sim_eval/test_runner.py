@@ -217,8 +217,9 @@ def test_finger_speed_opening_margin_and_backends_name_their_own_version():
 
     from gacgn_sim_eval.runner import BenchmarkConfig, provenance
 
-    out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--finger-speed", "0"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "--finger-speed must lie in (0, 2] m/s" in out.stderr
+    for command in ("run", "trial"):
+        out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", command, "--finger-speed", "0"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and "--finger-speed: must lie in (0, 2] m/s, got 0.0" in out.stderr
     info = SimpleNamespace(version="v", models=[])
     base = BenchmarkConfig()
     slow = dataclasses.replace(base, trial=dataclasses.replace(base.trial, finger_speed=0.05))
