@@ -6,11 +6,11 @@ Records every k-nearest query of in-process plan_many calls (the bench scene of 
 points, the Panda on target 0 moved by dx -0.15 m, dy -0.15 m and 30 deg; then three grippers; then four targets),
 grouped by the function that asked (the network's groupings, cylinders and surface pooling, the observed-point
 test, the free-space cull, normals, ...), then replays them with each index side by side, interleaved, with their
-builds: cKDTree with one worker and with `workers=-1` (the cores), and pykdtree (its OpenMP threads: OMP_NUM_THREADS
-or the cores); `x` is pykdtree's time over the better of the two. Checks that the answers have the same distances.
-Then the whole in-process calls with the index's queries on pykdtree and on cKDTree as before (the cores as
-workers for the network's ball queries and surface pooling, one for the others), interleaved; asserts the same
-number of grasps. Writes JSON.
+builds: cKDTree with one worker and with `workers=-1` (the cores), and pykdtree on one OpenMP thread (the default,
+gacgn.core.neighbours.query_threads) and on the cores; `x` is pykdtree's time on one thread over the better cKDTree.
+Checks that the answers have the same distances. Then the whole in-process calls with the index's queries on
+cKDTree as before (the cores as workers for the network's ball queries and surface pooling, one for the others)
+and on pykdtree with one thread and with the cores, interleaved; asserts the same number of grasps. Writes JSON.
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ from bench_service import bench_scene, percentiles, planar_move  # noqa: E402
 
 _PYKDTREE_QUERY = neighbours.NeighbourIndex.query
 
+
+CORES = os.cpu_count() or 1
 
 NETWORK_SITES = ("ball_query", "surface_index")
 """The functions whose queries ran on cKDTree's `workers=-1` before; the others ran on one worker."""
@@ -75,12 +77,14 @@ def replay(calls: list[tuple[np.ndarray, np.ndarray, int, float]], repeats: int)
     trees = {
         "ckdtree 1 worker": lambda d: (lambda x, k, b, t=cKDTree(d, balanced_tree=False, compact_nodes=False): t.query(x, k=k, distance_upper_bound=b)),
         "ckdtree all cores": lambda d: (lambda x, k, b, t=cKDTree(d, balanced_tree=False, compact_nodes=False): t.query(x, k=k, distance_upper_bound=b, workers=-1)),
-        "pykdtree": lambda d: (lambda x, k, b, t=neighbours.NeighbourIndex(d): _PYKDTREE_QUERY(t, x, k, b)),
+        "pykdtree 1 thread": lambda d: (lambda x, k, b, t=neighbours.NeighbourIndex(d): _PYKDTREE_QUERY(t, x, k, b)),
+        "pykdtree cores": lambda d: (lambda x, k, b, t=neighbours.NeighbourIndex(d): _PYKDTREE_QUERY(t, x, k, b)),
     }
     builds: dict[int, object] = {}
     times: dict[str, list[float]] = {name: [] for name in trees}
     for repeat in range(repeats + 1):
         for name, make in trees.items():
+            neighbours.set_query_threads(CORES if name == "pykdtree cores" else 1)
             t0 = time.perf_counter()
             for data, _, _, _ in calls:
                 if id(data) not in builds:  # each index once per point set, as the planner builds them
@@ -122,30 +126,33 @@ def main(argv: list[str] | None = None) -> int:
     per_site = {site: {"calls": len(calls), "queries": int(sum(len(c[1].reshape(-1, c[0].shape[1])) for c in calls)), **replay(calls, args.repeats)}
                 for site, calls in sorted(sites.items())}
 
-    libraries = {"ckdtree as before": _ckdtree_query, "pykdtree": _PYKDTREE_QUERY}
+    libraries = {"ckdtree as before": (_ckdtree_query, 1), "pykdtree 1 thread": (_PYKDTREE_QUERY, 1),
+                 "pykdtree cores": (_PYKDTREE_QUERY, CORES)}
     times: dict[str, dict[str, list[float]]] = {q: {lib: [] for lib in libraries} for q in questions}
     answers: dict = {}
     try:
         for repeat in range(args.repeats + 1):
             for q in questions:
-                for lib, query in libraries.items():
+                for lib, (query, threads) in libraries.items():
                     neighbours.NeighbourIndex.query = query
+                    neighbours.set_query_threads(threads)
                     t0 = time.perf_counter()
                     many = call(q)
                     if repeat:
                         times[q][lib].append(time.perf_counter() - t0)
                     answers[q, lib] = [len(p.grasps) for row in many.plans for p in row]
-                assert answers[q, "pykdtree"] == answers[q, "ckdtree as before"], (q, answers)
+                assert answers[q, "pykdtree 1 thread"] == answers[q, "pykdtree cores"] == answers[q, "ckdtree as before"], (q, answers)
     finally:
         neighbours.NeighbourIndex.query = _PYKDTREE_QUERY
+        neighbours.set_query_threads(1)
     calls = {q: {lib: percentiles(t) for lib, t in by.items()} for q, by in times.items()}
 
     commit, dirty = git_state()
     weights = pathlib.Path(__file__).resolve().parents[1] / "gacgn" / "weights"
     result = {"benchmark": "k-nearest queries of a request: pykdtree against cKDTree", "commit": commit, "dirty": dirty,
               "models": read_checksums(weights), "points": args.points, "repeats": args.repeats,
-              "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""), "sites": per_site, "calls": calls,
-              "grasps": {q: answers[q, "pykdtree"] for q in questions},
+              "cores": CORES, "sites": per_site, "calls": calls,
+              "grasps": {q: answers[q, "pykdtree 1 thread"] for q in questions},
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}}
     print(f"k-nearest queries of one Panda pick-and-place request ({args.points} points), p50 ms of each site's calls "
           f"with their builds, {args.repeats} rounds interleaved; commit {commit[:7]}{' (dirty)' if dirty else ''}, {os.cpu_count()} CPUs")
@@ -154,12 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'site':22s}{'calls':>6s}{'queries':>9s}" + "".join(f"{n:>19s}" for n in libs) + f"{'x':>7s}")
     for site, s in per_site.items():
         print(f"{site:22s}{s['calls']:6d}{s['queries']:9d}" + "".join(f"{s[n]['p50_ms']:19.2f}" for n in libs)
-              + f"{s['pykdtree']['p50_ms'] / min(s['ckdtree 1 worker']['p50_ms'], s['ckdtree all cores']['p50_ms']):7.2f}")
+              + f"{s['pykdtree 1 thread']['p50_ms'] / min(s['ckdtree 1 worker']['p50_ms'], s['ckdtree all cores']['p50_ms']):7.2f}")
     print("whole calls in-process (plan_many), the index's k-nearest queries on each library, interleaved")
-    print(f"{'question':14s}{'ckdtree p50':>13s}{'pykdtree p50':>14s}{'x':>7s}  grasps")
+    print(f"{'question':14s}{'ckdtree p50':>13s}{'pykdtree cores p50':>20s}{'pykdtree 1 thread p50':>23s}{'x cores':>9s}  grasps")
     for q, by in calls.items():
-        a, b = by["ckdtree as before"]["p50_ms"], by["pykdtree"]["p50_ms"]
-        print(f"{q:14s}{a:13.1f}{b:14.1f}{b / a:7.2f}  {sum(result['grasps'][q])}")
+        a, b, c = (by[lib]["p50_ms"] for lib in ("ckdtree as before", "pykdtree cores", "pykdtree 1 thread"))
+        print(f"{q:14s}{a:13.1f}{b:20.1f}{c:23.1f}{c / b:9.2f}  {sum(result['grasps'][q])}")
     write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
     return 0

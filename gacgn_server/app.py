@@ -18,6 +18,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from gacgn.core.errors import InvalidInput
+from gacgn.core.neighbours import set_query_threads
 from gacgn.nets.runtime import resolve_device
 from gacgn.nets.weights import ModelIntegrityError
 from gacgn.planning.backends import MissingModel, Registry
@@ -72,6 +73,7 @@ def make_runner(config: ServerConfig, registry: Registry | None = None) -> Runne
     if registry is None:
         registry = registry_for(config)
     torch.set_num_threads(config.threads or available_cores())
+    set_query_threads(config.knn_threads)
     return LocalRunner(registry)
 
 

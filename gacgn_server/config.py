@@ -27,6 +27,9 @@ class ServerConfig:
     threads: int = 0
     """Torch intra-op threads, shared by the calls that run at once (with processes > 1 a call gets threads / calls
     running, at least 1); 0: the cores this process may use."""
+    knn_threads: int = 1
+    """OpenMP threads per k-nearest query (pykdtree; gacgn.core.neighbours.set_query_threads). The planner's queries
+    are small, and threads that wait on each other cost more than they save while anything else runs on the cores."""
     max_message_mb: int = 64
     """Largest request or response message, MiB."""
     max_points: int = 300_000
@@ -110,6 +113,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("workers", "worker threads"),
         ("processes", "planner processes (1: calls run in the server's process; N: in N worker processes, N x the memory)"),
         ("threads", "torch intra-op threads shared by the calls running at once (0 = the cores)"),
+        ("knn_threads", "OpenMP threads per k-nearest query (pykdtree)"),
         ("max_message_mb", "largest message in MiB"),
         ("max_points", "most points per cloud"),
         ("max_poses", "most poses per CheckCollision"),
@@ -158,9 +162,9 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         parser.error(f"--runtime {args.runtime!r}: expected one of {', '.join(RUNTIMES)}")
     if args.device not in DEVICES:
         parser.error(f"--device {args.device!r}: expected one of {', '.join(DEVICES)}")
-    for name in ("processes", "workers"):
+    for name in ("processes", "workers", "knn_threads"):
         if getattr(args, name) < 1:
-            parser.error(f"--{name} {getattr(args, name)}: must be at least 1")
+            parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}: must be at least 1")
     if args.threads < 0:
         parser.error(f"--threads {args.threads}: must be at least 0 (0 = the cores)")
     if args.target_contacts < 0:

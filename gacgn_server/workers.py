@@ -31,6 +31,7 @@ from multiprocessing.connection import Connection
 import torch
 
 from gacgn.core.deadline import Deadline
+from gacgn.core.neighbours import set_query_threads
 from gacgn_server.calls import Call, Outcome, RegistryInfo, registry_for, warm_up
 from gacgn_server.config import ServerConfig
 from gacgn_server.errors import WorkerLost
@@ -66,6 +67,7 @@ def _worker_main(conn: Connection, config: ServerConfig, flags, index: int) -> N
     logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s %(levelname)s %(name)s [worker {index}] %(message)s")
 
     try:
+        set_query_threads(config.knn_threads)
         registry = registry_for(config)
         if config.warmup:
             warm_up(registry)

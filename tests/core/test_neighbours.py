@@ -1,7 +1,9 @@
-"""gacgn.core.neighbours: the k-nearest and within-radius queries answer as scipy's cKDTree, and survive a fork."""
+"""gacgn.core.neighbours: the k-nearest and within-radius queries answer as scipy's cKDTree, run on the threads they are
+given, and survive a fork."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -10,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from gacgn.core import neighbours
 from gacgn.core.neighbours import kdtree
 
 
@@ -80,7 +83,8 @@ def test_a_forked_child_queries_after_the_parent_did() -> None:
         """
         import multiprocessing as mp
         import numpy as np
-        from gacgn.core.neighbours import kdtree
+        from gacgn.core.neighbours import kdtree, set_query_threads
+        set_query_threads(2)  # a pool of more than one thread, which the child cannot use
         points = np.random.default_rng(0).random((20000, 3))
         queries = np.random.default_rng(1).random((100000, 3))
         kdtree(points).query(queries, k=4)  # the parent's pool is started
@@ -94,3 +98,32 @@ def test_a_forked_child_queries_after_the_parent_did() -> None:
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+def _pool_size_after_a_query() -> int:
+    """The calling thread's OpenMP threads in pykdtree's runtime after one k-nearest query from it."""
+    kdtree(_cloud(500)).query(_cloud(100, seed=3), k=2)
+    return neighbours._own_runtime().info()[0]["num_threads"]
+
+
+def test_queries_run_on_the_threads_they_are_given() -> None:
+    """Each calling thread's pool follows set_query_threads on its next query (one thread by default), whatever
+    thread set it."""
+    import threading
+
+    before = neighbours.query_threads()
+    try:
+        assert before == int(os.environ.get(neighbours.THREADS_ENV) or 1)
+        neighbours.set_query_threads(2)
+        assert _pool_size_after_a_query() == 2
+        seen: list[int] = []
+        worker = threading.Thread(target=lambda: seen.append(_pool_size_after_a_query()))
+        worker.start()
+        worker.join()
+        assert seen == [2]
+        neighbours.set_query_threads(1)
+        assert _pool_size_after_a_query() == 1
+    finally:
+        neighbours.set_query_threads(before)
+    with pytest.raises(ValueError, match="threads must be at least 1, got 0"):
+        neighbours.set_query_threads(0)

@@ -88,9 +88,27 @@ def test_processes_and_threads_flags():
     assert (config.processes, config.threads) == (1, 3)
     assert (parse_args([]).device, parse_args(["--device", "cpu"]).device) == ("auto", "cpu")
     assert (parse_args([]).target_contacts, parse_args(["--target-contacts", "256"]).target_contacts) == (0, 256)
-    for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"], ["--device", "gpu"], ["--target-contacts", "-1"]):
+    for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"], ["--device", "gpu"], ["--target-contacts", "-1"],
+                ["--knn-threads", "0"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
+
+
+def test_the_knn_threads_flag_sets_the_queries_threads(capsys):
+    """--knn-threads (GACGN_KNN_THREADS): one by default; the server's own process takes it when it runs the calls."""
+    from gacgn.core import neighbours
+    from gacgn.planning.backends import default_registry
+
+    assert parse_args([]).knn_threads == 1
+    with pytest.raises(SystemExit):
+        parse_args(["--knn-threads", "0"])
+    assert "--knn-threads 0: must be at least 1" in capsys.readouterr().err
+    before = neighbours.query_threads()
+    try:
+        make_runner(parse_args(["--processes", "1", "--knn-threads", "2"]), registry=default_registry("geometric"))
+        assert neighbours.query_threads() == 2
+    finally:
+        neighbours.set_query_threads(before)
 
 
 def test_a_given_registry_needs_the_servers_own_process(pool_config):
