@@ -2,9 +2,11 @@
 
   gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
                      [--workers N] [--seed S] [--quick] [--objects DIR [--objects DIR2]] [--object-scale S]
+                     [--finger-speed M_S|unbounded] [--release gentle|wide] [--opening-margin M]
   gacgn-sim-eval report [--out runs/sim_eval] [--allow-mixed]
   gacgn-sim-eval compare --before DIR --after DIR --output FILE [--trials 60]
   gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
+                       [--finger-speed M_S|unbounded] [--release gentle|wide]
   gacgn-sim-eval labels [--out runs/label_physics] [--split test] [--count 30] [--samples 200] [--workers N]
 
 Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
@@ -24,12 +26,17 @@ from gacgn_server.launch import serve_until_ready
 from gacgn_sim_eval.methods import METHODS
 from gacgn_sim_eval.report import MixedVersions, write_report
 from gacgn_sim_eval.runner import GRIPPERS, BenchmarkConfig, read_records, run
-from gacgn_sim_eval.trial import RELEASES
+from gacgn_sim_eval.trial import RELEASES, TrialConfig
 
 
-def _finger_speed(text: str) -> float:
-    """--finger-speed's value (m/s per finger), in (0, 2]."""
-    speed = float(text)
+def _finger_speed(text: str) -> float | None:
+    """--finger-speed's value: m/s per finger in (0, 2], or `unbounded` (None: PyBullet's unbounded position motor)."""
+    if text == "unbounded":
+        return None
+    try:
+        speed = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected m/s in (0, 2] or 'unbounded', got {text!r}") from None
     if not 0.0 < speed <= 2.0:
         raise argparse.ArgumentTypeError(f"must lie in (0, 2] m/s, got {speed}")
     return speed
@@ -52,9 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
     r.add_argument("--opening-margin", type=float, default=None,
                    help="m per finger beyond each grasp's width that the planners open, in [0, 0.1] (default: the planner's)")
-    r.add_argument("--finger-speed", type=_finger_speed, default=None,
-                   help="m/s per finger while the fingers close and open, then a squeeze with the full force (default: "
-                        "unbounded, the README's protocol; 0.05 is the Panda hand's speed)")
+    r.add_argument("--finger-speed", type=_finger_speed, default=TrialConfig.finger_speed,
+                   help="m/s per finger while the fingers close, then a squeeze with the full force (default: "
+                        f"{TrialConfig.finger_speed}, the Panda hand's speed); 'unbounded': PyBullet's unbounded position "
+                        "motor, the protocol of runs before 2026-12-18")
     r.add_argument("--release", choices=RELEASES, default="gentle",
                    help="how the fingers let go of the placed object: gentle (2 cm per finger beyond their hold, at the "
                         "Panda hand's 0.05 m/s; the default) or wide (fully open, unbounded: the protocol of runs before it)")
@@ -80,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--method", default="gacgn", choices=list(METHODS))
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--release", choices=RELEASES, default="gentle", help="how the fingers let go of the placed object (as run's)")
-    t.add_argument("--finger-speed", type=_finger_speed, default=None, help="m/s per finger while the fingers close (as run's)")
+    t.add_argument("--finger-speed", type=_finger_speed, default=TrialConfig.finger_speed,
+                   help="m/s per finger while the fingers close, or 'unbounded' (as run's)")
     t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
     t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
     t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")

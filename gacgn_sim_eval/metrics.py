@@ -119,6 +119,44 @@ def misplaced_by_error(misplaced: list[dict]) -> dict:
     return out
 
 
+PAIRED_OUTCOMES = ("succeeded", "slipped", "dropped", "misplaced", "not_let_go", "other")
+"""paired_outcomes' counts: succeeded (the paper's criterion), the failure causes of executed grasps, and of the
+misplaced ones those the hand still held after the retreat (not_let_go); other: no_path."""
+
+
+def paired_outcomes(before: list[dict], after: list[dict]) -> dict[tuple[str, str], dict]:
+    """The outcomes of the grasps that two runs on the same scenes both executed, per (method, gripper): a grasp pairs
+    with the one of the same trial, gripper, method and rank whose base pose is the same (within 1e-6), so a changed
+    model or planner pairs only the grasps it kept. Each value: `grasps` (the pairs) and `before` / `after`, counts of
+    PAIRED_OUTCOMES (not_let_go None where a misplaced grasp's record has no `held_after_retreat`), so that a change
+    to the execution is seen on the same grasps."""
+    def executed(records: list[dict]) -> dict:
+        return {(r["trial"], r["gripper"], r["method"], i): g for r in records if r.get("status") == "ok"
+                for i, g in enumerate(r["grasps"]) if g.get("executed")}
+
+    def outcome(g: dict) -> list[str]:
+        if success(g):
+            return ["succeeded"]
+        cause = g["failure"] if g["failure"] in ("slipped", "dropped", "misplaced") else "other"
+        return [cause, "not_let_go"] if cause == "misplaced" and g.get("held_after_retreat") else [cause]
+
+    b, a = executed(before), executed(after)
+    out: dict[tuple[str, str], dict] = {}
+    for key in sorted(set(b) & set(a)):
+        if not np.allclose(b[key]["T_world_base"], a[key]["T_world_base"], atol=1e-6):
+            continue
+        cell = out.setdefault((key[2], key[1]), {"grasps": 0, "before": dict.fromkeys(PAIRED_OUTCOMES, 0),
+                                                  "after": dict.fromkeys(PAIRED_OUTCOMES, 0)})
+        cell["grasps"] += 1
+        for side, g in (("before", b[key]), ("after", a[key])):
+            for name in outcome(g):
+                if cell[side][name] is not None:
+                    cell[side][name] += 1
+            if g["failure"] == "misplaced" and "held_after_retreat" not in g:
+                cell[side]["not_let_go"] = None  # records from before the release was recorded
+    return out
+
+
 def cell_metrics(records: list[dict]) -> dict:
     """The metrics of one cell's records (see the module docstring)."""
     ok = [r for r in records if r.get("status") == "ok"]

@@ -216,7 +216,8 @@ def _complement(metric):
 
 
 def write_comparison(before: list[dict], after: list[dict], trials: int, path: pathlib.Path, command: str) -> pathlib.Path:
-    """A markdown table of two runs on the same scenes (same seed, trial indices and objects), per method and gripper."""
+    """Markdown tables of two runs on the same scenes (same seed, trial indices and objects), per method and gripper: the
+    rates of each, then the outcomes of the grasps both executed (metrics.paired_outcomes)."""
     before, after = M.select_trials(M.current(before), trials), M.select_trials(M.current(after), trials)
     scenes_b = {(r["trial"], r["gripper"]): r.get("objects") for r in before if r["status"] == "ok"}
     scenes_a = {(r["trial"], r["gripper"]): r.get("objects") for r in after if r["status"] == "ok"}
@@ -237,6 +238,18 @@ def write_comparison(before: list[dict], after: list[dict], trials: int, path: p
             for _, metric, count in COMPARED:
                 cells += [_fmt(metric(sb[m][g]), sb[m][g][count]), _fmt(metric(sa[m][g]), sa[m][g][count])]
             lines.append(f"| {METHODS[m]} | {g} | " + " | ".join(cells) + " |")
+    paired = M.paired_outcomes(before, after)
+    lines += ["", "The grasps both runs executed (the same trial, gripper, method, rank and pose), before -> after (not let go: "
+              "misplaced and still held after the retreat; – where the records do not say):", "",
+              "| method | gripper | grasps | " + " | ".join(n.replace("_", " ") for n in M.PAIRED_OUTCOMES) + " |",
+              "|---|---|---|" + "---|" * len(M.PAIRED_OUTCOMES)]
+    for m in METHODS:
+        for g in GRIPPERS_ORDER:
+            if (m, g) in paired:
+                cell = paired[m, g]
+                lines.append(f"| {METHODS[m]} | {g} | {cell['grasps']} | "
+                             + " | ".join(" -> ".join("–" if cell[side][n] is None else str(cell[side][n]) for side in ("before", "after"))
+                                          for n in M.PAIRED_OUTCOMES) + " |")
     path.write_text("\n".join(lines) + "\n")
     return path
 

@@ -51,15 +51,15 @@ class TrialConfig:
     move_range: float = 0.2
     """T_target moves the object by up to this in x and y."""
     grasps_per_trial: int = 6
-    finger_speed: float | None = None
-    """m/s per finger while the fingers close and open, then they squeeze with the full force (`--finger-speed`;
-    gacgn_sim_eval.robot.FINGER_SPEED is the Panda hand's); None: PyBullet's unbounded position motor (nearly
-    2 m/s), the protocol of the README's tables. A run at 0.05 m/s squeezed with a third of the force (since
-    fixed) and lost grasps to slips and drops (docs/decisions.md, 2026-12-17)."""
+    finger_speed: float | None = FINGER_SPEED
+    """m/s per finger while the fingers close, then they squeeze with the full force (`--finger-speed`; the default
+    gacgn_sim_eval.robot.FINGER_SPEED is the Panda hand's); None: PyBullet's unbounded position motor (nearly 2 m/s,
+    `--finger-speed unbounded`), the protocol of the runs before 2026-12-18, whose fingers at times passed through a
+    thin part of the object and could not open again (docs/decisions.md, 2026-12-18: the close)."""
     release_speed: float | None = FINGER_SPEED
-    """m/s per finger while the fingers open to let go of the placed object (`--release`); None: as they close
-    (finger_speed). Opened by the unbounded motor, the fingers kicked objects the hand had set down within 1-2 cm
-    of their goal 4-6 cm away (docs/decisions.md, 2026-12-17: the release)."""
+    """m/s per finger while the fingers open to let go of the placed object (`--release`); None: the unbounded motor.
+    Opened by the unbounded motor, the fingers kicked objects the hand had set down within 1-2 cm of their goal 4-6 cm
+    away (docs/decisions.md, 2026-12-17: the release)."""
     release_gap: float | None = 0.02
     """Metres per finger the fingers open beyond where they hold the object to let go (at most max_width), before
     the hand backs off along its approach; None: fully open (max_width), which can push a neighbour."""
@@ -72,7 +72,7 @@ RELEASES = {
     "wide": {"release_speed": None, "release_gap": None},
 }
 """TrialConfig's release settings by name (`gacgn-sim-eval run --release`): gentle, the default; wide, fully open under
-the unbounded motor (with the default finger_speed), the protocol of the runs before it."""
+the unbounded motor, the protocol of the runs before it."""
 
 
 @dataclass
@@ -310,10 +310,10 @@ class TrialWorld:
 
     def _release(self) -> None:
         """Open the fingers to let go of the placed object: release_gap per finger beyond their opening (or fully
-        open), at release_speed (or as they close), stepping the physics until they are there."""
+        open), at release_speed (or under the unbounded motor), stepping the physics until they are there."""
         cfg, robot = self.config, self.robot
         opening = self.gripper.max_width if cfg.release_gap is None else min(self.gripper.max_width, robot.opening() + 2 * cfg.release_gap)
-        speed = cfg.release_speed if cfg.release_speed is not None else cfg.finger_speed
+        speed = cfg.release_speed
         if speed is None:
             robot.command_fingers(opening)
             step(self.client, 120)

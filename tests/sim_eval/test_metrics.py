@@ -80,3 +80,38 @@ def test_misplaced_grasps_split_by_where_they_went_off():
     both = {**off, "angle_error_deg": 31.0}
     records[0]["grasps"] += [turned_at_rest, both]
     assert cell_metrics(records)["misplaced_by_error"] == {"angle": 1, "position": 6, "both": 1}
+
+
+def test_paired_outcomes_count_the_grasps_both_runs_executed(tmp_path):
+    """paired_outcomes pairs a grasp with the one of the same trial, gripper, method and rank at the same pose, and
+    counts each side's outcome; a grasp another model proposed (another pose) or only one run executed is left out;
+    `not let go` is unknown (None, "–" in the table) where a misplaced record has no held_after_retreat."""
+    from gacgn_sim_eval.metrics import paired_outcomes
+    from gacgn_sim_eval.report import write_comparison
+
+    pose = [1.0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0.3, 0, 0, 0, 1]
+    moved = [*pose[:11], 0.31, *pose[12:]]
+
+    def grasp(failure: str, at: list, **more) -> dict:
+        errors = (0.01, 1.0) if failure in ("", "misplaced_within") else (0.2, 40.0)
+        return {"executed": True, "failure": "misplaced" if failure.startswith("misplaced") else failure, "T_world_base": at,
+                "position_error": errors[0], "angle_error_deg": errors[1], "start_feasible": True, "goal_feasible": True,
+                "reachable": True, "width": 0.03, "depth": 0.02, **more}
+
+    def record(method: str, grasps: list[dict]) -> dict:
+        return {"trial": 0, "gripper": "panda", "method": method, "status": "ok", "objects": ["a"], "grasps": grasps,
+                "proposed": len(grasps), "coverage": 0.0, "failure": ""}
+
+    before = [record("gacgn", [grasp("misplaced", pose), grasp("", pose), grasp("dropped", pose)]),
+              record("geometric", [grasp("", pose)])]
+    after = [record("gacgn", [grasp("", pose), grasp("misplaced", pose, held_after_retreat=True),
+                              {**grasp("", pose), "executed": False, "failure": "unreachable"}]),
+             record("geometric", [grasp("", moved)])]
+    paired = paired_outcomes(before, after)
+    assert set(paired) == {("gacgn", "panda")}  # the geometric grasp moved: another grasp, not paired
+    cell = paired["gacgn", "panda"]
+    assert cell["grasps"] == 2  # the third was executed before only
+    assert cell["before"] == {"succeeded": 1, "slipped": 0, "dropped": 0, "misplaced": 1, "not_let_go": None, "other": 0}
+    assert cell["after"] == {"succeeded": 1, "slipped": 0, "dropped": 0, "misplaced": 1, "not_let_go": 1, "other": 0}
+    table = write_comparison(before, after, 60, tmp_path / "ab.md", "cmd").read_text()
+    assert "| GACGN | panda | 2 | 1 -> 1 | 0 -> 0 | 0 -> 0 | 1 -> 1 | – -> 1 | 0 -> 0 |" in table

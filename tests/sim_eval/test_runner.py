@@ -218,12 +218,17 @@ def test_finger_speed_opening_margin_and_backends_name_their_own_version():
     from gacgn_sim_eval.runner import BenchmarkConfig, provenance
 
     for command in ("run", "trial"):
-        out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", command, "--finger-speed", "0"], capture_output=True, text=True, timeout=60)
-        assert out.returncode == 2 and "--finger-speed: must lie in (0, 2] m/s, got 0.0" in out.stderr
+        for bad, said in (("0", "must lie in (0, 2] m/s, got 0.0"), ("fast", "expected m/s in (0, 2] or 'unbounded', got 'fast'")):
+            out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", command, "--finger-speed", bad], capture_output=True, text=True, timeout=60)
+            assert out.returncode == 2 and f"--finger-speed: {said}" in out.stderr
+    from gacgn_sim_eval.cli import _finger_speed
+
+    assert (_finger_speed("unbounded"), _finger_speed("0.1")) == (None, 0.1)
     info = SimpleNamespace(version="v", models=[])
     base = BenchmarkConfig()
-    slow = dataclasses.replace(base, trial=dataclasses.replace(base.trial, finger_speed=0.05))
-    assert provenance(info, base)["id"] != provenance(info, slow)["id"] and provenance(info, slow)["trial"]["finger_speed"] == 0.05
+    assert base.trial.finger_speed == 0.05  # the Panda hand's close
+    unbounded = dataclasses.replace(base, trial=dataclasses.replace(base.trial, finger_speed=None))
+    assert provenance(info, base)["id"] != provenance(info, unbounded)["id"] and provenance(info, base)["trial"]["finger_speed"] == 0.05
     out = subprocess.run([sys.executable, "-m", "gacgn_sim_eval.cli", "run", "--opening-margin", "0.2"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--opening-margin must lie in [0, 0.1] m" in out.stderr
     wide = dataclasses.replace(base, opening_margin=0.02)
