@@ -1,8 +1,9 @@
 """The server's planner processes side by side: single-call latency and throughput with 1 and 4 clients.
 
-Usage: python bench/bench_processes.py [--processes 1,2] [--repeats 20] [--concurrency 4] [--out runs/bench/processes.json]
+Usage: python bench/bench_processes.py [--processes 1,2] [--knn-threads 1] [--repeats 20] [--concurrency 4]
+                                       [--out runs/bench/processes.json]
 
-Starts one `gacgn-server` per --processes value on loopback (each its own default backend, gacgn, and checker) and
+Starts one `gacgn-server` per --processes and --knn-threads value (every pair) on loopback (each its own default backend, gacgn, and checker) and
 sends them bench/bench_service.py's Panda pick-and-place request (20,000 points, the box moved by 15 cm and 30 deg).
 The single calls alternate between the servers, so that the machine's noise hits each alike; then each server in
 turn gets `--concurrency` clients at once and one client alone, for the same number of calls. Prints, per
@@ -32,17 +33,22 @@ from bench_service import PeakRSS, bench_scene, percentiles, planar_move, start_
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--processes", default="1,2", help="comma-separated --processes values, one server each")
+    parser.add_argument("--knn-threads", default="1", help="comma-separated --knn-threads values, one server each with every --processes")
     parser.add_argument("--points", type=int, default=20_000)
     parser.add_argument("--repeats", type=int, default=20, help="single calls per server; also the calls of each throughput test")
     parser.add_argument("--concurrency", type=int, default=4)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench/processes.json"))
     args = parser.parse_args(argv)
-    try:
-        settings = [int(v) for v in args.processes.split(",") if v]
-    except ValueError:
-        parser.error(f"--processes {args.processes!r}: not a comma-separated list of integers")
-    if not settings or min(settings) < 1:
-        parser.error(f"--processes {args.processes!r}: each must be at least 1")
+    values = {}
+    for flag in ("processes", "knn_threads"):
+        text = getattr(args, flag)
+        try:
+            values[flag] = [int(v) for v in text.split(",") if v]
+        except ValueError:
+            parser.error(f"--{flag.replace('_', '-')} {text!r}: not a comma-separated list of integers")
+        if not values[flag] or min(values[flag]) < 1:
+            parser.error(f"--{flag.replace('_', '-')} {text!r}: each must be at least 1")
+    settings = [(n, k) for n in values["processes"] for k in values["knn_threads"]]
 
     sc, keep = bench_scene(args.points)
     points, mask = sc.points_camera[keep], sc.mask(0)[keep]
@@ -55,14 +61,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for n in settings:
             t0 = time.perf_counter()
-            servers[n] = start_server(None, n)
+            servers[n] = start_server(None, n[0], knn_threads=n[1])
             started[n] = time.perf_counter() - t0
         clients = {n: GraspPlannerClient(f"127.0.0.1:{port}", timeout=300) for n, (_, port) in servers.items()}
         grasps = {n: call(c) for n, c in clients.items()}
         for c in clients.values():  # warm-up: every worker of every server
-            with ThreadPoolExecutor(max(settings)) as pool:
-                list(pool.map(lambda _, c=c: call(c), range(2 * max(settings))))
-        single: dict[int, list[float]] = {n: [] for n in settings}
+            with ThreadPoolExecutor(max(n for n, _ in settings)) as pool:
+                list(pool.map(lambda _, c=c: call(c), range(2 * max(n for n, _ in settings))))
+        single: dict[tuple[int, int], list[float]] = {n: [] for n in settings}
         for _ in range(args.repeats):
             for n, c in clients.items():
                 t0 = time.perf_counter()
@@ -85,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                 with ThreadPoolExecutor(args.concurrency) as pool:
                     list(pool.map(run, [per_client] * args.concurrency))
                 many = total / (time.perf_counter() - t0)
-            rows[str(n)] = {"processes": n, "single_call": percentiles(single[n]), "rps_1_client": one,
+            rows[f"{n[0]}x{n[1]}"] = {"processes": n[0], "knn_threads": n[1], "single_call": percentiles(single[n]), "rps_1_client": one,
                             f"rps_{args.concurrency}_clients": many, "ratio": many / one, "peak_rss_mb": peak.mb,
                             "start_to_serving_s": started[n], "grasps": grasps[n]}
         for c in clients.values():
@@ -96,14 +102,14 @@ def main(argv: list[str] | None = None) -> int:
             proc.wait(30)
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    base = rows[str(settings[0])]["single_call"]["p50_ms"]
+    base = rows[f"{settings[0][0]}x{settings[0][1]}"]["single_call"]["p50_ms"]
     print(f"ProposeGrasps over gRPC, gacgn, Panda pick-and-place, {args.points} points; commit {commit}, {os.cpu_count()} CPUs; "
           f"{args.repeats} single calls per server, interleaved")
-    print(f"{'processes':>9s}{'p50 ms':>9s}{'p95 ms':>9s}{'x p50':>7s}{'1 client':>12s}{f'{args.concurrency} clients':>12s}"
+    print(f"{'processes':>9s}{'knn thr':>8s}{'p50 ms':>9s}{'p95 ms':>9s}{'x p50':>7s}{'1 client':>12s}{f'{args.concurrency} clients':>12s}"
           f"{'ratio':>7s}{'peak RSS':>10s}{'start s':>9s}")
     for r in rows.values():
         s = r["single_call"]
-        print(f"{r['processes']:9d}{s['p50_ms']:9.1f}{s['p95_ms']:9.1f}{s['p50_ms'] / base:7.2f}{r['rps_1_client']:8.2f} r/s"
+        print(f"{r['processes']:9d}{r['knn_threads']:8d}{s['p50_ms']:9.1f}{s['p95_ms']:9.1f}{s['p50_ms'] / base:7.2f}{r['rps_1_client']:8.2f} r/s"
               f"{r[f'rps_{args.concurrency}_clients']:8.2f} r/s{r['ratio']:7.2f}{r['peak_rss_mb']:7.0f} MB{r['start_to_serving_s']:9.1f}")
     write_json_atomic(args.out, {"benchmark": "processes", "commit": commit, "points": args.points, "repeats": args.repeats,
                                  "concurrency": args.concurrency, "settings": rows,

@@ -40,11 +40,12 @@ from gacgn_server.config import ServerConfig
 from gacgn_server.launch import serve_until_ready
 
 
-def start_server(backend: str | None, processes: int | None = None) -> tuple[subprocess.Popen, int]:
-    """`gacgn-server` on a free loopback port with `backend` as its default (None: the server's) and `processes`
-    planner processes (None: the server's default); returns it once SERVING (allowing 10 minutes: a first start
-    compiles the networks)."""
-    flags = (*(("--backend", backend) if backend else ()), *(("--processes", str(processes)) if processes else ()))
+def start_server(backend: str | None, processes: int | None = None, knn_threads: int | None = None) -> tuple[subprocess.Popen, int]:
+    """`gacgn-server` on a free loopback port with `backend` as its default (None: the server's), `processes` planner
+    processes and `knn_threads` threads per k-nearest query (None: the server's defaults); returns it once SERVING
+    (allowing 10 minutes: a first start compiles the networks)."""
+    flags = (*(("--backend", backend) if backend else ()), *(("--processes", str(processes)) if processes else ()),
+             *(("--knn-threads", str(knn_threads)) if knn_threads else ()))
     proc, target = serve_until_ready(*flags, "--workers", "4", timeout=600)
     return proc, int(target.rsplit(":", 1)[1])
 
