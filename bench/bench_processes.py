@@ -3,8 +3,8 @@
 Usage: python bench/bench_processes.py [--processes 1,2] [--knn-threads 1] [--repeats 20] [--concurrency 4]
                                        [--out runs/bench/processes.json]
 
-Starts one `gacgn-server` per --processes and --knn-threads value (every pair) on loopback (each its own default backend, gacgn, and checker) and
-sends them bench/bench_service.py's Panda pick-and-place request (20,000 points, the box moved by 15 cm and 30 deg).
+Starts one `gacgn-server` per pair of --processes and --knn-threads values on loopback (each its own default backend,
+gacgn, and checker) and sends them bench/bench_service.py's Panda pick-and-place request (20,000 points, the box moved by 15 cm and 30 deg).
 The single calls alternate between the servers, so that the machine's noise hits each alike; then each server in
 turn gets `--concurrency` clients at once and one client alone, for the same number of calls. Prints, per
 setting, the p50 and p95 of single calls, the requests per second with 1 and with N clients, their ratio, the
@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         if not values[flag] or min(values[flag]) < 1:
             parser.error(f"--{flag.replace('_', '-')} {text!r}: each must be at least 1")
     settings = [(n, k) for n in values["processes"] for k in values["knn_threads"]]
+    most = max(values["processes"])
+    label = {n: f"{n[0]}x{n[1]}" for n in settings}
 
     sc, keep = bench_scene(args.points)
     points, mask = sc.points_camera[keep], sc.mask(0)[keep]
@@ -66,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         clients = {n: GraspPlannerClient(f"127.0.0.1:{port}", timeout=300) for n, (_, port) in servers.items()}
         grasps = {n: call(c) for n, c in clients.items()}
         for c in clients.values():  # warm-up: every worker of every server
-            with ThreadPoolExecutor(max(n for n, _ in settings)) as pool:
-                list(pool.map(lambda _, c=c: call(c), range(2 * max(n for n, _ in settings))))
+            with ThreadPoolExecutor(most) as pool:
+                list(pool.map(lambda _, c=c: call(c), range(2 * most)))
         single: dict[tuple[int, int], list[float]] = {n: [] for n in settings}
         for _ in range(args.repeats):
             for n, c in clients.items():
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                 with ThreadPoolExecutor(args.concurrency) as pool:
                     list(pool.map(run, [per_client] * args.concurrency))
                 many = total / (time.perf_counter() - t0)
-            rows[f"{n[0]}x{n[1]}"] = {"processes": n[0], "knn_threads": n[1], "single_call": percentiles(single[n]), "rps_1_client": one,
+            rows[label[n]] = {"processes": n[0], "knn_threads": n[1], "single_call": percentiles(single[n]), "rps_1_client": one,
                             f"rps_{args.concurrency}_clients": many, "ratio": many / one, "peak_rss_mb": peak.mb,
                             "start_to_serving_s": started[n], "grasps": grasps[n]}
         for c in clients.values():
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             proc.wait(30)
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    base = rows[f"{settings[0][0]}x{settings[0][1]}"]["single_call"]["p50_ms"]
+    base = rows[label[settings[0]]]["single_call"]["p50_ms"]
     print(f"ProposeGrasps over gRPC, gacgn, Panda pick-and-place, {args.points} points; commit {commit}, {os.cpu_count()} CPUs; "
           f"{args.repeats} single calls per server, interleaved")
     print(f"{'processes':>9s}{'knn thr':>8s}{'p50 ms':>9s}{'p95 ms':>9s}{'x p50':>7s}{'1 client':>12s}{f'{args.concurrency} clients':>12s}"

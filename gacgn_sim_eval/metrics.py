@@ -142,18 +142,21 @@ def paired_outcomes(before: list[dict], after: list[dict]) -> dict[tuple[str, st
 
     b, a = executed(before), executed(after)
     out: dict[tuple[str, str], dict] = {}
+    unrecorded: set[tuple[tuple[str, str], str]] = set()  # (cell, side) with a misplaced grasp that lacks the field
     for key in sorted(set(b) & set(a)):
         if not np.allclose(b[key]["T_world_base"], a[key]["T_world_base"], atol=1e-6):
             continue
-        cell = out.setdefault((key[2], key[1]), {"grasps": 0, "before": dict.fromkeys(PAIRED_OUTCOMES, 0),
-                                                  "after": dict.fromkeys(PAIRED_OUTCOMES, 0)})
+        cell_key = (key[2], key[1])
+        cell = out.setdefault(cell_key, {"grasps": 0, "before": dict.fromkeys(PAIRED_OUTCOMES, 0),
+                                         "after": dict.fromkeys(PAIRED_OUTCOMES, 0)})
         cell["grasps"] += 1
         for side, g in (("before", b[key]), ("after", a[key])):
             for name in outcome(g):
-                if cell[side][name] is not None:
-                    cell[side][name] += 1
-            if g["failure"] == "misplaced" and "held_after_retreat" not in g:
-                cell[side]["not_let_go"] = None  # records from before the release was recorded
+                cell[side][name] += 1
+            if g["failure"] == "misplaced" and "held_after_retreat" not in g:  # records from before the release was recorded
+                unrecorded.add((cell_key, side))
+    for cell_key, side in unrecorded:
+        out[cell_key][side]["not_let_go"] = None
     return out
 
 

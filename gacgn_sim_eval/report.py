@@ -215,6 +215,11 @@ def _complement(metric):
     return 1 - rate, 1 - hi, 1 - lo
 
 
+def _count(n: int | None) -> str:
+    """A count of the paired-outcomes table, "–" where the records do not say."""
+    return "–" if n is None else str(n)
+
+
 def write_comparison(before: list[dict], after: list[dict], trials: int, path: pathlib.Path, command: str) -> pathlib.Path:
     """Markdown tables of two runs on the same scenes (same seed, trial indices and objects), per method and gripper: the
     rates of each, then the outcomes of the grasps both executed (metrics.paired_outcomes)."""
@@ -247,9 +252,8 @@ def write_comparison(before: list[dict], after: list[dict], trials: int, path: p
         for g in GRIPPERS_ORDER:
             if (m, g) in paired:
                 cell = paired[m, g]
-                lines.append(f"| {METHODS[m]} | {g} | {cell['grasps']} | "
-                             + " | ".join(" -> ".join("–" if cell[side][n] is None else str(cell[side][n]) for side in ("before", "after"))
-                                          for n in M.PAIRED_OUTCOMES) + " |")
+                counts = [f"{_count(cell['before'][n])} -> {_count(cell['after'][n])}" for n in M.PAIRED_OUTCOMES]
+                lines.append(f"| {METHODS[m]} | {g} | {cell['grasps']} | " + " | ".join(counts) + " |")
     path.write_text("\n".join(lines) + "\n")
     return path
 
