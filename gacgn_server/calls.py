@@ -87,8 +87,7 @@ def registry_for(config: ServerConfig) -> Registry:
     """The backends and checkers a server's config names: default_registry with its defaults, weights folder,
     fallback, runtime and device (ValueError naming the device where it names one that is not here)."""
     return default_registry(config.backend, config.collision_checker, config.weights, allow_fallback=config.allow_fallback,
-                            runtime=config.runtime, device=resolve_device(config.device), target_contacts=config.target_contacts,
-                            agreement_deg=config.agreement_deg if config.agreement_deg >= 0 else None)
+                            runtime=config.runtime, device=resolve_device(config.device), target_contacts=config.target_contacts)
 
 
 def propose(registry: Registry, call: ProposeCall, deadline: Deadline) -> ProposeOutcome:

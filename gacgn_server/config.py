@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from dataclasses import dataclass
 
@@ -65,9 +64,6 @@ class ServerConfig:
     target_contacts: int = 0
     """Prediction points on the target of the learned backends (gacgn.planning.learned.LearnedGraspGenerator
     .target_contacts): fewer make a call cheaper and offer fewer grasps per target; 0: the backends' own (768)."""
-    agreement_deg: float = -1.0
-    """Degrees: the scale of the learned backends' baseline-normal agreement factor (gacgn.planning.learned
-    .LearnedGraspGenerator.agreement_angle); 0: no factor; negative: the backends' own (12)."""
     device: str = "auto"
     """Where the networks run (gacgn.nets.runtime.DEVICES): a CUDA device (eager there), the CPU, or auto: the first
     CUDA device torch sees, else the CPU. The collision checks' geometry stays on the CPU."""
@@ -137,7 +133,6 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         ("runtime", "how the networks run on the CPU: auto, eager or compiled (AOTInductor, cached)"),
         ("device", "where the networks run: auto (CUDA when torch sees a device), cpu or cuda"),
         ("target_contacts", "prediction points on the target of the learned backends (0 = their own, 768)"),
-        ("agreement_deg", "degrees: the learned backends' baseline-normal agreement scale (0 = no factor, negative = their own, 12)"),
         ("grace_s", "SIGTERM grace period in seconds"),
         ("log_level", "logging level"),
     ):
@@ -174,6 +169,4 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         parser.error(f"--threads {args.threads}: must be at least 0 (0 = the cores)")
     if args.target_contacts < 0:
         parser.error(f"--target-contacts {args.target_contacts}: must be at least 0 (0 = the backends' own)")
-    if not math.isfinite(args.agreement_deg) or args.agreement_deg >= 90.0:
-        parser.error(f"--agreement-deg {args.agreement_deg}: must be a finite angle below 90 (0 = no factor, negative = the backends' own)")
     return ServerConfig(**vars(args))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import pathlib
 from dataclasses import dataclass, field
 
@@ -51,8 +50,7 @@ class MissingModel(RuntimeError):
 
 
 def default_registry(backend: str = "", checker: str = "", weights_dir: str | pathlib.Path = "", allow_fallback: bool = True,
-                     runtime: str = "auto", device: str = "cpu", target_contacts: int = 0,
-                     agreement_deg: float | None = None) -> Registry:
+                     runtime: str = "auto", device: str = "cpu", target_contacts: int = 0) -> Registry:
     """Every backend and checker this build ships, with the given defaults.
 
     backend "": `gacgn` when its weights are found, else `geometric`; checker "": `occupancy` when its
@@ -64,8 +62,7 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
     geometric backend or the point-cloud checker. runtime: where the grasp network's encoder and the occupancy
     checker's decoder run (gacgn.nets.runtime.RUNTIMES); device: the torch device of both networks ("cpu" or "cuda",
     as gacgn.nets.runtime.resolve_device gives it); target_contacts: the learned backends' prediction points on the
-    target (LearnedGraspGenerator.target_contacts), 0 their own default; agreement_deg: the learned backends' agreement
-    scale in degrees (LearnedGraspGenerator.agreement_angle; 0 no factor), None their own default.
+    target (LearnedGraspGenerator.target_contacts), 0 their own default.
     """
     from gacgn.nets.weights import bundled_weights
     from gacgn.planning.learned import LearnedGraspGenerator
@@ -88,8 +85,6 @@ def default_registry(backend: str = "", checker: str = "", weights_dir: str | pa
         path = bundled_weights(stem, folder)
         if path is not None:
             own = {"target_contacts": target_contacts} if target_contacts else {}
-            if agreement_deg is not None:
-                own["agreement_angle"] = math.radians(agreement_deg)
             backends[name] = LearnedGraspGenerator(path, name=name, runtime=runtime, device=device, **own)
     checkers: dict[str, CollisionChecker] = {pointcloud.name: pointcloud}
     occupancy_path = bundled_weights(OCCUPANCY_WEIGHTS, folder)

@@ -20,12 +20,7 @@ along the normal up to its friction cone (docs/decisions.md has what it did in t
 
 Scores. The network's confidence times the approach bin's probability times p_fit, times
 view_factor: approaches from the camera's side (through observed space) rank up to twice as high
-as those facing away from it, as the geometric backend ranks its grasps (docs/decisions.md), times
-agreement_factor: exp(-(theta / agreement_angle)^2 / 2), theta the angle between the network's own
-baseline and the observed inward normal at its contact (before the snap). The two are independent
-estimates of the closing direction; where they disagree the contact sits on an edge, a rim or a
-curved or noisy patch, and the snapped grasp failed more often in the pick-and-place benchmark
-(docs/decisions.md, 2026-12-18: the agreement factor).
+as those facing away from it, as the geometric backend ranks its grasps (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -87,8 +82,6 @@ class Prediction:
 
 
 DESCRIPTION = "Gripper-Aware GraspNet: learned grasps with the width and finger depth each needs"
-AGREEMENT_DEG = 12.0
-"""Degrees: the default scale of LearnedGraspGenerator.agreement_factor (docs/decisions.md, 2026-12-18)."""
 
 
 @dataclass
@@ -121,9 +114,6 @@ class LearnedGraspGenerator:
     pushes or twists thin parts as the fingers close, and tilts the approach towards the table."""
     normal_neighbours: int = 16
     """Neighbours in the normals' PCA (snap_to_surface)."""
-    agreement_angle: float = float(np.deg2rad(AGREEMENT_DEG))
-    """Radians: the scale of agreement_factor (the score falls to 0.61 at this angle between the network's baseline
-    and the observed inward normal, 0.14 at twice it); 0: no factor (the scores before 2026-12-18)."""
     view_weight: float = 0.5
     """How much a grasp's score favours approaching from the camera's side (view_factor): such a gripper
     travels through space the camera saw free, where the collision checks know most, and on a table
@@ -144,15 +134,10 @@ class LearnedGraspGenerator:
         self._model = load_network(self.weights, self.device, fuse=True)
         if self.target_contacts < 1:
             raise ValueError(f"target_contacts {self.target_contacts}: must be at least 1 (prediction points on the target)")
-        if not (np.isfinite(self.agreement_angle) and self.agreement_angle >= 0):
-            raise ValueError(f"agreement_angle {self.agreement_angle}: must be a finite angle >= 0 (radians; 0 = no factor)")
         digest = sha256_of(self.weights)
         self._encoder = make_encoder(self._model, self.runtime if self.device == "cpu" else "eager", digest)
-        agreement = (f"baseline-normal agreement at {np.rad2deg(self.agreement_angle):g} deg" if self.agreement_angle > 0
-                     else "no baseline-normal agreement factor")
         self.description = (f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)}; "
-                            f"up to {min(self.target_contacts, self._model.config.num_contacts)} prediction points on the target; "
-                            f"{agreement})")
+                            f"up to {min(self.target_contacts, self._model.config.num_contacts)} prediction points on the target)")
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     @property
@@ -269,7 +254,7 @@ class LearnedGraspGenerator:
         a_view = camera_approaches(b_view, K)[np.arange(len(rows)), bins]
         original = net_input.keep[net_input.point[sel[rows]]]
         R = net_input.R_world_view
-        baselines, approaches, agreement = self.snap_to_surface(scene, original, b_view @ R.T, a_view @ R.T)
+        baselines, approaches = self.snap_to_surface(scene, original, b_view @ R.T, a_view @ R.T)
         contacts = scene.points_world[original].astype(np.float64)
         return GraspCandidates(
             contact_indices=original,
@@ -278,44 +263,29 @@ class LearnedGraspGenerator:
             approaches=approaches,
             widths=w[rows],
             depths=pred.depths[rows, bins],
-            scores=(pred.confidence[rows] * prob * fit[rows] * self.view_factor(contacts, approaches, cam)
-                    * self.agreement_factor(agreement)),
+            scores=pred.confidence[rows] * prob * fit[rows] * self.view_factor(contacts, approaches, cam),
             width_verified=np.ones(len(rows), dtype=bool),
             openings=opening[rows],
         )
 
     def snap_to_surface(
         self, scene: Scene, contact_indices: np.ndarray, baselines: np.ndarray, approaches: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Baselines and approaches (K, 3), world frame, of grasps at contact_indices (K,) (target points of
         the scene), each baseline within snap_angle of the observed inward surface normal at its contact
         replaced by that normal (gacgn.core.pointcloud.estimate_normals over the target's points), and each
-        approach made orthogonal to its baseline again (its component along the new baseline removed); and (K,)
-        the cosine between each given baseline and that normal (agreement_factor's input; 1 where neither the snap
-        nor the factor is on, and no normal is estimated)."""
-        if (self.snap_angle <= 0 and self.agreement_angle <= 0) or not len(contact_indices):
-            return baselines, approaches, np.ones(len(contact_indices))
+        approach made orthogonal to its baseline again (its component along the new baseline removed)."""
+        if self.snap_angle <= 0 or not len(contact_indices):
+            return baselines, approaches
         target = np.flatnonzero(scene.target_mask)
         unique, inverse = np.unique(contact_indices, return_inverse=True)
         normals = estimate_normals(scene.points_world[target], scene.camera_position_world, self.normal_neighbours,
                                    at=np.searchsorted(target, unique))
         inward = -normals[inverse.reshape(-1)]
-        cosine = np.einsum("ij,ij->i", baselines, inward)
-        if self.snap_angle <= 0:
-            return baselines, approaches, cosine
-        snap = cosine >= np.cos(self.snap_angle)
+        snap = np.einsum("ij,ij->i", baselines, inward) >= np.cos(self.snap_angle)
         baselines = np.where(snap[:, None], inward, baselines)
         approaches = approaches - np.einsum("ij,ij->i", approaches, baselines)[:, None] * baselines
-        return baselines, approaches / np.linalg.norm(approaches, axis=1, keepdims=True), cosine
-
-    def agreement_factor(self, cosine: np.ndarray) -> np.ndarray:
-        """(K,) score factors in (0, 1] from the cosines (K,) between the network's baselines and the observed inward
-        normals at their contacts (snap_to_surface): exp(-(theta / agreement_angle)^2 / 2), theta = arccos(cosine);
-        1 with agreement_angle 0."""
-        if self.agreement_angle <= 0:
-            return np.ones(len(cosine))
-        theta = np.arccos(np.clip(cosine, -1.0, 1.0))
-        return np.exp(-0.5 * (theta / self.agreement_angle) ** 2)
+        return baselines, approaches / np.linalg.norm(approaches, axis=1, keepdims=True)
 
     def view_factor(self, contacts: np.ndarray, approaches: np.ndarray, camera_position: np.ndarray) -> np.ndarray:
         """(K,) score factors in [1 - view_weight, 1] of grasps at contacts (K, 3) approaching along

@@ -48,13 +48,3 @@ def test_the_learned_backends_take_fewer_prediction_points_on_the_target(table_s
     for bad in (0, -1):
         with pytest.raises(ValueError, match=f"target_contacts {bad}: must be at least 1"):
             LearnedGraspGenerator(WEIGHTS, target_contacts=bad)
-
-
-def test_the_learned_backends_take_the_agreement_scale():
-    """default_registry(agreement_deg=D) sets every learned backend's agreement_angle (named in its description);
-    0 turns the factor off, None keeps the backends' own."""
-    assert all(default_registry(agreement_deg=20.0).backend(name).agreement_angle == pytest.approx(np.deg2rad(20.0))
-               for name in ("gacgn", "gacgn_panda"))
-    off = default_registry(agreement_deg=0.0).backend("gacgn")
-    assert off.agreement_angle == 0.0 and "no baseline-normal agreement factor" in off.description
-    assert default_registry().backend("gacgn").agreement_angle == LearnedGraspGenerator(WEIGHTS).agreement_angle

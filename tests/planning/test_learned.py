@@ -56,49 +56,14 @@ def test_learned_baselines_snap_to_the_observed_surface_normal():
     tilt = np.deg2rad([20.0, 45.0])
     baselines = np.c_[np.sin(tilt), np.zeros(2), -np.cos(tilt)]
     approaches = np.c_[np.cos(tilt), np.zeros(2), np.sin(tilt)]  # orthogonal to each baseline
-    b, a, cosine = generator.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)
-    np.testing.assert_allclose(cosine, np.cos(tilt), atol=1e-6)  # the network's baselines against the face's normal
+    b, a = generator.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)
     np.testing.assert_allclose(b[0], [0.0, 0.0, -1.0], atol=1e-6)
     np.testing.assert_allclose(a[0], [1.0, 0.0, 0.0], atol=1e-6)
     np.testing.assert_array_equal(b[1], baselines[1])
     np.testing.assert_allclose(np.einsum("ij,ij->i", a, b), 0.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0)
     off = dataclasses.replace(generator, snap_angle=0.0)
-    unsnapped, _, cosine_off = off.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)
-    np.testing.assert_array_equal(unsnapped, baselines)
-    np.testing.assert_allclose(cosine_off, cosine), "the agreement is measured with the snap off too"
-
-
-def test_learned_scores_fall_as_the_baseline_leaves_the_observed_normal():
-    """agreement_factor: 1 where the network's baseline is the observed inward normal, exp(-1/2) at agreement_angle
-    from it, exp(-2) at twice; agreement_angle 0 leaves the scores as they are."""
-    import dataclasses
-
-    generator = default_registry().backend("gacgn")
-    assert generator.agreement_angle == pytest.approx(np.deg2rad(12.0))
-    theta = np.array([0.0, generator.agreement_angle, 2 * generator.agreement_angle, np.pi])
-    np.testing.assert_allclose(generator.agreement_factor(np.cos(theta)), [1.0, np.exp(-0.5), np.exp(-2.0), np.exp(-0.5 * (np.pi / theta[1]) ** 2)])
-    np.testing.assert_allclose(generator.agreement_factor(np.array([1.0 + 1e-12, -1.0 - 1e-12]))[0], 1.0)  # rounding past 1
-    off = dataclasses.replace(generator, agreement_angle=0.0)
-    np.testing.assert_array_equal(off.agreement_factor(np.cos(theta)), 1.0)
-    assert "no baseline-normal agreement factor" in off.description and "agreement at 12 deg" in generator.description
-    with pytest.raises(ValueError, match="agreement_angle -0.1"):
-        dataclasses.replace(generator, agreement_angle=-0.1)
-
-
-def test_agreement_reorders_the_candidates_by_how_well_the_network_and_the_surface_agree(wide_scene):
-    """With the factor, each candidate's score is its score without it times agreement_factor of its own angle; the
-    same candidates come back, in an order that prefers agreeing ones."""
-    import dataclasses
-
-    generator = default_registry().backend("gacgn")
-    off = dataclasses.replace(generator, agreement_angle=0.0)
-    scene = Scene.create(wide_scene.points_world, wide_scene.mask(0), wide_scene.T_world_camera[:3, 3])
-    on_c = generator.generate(scene, PRESETS["panda"], np.random.default_rng(1))
-    off_c = off.generate(scene, PRESETS["panda"], np.random.default_rng(1))
-    np.testing.assert_array_equal(on_c.contact_indices, off_c.contact_indices)
-    ratio = on_c.scores / off_c.scores
-    assert np.all(ratio <= 1.0 + 1e-12) and ratio.min() < 0.9 < ratio.max(), "some candidates agree, some do not"
+    np.testing.assert_array_equal(off.snap_to_surface(scene, np.array([10, 20]), baselines, approaches)[0], baselines)
 
 
 def test_learned_scores_favour_approaches_from_the_cameras_side():

@@ -88,9 +88,8 @@ def test_processes_and_threads_flags():
     assert (config.processes, config.threads) == (1, 3)
     assert (parse_args([]).device, parse_args(["--device", "cpu"]).device) == ("auto", "cpu")
     assert (parse_args([]).target_contacts, parse_args(["--target-contacts", "256"]).target_contacts) == (0, 256)
-    assert (parse_args([]).agreement_deg, parse_args(["--agreement-deg", "0"]).agreement_deg) == (-1.0, 0.0)
     for bad in (["--processes", "0"], ["--threads", "-1"], ["--workers", "0"], ["--device", "gpu"], ["--target-contacts", "-1"],
-                ["--knn-threads", "0"], ["--agreement-deg", "nan"], ["--agreement-deg", "90"]):
+                ["--knn-threads", "0"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
 
