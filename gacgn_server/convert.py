@@ -256,6 +256,7 @@ def decode_propose(request: pb.ProposeGraspsRequest, config: ServerConfig) -> Pr
         approach_distance=float(opts.approach_distance),
         approach_steps=int(opts.approach_steps) or PlanOptions().approach_steps,
         opening_margin=float(opts.opening_margin) if opts.HasField("opening_margin") else PlanOptions().opening_margin,
+        target_in_start=bool(opts.target_in_start) if opts.HasField("target_in_start") else PlanOptions().target_in_start,
     )
     return ProposeCall(
         points_world=points_world,

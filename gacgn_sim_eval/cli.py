@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
     r.add_argument("--opening-margin", type=float, default=None,
                    help="m per finger beyond each grasp's width that the planners open, in [0, 0.1] (default: the planner's)")
+    r.add_argument("--target-in-start", action="store_true",
+                   help="the planners' start check decodes the target's learned occupancy too (ProposeOptions.target_in_start; "
+                        "default: the planner's, which leaves it out and tests its observed points)")
     r.add_argument("--finger-speed", type=_finger_speed, default=TrialConfig.finger_speed,
                    help="m/s per finger while the fingers close, then a squeeze with the full force (default: "
                         f"{TrialConfig.finger_speed}, the Panda hand's speed); 'unbounded': PyBullet's unbounded position "
@@ -144,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         object_scale=args.object_scale,
         trial=dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed, **RELEASES[args.release]),
         opening_margin=args.opening_margin,
+        target_in_start=True if args.target_in_start else None,
     )
     for d in args.objects:
         if not d.is_dir():

@@ -122,6 +122,7 @@ class PlannerMethod:
                 observation.points_world, observation.mask, observation.T_target, gripper.as_dict(),
                 camera_pose=observation.T_world_camera, points_in_world=True, max_grasps=observation.max_grasps,
                 backend=self.backend, seed=observation.seed, robot=self.robot, opening_margin=observation.opening_margin,
+                target_in_start=observation.target_in_start,
             )
             observation.shared[key] = Proposal(grasps.base_poses, grasps.opening_widths, grasps.widths, grasps.finger_depths,
                                                grasps.contacts, 1e3 * (time.perf_counter() - t0), dict(grasps.rejected))
@@ -247,7 +248,8 @@ class LabelsConMethod:
         t0 = time.perf_counter()
         result = plan_grasps(scene, observation.T_target, gripper, generator, self.checker(),
                              PlanOptions(max_grasps=observation.max_grasps, seed=int(rng.integers(1 << 31)),
-                                         **({} if observation.opening_margin is None else {"opening_margin": observation.opening_margin})))
+                                         **({} if observation.opening_margin is None else {"opening_margin": observation.opening_margin}),
+                                         **({} if observation.target_in_start is None else {"target_in_start": observation.target_in_start})))
         g = result.grasps
         return Proposal(g.T_world_base, g.openings, g.widths, g.depths, g.contacts, 1e3 * (time.perf_counter() - t0),
                         dict(result.rejected))

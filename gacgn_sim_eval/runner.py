@@ -71,6 +71,9 @@ class BenchmarkConfig:
     opening_margin: float | None = None
     """Metres per finger beyond each grasp's width that the planners open (ProposeOptions.opening_margin); None:
     the planner's default."""
+    target_in_start: bool | None = None
+    """Whether the planners' start check includes the target in its learned occupancy (ProposeOptions.target_in_start;
+    `--target-in-start` gives True); None: the planner's default (False)."""
     trial: TrialConfig = field(default_factory=TrialConfig)
 
 
@@ -111,6 +114,7 @@ def provenance(info, config: BenchmarkConfig) -> dict:
         "objects": list(config.objects),
         "object_scale": config.object_scale,
         **({} if config.opening_margin is None else {"opening_margin": config.opening_margin}),  # older ids unchanged
+        **({} if config.target_in_start is None else {"target_in_start": config.target_in_start}),
     }
     prov["id"] = hashlib.sha256(json.dumps(prov, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return prov
@@ -235,7 +239,7 @@ class Worker:
         body = world.objects[target]
         T_obj = pose_from_pq(*p.getBasePositionAndOrientation(body, physicsClientId=sim.client))
         obs.max_grasps, obs.seed, obs.target_model, obs.T_world_object = config.proposals, index, models[target], T_obj
-        obs.opening_margin = config.opening_margin
+        obs.opening_margin, obs.target_in_start = config.opening_margin, config.target_in_start
         return TrialSetup(world, obs, target, models), base
 
     def _run_cell(self, index: int, gripper_name: str, method_names: list[str]) -> list[dict]:

@@ -78,8 +78,8 @@ the unbounded motor, the protocol of the runs before it."""
 @dataclass
 class Observation:
     """What a method gets for one trial, world frame: the cloud (N, 3) m, the target mask (N,), T_world_camera
-    and T_target (4, 4), the camera's intrinsics, how many grasps to propose, the trial's seed and the opening
-    margin (m per finger; None: the planner's default) the planners are asked for.
+    and T_target (4, 4), the camera's intrinsics, how many grasps to propose, the trial's seed, and the opening
+    margin (m per finger) and start check (target_in_start) the planners are asked for (None: the planner's default).
     target_model and T_world_object are ground truth that only oracle methods read; `shared` is a per-trial
     memo through which methods on one planner share its request."""
 
@@ -91,6 +91,7 @@ class Observation:
     max_grasps: int = 50
     seed: int = 0
     opening_margin: float | None = None
+    target_in_start: bool | None = None
     target_model: ObjectModel | None = None
     T_world_object: np.ndarray | None = None
     shared: dict = field(default_factory=dict)

@@ -316,6 +316,7 @@ class GraspPlannerClient:
         approach_distance: float = 0.0,
         approach_steps: int = 0,
         opening_margin: float | None = None,
+        target_in_start: bool | None = None,
     ) -> GraspSet:
         """Grasps on the masked target for `gripper`.
 
@@ -328,10 +329,13 @@ class GraspPlannerClient:
         answers with it; "" lets the server make one. approach_distance: m, also check each grasp along its last
         approach_distance of approach (and of the place at the goal), at approach_steps poses (0: 4); 0: off.
         opening_margin: m per finger beyond each grasp's width that the fingers open on the approach (at most the
-        gripper's max_width); None: the server's default (0.005).
+        gripper's max_width); None: the server's default (0.005). target_in_start: whether the start check's learned
+        occupancy includes the target (True; False: the scene without it, the target's observed points still tested;
+        None: the server's default, False).
         """
         request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
-                                        collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin)
+                                        collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin,
+                                        target_in_start)
         request.target_mask.CopyFrom(_mask_tensor(mask, len(points), "mask"))
         request.gripper.CopyFrom(gripper_message(gripper))
         response = self._invoke(self._stub.ProposeGrasps, request, timeout, request_id)
@@ -339,7 +343,8 @@ class GraspPlannerClient:
 
     @staticmethod
     def _propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold, collision_checks,
-                         collision_checker, seed, approach_distance, approach_steps, opening_margin) -> pb.ProposeGraspsRequest:
+                         collision_checker, seed, approach_distance, approach_steps, opening_margin,
+                         target_in_start=None) -> pb.ProposeGraspsRequest:
         """A ProposeGraspsRequest without its targets and grippers (propose_grasps' arguments)."""
         if collision_checks not in _COLLISION_CHECKS:
             raise ValueError(f"collision_checks must be one of {sorted(_COLLISION_CHECKS)}, got {collision_checks!r}")
@@ -355,6 +360,7 @@ class GraspPlannerClient:
                 approach_distance=approach_distance,
                 approach_steps=approach_steps,
                 opening_margin=opening_margin,
+                target_in_start=target_in_start,
             ),
             backend=backend,
         )
@@ -388,6 +394,7 @@ class GraspPlannerClient:
         approach_distance: float = 0.0,
         approach_steps: int = 0,
         opening_margin: float | None = None,
+        target_in_start: bool | None = None,
     ) -> ManyPlans:
         """Grasps for several targets and several grippers in one call (one network pass, one scene encoding).
 
@@ -399,7 +406,8 @@ class GraspPlannerClient:
         if T_targets is not None and len(T_targets) != len(masks):
             raise ValueError(f"T_targets has {len(T_targets)} entries for {len(masks)} masks")
         request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
-                                        collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin)
+                                        collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin,
+                                        target_in_start)
         for i, mask in enumerate(masks):
             target = request.targets.add(mask=_mask_tensor(mask, len(points), f"masks[{i}]"))
             if T_targets is not None and T_targets[i] is not None:

@@ -14,9 +14,11 @@ observation and skip the decoder; occluded, unobserved and near-surface points g
 
 from __future__ import annotations
 
+import copy
 import functools
 import pathlib
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -83,6 +85,15 @@ class OccupancyScene:
             centre = torch.from_numpy(self.centre.astype(np.float32))[None].to(checker.device)
             self.planes = model.encode(model.normalise(pts, centre))
         self.prepared = checker.decoder.prepare(self.planes)
+
+    def with_observed(self, points_world: np.ndarray) -> OccupancyScene:
+        """This scene's encoding with the observed-point test over other points (M, 3) world frame (a start scene whose
+        network encoding leaves the target out while its observed points are still tested: gacgn.planning.planner
+        .start_without_target); the encoding is shared, not copied."""
+        other = copy.copy(self)
+        if self.checker.observed_points:
+            other.observed = PointCloudScene(points_world, min_points=1, score_points=1)
+        return other
 
     def to_normalised(self) -> tuple[np.ndarray, np.ndarray]:
         """(A (3, 3), b (3,)): normalised network coordinates = world @ A + b."""
@@ -201,6 +212,9 @@ class OccupancyCollisionChecker:
     """The torch device of the network ("cpu" or "cuda"; gacgn.nets.runtime.resolve_device): on a CUDA device it
     runs eager."""
     name: str = "occupancy"
+    learned_occupancy: ClassVar[bool] = True
+    """Its scenes decode a learned occupancy apart from the observed-point test, so a start scene can leave the target
+    out of the first (OccupancyScene.with_observed; gacgn.planning.planner.PlanOptions.target_in_start)."""
     description: str = field(default="", init=False)
     """DESCRIPTION and where the decoder runs."""
     models: tuple[ModelInfo, ...] = field(default=())

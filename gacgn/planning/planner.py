@@ -184,6 +184,14 @@ class PlanOptions:
     approach_steps: int = 4
     """Poses checked along each approach, evenly spaced from approach_distance / approach_steps to
     approach_distance (the grasp pose itself is the start check)."""
+    target_in_start: bool = False
+    """Whether the start check's learned occupancy includes the target. False (the default): the start check decodes
+    the goal scene's encoding (the rest of the scene without the target) and still tests every observed point, the
+    target's included (start_without_target), so the target's hidden parts are left to the backend's width and
+    depth, and one encoding per target serves both checks. The network's 1.4 cm planes blur the target into the
+    millimetres between it and the fingers: with the target in, the occupancy checker passed 17-22 % of the
+    truly feasible label grasps of the benchmark's validation scenes, without it 63-72 %, at a higher precision
+    (`python bench/audit_checker.py --split val`; docs/decisions.md, 2026-12-18). True: the check before then."""
 
 
 @dataclass(frozen=True)
@@ -272,6 +280,15 @@ def _encode_goal(scene: Scene, T_target: np.ndarray, checker: CollisionChecker, 
     moved by T_target, hits it (_target_collides_at_goal): neither needs the candidates."""
     model = checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
     return model, _target_collides_at_goal(scene, T_target, model, options)
+
+
+def start_without_target(rest: SceneCollisionModel, scene: Scene, checker: CollisionChecker) -> SceneCollisionModel:
+    """The start scene of PlanOptions.target_in_start False for a checker with a learned occupancy (its
+    `learned_occupancy`; the others' start scene is the whole scene whatever the option): `rest`, the encoded scene
+    without the target, with every observed point of `scene` tested (its with_observed, sharing the encoding); a
+    rest without one (an EmptyScene: the target was the whole cloud) gives the whole scene encoded."""
+    swap = getattr(rest, "with_observed", None)
+    return swap(scene.points_world) if swap is not None else checker.encode(scene.points_world, scene.camera_position_world)
 
 
 @dataclass(frozen=True)
@@ -655,13 +672,20 @@ def plan_many(
     # other, and the backends' numpy / scipy stages leave a core that the encoder's torch ops take up.
     abandoned = threading.Event()
 
-    def encode_scenes() -> tuple[SceneCollisionModel | None, dict[int, tuple[SceneCollisionModel, bool]]]:
-        start = checker.encode(points_world, camera_position_world) if check_start and live else None
-        goals = {}
+    def encode_scenes() -> tuple[dict[int, SceneCollisionModel], dict[int, tuple[SceneCollisionModel, bool]]]:
+        apart = check_start and not options.target_in_start and getattr(checker, "learned_occupancy", False)
+        shared = check_start and live and not apart
+        start = checker.encode(points_world, camera_position_world) if shared else None
+        starts, goals = {i: start for i in live} if shared else {}, {}
         for i in live:
-            if check_goal and not goal_is_start[i] and not abandoned.is_set():
+            if abandoned.is_set():
+                break
+            if check_goal and not goal_is_start[i]:
                 goals[i] = _encode_goal(scenes[i], T_targets[i], checker, options)
-        return start, goals
+            if apart:
+                rest = goals[i][0] if i in goals else checker.encode(points_world[~targets[i].mask], camera_position_world)
+                starts[i] = start_without_target(rest, scenes[i], checker)
+        return starts, goals
 
     encodings = _encode_pool().submit(encode_scenes)
     try:
@@ -670,7 +694,7 @@ def plan_many(
         cands = generate_many(generator, [scenes[i] for i in live], grippers, options.seed) if live else []
         timings["candidates"] = 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
-        start_model, goals = encodings.result()
+        starts, goals = encodings.result()
         timings["encode_wait"] = 1e3 * (time.perf_counter() - t0)
     except BaseException:
         abandoned.set()  # the encodings not begun are skipped
@@ -680,7 +704,7 @@ def plan_many(
         deadline.check("filter")
         i = live[row]
         goal_model, target_hits_goal = goals.get(i, (None, False))
-        return _plan_one(scenes[i], T_targets[i], grippers[j], cands[row][j], SceneModels(start_model, goal_model), target_hits_goal,
+        return _plan_one(scenes[i], T_targets[i], grippers[j], cands[row][j], SceneModels(starts.get(i), goal_model), target_hits_goal,
                          check_goal and goal_is_start[i], options, robot, deadline)
 
     if lanes <= 0:

@@ -151,7 +151,7 @@ class Robot(_message.Message):
     def __init__(self, preset: _Optional[str] = ..., urdf: _Optional[_Union[UrdfArm, _Mapping]] = ..., base_pose: _Optional[_Union[Transform, _Mapping]] = ..., flange_to_gripper: _Optional[_Union[Transform, _Mapping]] = ..., home_positions: _Optional[_Iterable[float]] = ..., pre_grasp_distance: _Optional[float] = ..., lift_distance: _Optional[float] = ...) -> None: ...
 
 class ProposeOptions(_message.Message):
-    __slots__ = ("max_grasps", "score_threshold", "collision_checks", "seed", "collision_checker", "approach_distance", "approach_steps", "opening_margin")
+    __slots__ = ("max_grasps", "score_threshold", "collision_checks", "seed", "collision_checker", "approach_distance", "approach_steps", "opening_margin", "target_in_start")
     MAX_GRASPS_FIELD_NUMBER: _ClassVar[int]
     SCORE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     COLLISION_CHECKS_FIELD_NUMBER: _ClassVar[int]
@@ -160,6 +160,7 @@ class ProposeOptions(_message.Message):
     APPROACH_DISTANCE_FIELD_NUMBER: _ClassVar[int]
     APPROACH_STEPS_FIELD_NUMBER: _ClassVar[int]
     OPENING_MARGIN_FIELD_NUMBER: _ClassVar[int]
+    TARGET_IN_START_FIELD_NUMBER: _ClassVar[int]
     max_grasps: int
     score_threshold: float
     collision_checks: CollisionChecks
@@ -168,7 +169,8 @@ class ProposeOptions(_message.Message):
     approach_distance: float
     approach_steps: int
     opening_margin: float
-    def __init__(self, max_grasps: _Optional[int] = ..., score_threshold: _Optional[float] = ..., collision_checks: _Optional[_Union[CollisionChecks, str]] = ..., seed: _Optional[int] = ..., collision_checker: _Optional[str] = ..., approach_distance: _Optional[float] = ..., approach_steps: _Optional[int] = ..., opening_margin: _Optional[float] = ...) -> None: ...
+    target_in_start: bool
+    def __init__(self, max_grasps: _Optional[int] = ..., score_threshold: _Optional[float] = ..., collision_checks: _Optional[_Union[CollisionChecks, str]] = ..., seed: _Optional[int] = ..., collision_checker: _Optional[str] = ..., approach_distance: _Optional[float] = ..., approach_steps: _Optional[int] = ..., opening_margin: _Optional[float] = ..., target_in_start: _Optional[bool] = ...) -> None: ...
 
 class ProposeGraspsRequest(_message.Message):
     __slots__ = ("points", "target_mask", "points_frame", "camera_pose", "target_transform", "gripper", "options", "backend", "robot", "grippers", "targets")
