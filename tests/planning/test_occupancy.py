@@ -54,3 +54,30 @@ def test_occupancy_check_decides_as_decoding_every_query_point():
     assert 0 < expected.sum() < len(poses), "the poses mix free and colliding ones"
     np.testing.assert_array_equal(result.in_collision, expected)
     assert np.all(result.score[expected] >= checker.threshold) and np.all(result.score[~expected] < checker.threshold)
+
+
+def test_a_start_scene_without_the_target_decodes_the_rest_and_tests_every_observed_point():
+    """OccupancyScene.with_observed: the network's verdict is the encoding's (the scene without the target), the
+    observed-point test is over every point given, the target's included; the encoding is shared, not redone."""
+    import sys
+
+    from gacgn.planning.collision import PointCloudScene
+
+    sys.path.insert(0, str(WEIGHTS_DIR.parents[1] / "bench"))
+    from bench_collision import grasp_like_poses
+
+    sc = synthetic.table_scene(seed=1, resolution=(120, 90))
+    checker = default_registry().checkers["occupancy"]
+    gripper = PRESETS["panda"]
+    target = sc.labels == 1
+    rest = checker.encode(sc.points_world[~target], sc.T_world_camera[:3, 3])
+    start = rest.with_observed(sc.points_world)
+    assert start.planes is rest.planes and rest.observed is not start.observed
+    poses = grasp_like_poses(sc.points_world[target], gripper, 60, np.random.default_rng(3))
+    openings = np.full(len(poses), 0.5 * gripper.max_width)
+    seen = PointCloudScene(sc.points_world, 1, 1).check(poses, gripper, openings).in_collision
+    seen_rest = rest.observed.check(poses, gripper, openings).in_collision
+    assert (seen & ~seen_rest).any(), "some poses hit only the target's observed points"
+    result, rest_result = start.check(poses, gripper, openings), rest.check(poses, gripper, openings)
+    np.testing.assert_array_equal(result.in_collision, seen | rest_result.in_collision)
+    np.testing.assert_array_equal(result.score[~seen], rest_result.score[~seen])

@@ -233,6 +233,8 @@ def test_finger_speed_opening_margin_and_backends_name_their_own_version():
     assert out.returncode == 2 and "--opening-margin must lie in [0, 0.1] m" in out.stderr
     wide = dataclasses.replace(base, opening_margin=0.02)
     assert provenance(info, wide)["id"] != provenance(info, base)["id"] and "opening_margin" not in provenance(info, base)
+    inside = dataclasses.replace(base, target_in_start=True)
+    assert provenance(info, inside)["id"] != provenance(info, base)["id"] and "target_in_start" not in provenance(info, base)
     few = SimpleNamespace(version="v", models=[], backends=[SimpleNamespace(name="gacgn", description="... 256 prediction points on the target)")])
     assert provenance(few, base)["id"] != provenance(info, base)["id"] and "256" in provenance(few, base)["backends"]["gacgn"]
 
