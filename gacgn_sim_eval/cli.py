@@ -2,11 +2,11 @@
 
   gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
                      [--workers N] [--seed S] [--quick] [--objects DIR [--objects DIR2]] [--object-scale S]
-                     [--finger-speed M_S|unbounded] [--release gentle|wide] [--opening-margin M]
+                     [--finger-speed M_S|unbounded] [--release gentle|wide] [--opening-margin M] [--target-in-start]
   gacgn-sim-eval report [--out runs/sim_eval] [--allow-mixed]
   gacgn-sim-eval compare --before DIR --after DIR --output FILE [--trials 60]
   gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
-                       [--finger-speed M_S|unbounded] [--release gentle|wide]
+                       [--finger-speed M_S|unbounded] [--release gentle|wide] [--target-in-start]
   gacgn-sim-eval labels [--out runs/label_physics] [--split test] [--count 30] [--samples 200] [--workers N]
 
 Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--release", choices=RELEASES, default="gentle", help="how the fingers let go of the placed object (as run's)")
     t.add_argument("--finger-speed", type=_finger_speed, default=TrialConfig.finger_speed,
                    help="m/s per finger while the fingers close, or 'unbounded' (as run's)")
+    t.add_argument("--target-in-start", action="store_true", help="the start check decodes the target's occupancy too (as run's)")
     t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
     t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
     t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")
@@ -184,7 +185,7 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")
     trial = dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed, **RELEASES[args.release])
-    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=trial)
+    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=trial, target_in_start=True if args.target_in_start else None)
     proc = None
     server = args.server
     if not server:
