@@ -155,11 +155,16 @@ def test_gui_without_a_display_fails_clearly():
     assert out.returncode == 2 and "--gui needs a display" in out.stderr
 
 
+DECIDED = ("start_feasible", "goal_feasible", "T_world_base", "opening", "reachable", "flipped", "joint_targets", "executed",
+           "width", "depth", "approach_flagged")
+"""The fields of a grasp's record fixed before it is executed (ground truth, the chain, the proposal)."""
+
+
 @pytest.mark.slow
 def test_a_killed_run_resumes_to_the_records_of_an_uninterrupted_one(eval_server, tmp_path):
     """SIGKILL a benchmark run (the CLI and its worker processes) once its first record is written, tear its
     last line as a kill mid-write would, and rerun the same command: every cell recorded once, the same
-    records as a run never interrupted (apart from measured latencies)."""
+    records as a run never interrupted (apart from measured latencies and what the executions measured)."""
     import json
     import os
     import signal
@@ -177,6 +182,9 @@ def test_a_killed_run_resumes_to_the_records_of_an_uninterrupted_one(eval_server
         records = [dict(r) for r in read_records(path)]
         for r in records:
             r.pop("latency_ms", None)
+            # What the protocol decides before execution; the executed motion follows OMPL's joint paths, whose
+            # sampling is seeded per process and whose simplification is time-limited, so its measurements vary.
+            r["grasps"] = [{k: g[k] for k in DECIDED if k in g} for g in r.get("grasps", [])]
         keys = [(r["trial"], r["gripper"], r["method"]) for r in records]
         assert len(keys) == len(set(keys)), "a cell recorded twice"
         return dict(zip(keys, records, strict=True))
