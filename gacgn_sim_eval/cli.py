@@ -2,11 +2,12 @@
 
   gacgn-sim-eval run [--server HOST:PORT] [--out runs/sim_eval] [--trials 60] [--grippers a,b] [--methods m,n]
                      [--workers N] [--seed S] [--quick] [--objects DIR [--objects DIR2]] [--object-scale S]
-                     [--finger-speed M_S|unbounded] [--release gentle|wide] [--opening-margin M] [--target-in-start]
+                     [--finger-speed M_S|unbounded] [--release gentle|wide] [--opening-margin M]
+                     [--start-without-target]
   gacgn-sim-eval report [--out runs/sim_eval] [--allow-mixed]
   gacgn-sim-eval compare --before DIR --after DIR --output FILE [--trials 60]
   gacgn-sim-eval trial [--server HOST:PORT] [--index I] [--gripper G] [--method M] [--gif PATH] [--gui] [--speed X]
-                       [--finger-speed M_S|unbounded] [--release gentle|wide] [--target-in-start]
+                       [--finger-speed M_S|unbounded] [--release gentle|wide] [--start-without-target]
   gacgn-sim-eval labels [--out runs/label_physics] [--split test] [--count 30] [--samples 200] [--workers N]
 
 Without --server, a `gacgn-server` is started on a free loopback port for the run. A rerun with
@@ -59,9 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--quick", action="store_true", help="2 valid trials per cell and 20 grasps per call, for CI")
     r.add_argument("--opening-margin", type=float, default=None,
                    help="m per finger beyond each grasp's width that the planners open, in [0, 0.1] (default: the planner's)")
-    r.add_argument("--target-in-start", action="store_true",
-                   help="the planners' start check decodes the target's learned occupancy too (ProposeOptions.target_in_start; "
-                        "default: the planner's, which leaves it out and tests its observed points)")
+    r.add_argument("--start-without-target", action="store_true",
+                   help="the planners' start check leaves the target out of its learned occupancy, its observed points still "
+                        "tested (ProposeOptions.target_in_start false; default: the planner's, the target in)")
     r.add_argument("--finger-speed", type=_finger_speed, default=TrialConfig.finger_speed,
                    help="m/s per finger while the fingers close, then a squeeze with the full force (default: "
                         f"{TrialConfig.finger_speed}, the Panda hand's speed); 'unbounded': PyBullet's unbounded position "
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--release", choices=RELEASES, default="gentle", help="how the fingers let go of the placed object (as run's)")
     t.add_argument("--finger-speed", type=_finger_speed, default=TrialConfig.finger_speed,
                    help="m/s per finger while the fingers close, or 'unbounded' (as run's)")
-    t.add_argument("--target-in-start", action="store_true", help="the start check decodes the target's occupancy too (as run's)")
+    t.add_argument("--start-without-target", action="store_true", help="the start check leaves the target's occupancy out (as run's)")
     t.add_argument("--gif", type=pathlib.Path, default=None, help="write the executed grasps as an animated GIF")
     t.add_argument("--gui", action="store_true", help="show the trial in the PyBullet GUI (needs a display)")
     t.add_argument("--speed", type=float, default=1.0, help="GUI playback speed (x real time)")
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         object_scale=args.object_scale,
         trial=dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed, **RELEASES[args.release]),
         opening_margin=args.opening_margin,
-        target_in_start=True if args.target_in_start else None,
+        target_in_start=False if args.start_without_target else None,
     )
     for d in args.objects:
         if not d.is_dir():
@@ -185,7 +186,8 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.gui and not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         parser.error("--gui needs a display (DISPLAY is not set); record the trial with --gif PATH instead")
     trial = dataclasses.replace(BenchmarkConfig().trial, finger_speed=args.finger_speed, **RELEASES[args.release])
-    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=trial, target_in_start=True if args.target_in_start else None)
+    config = dataclasses.replace(BenchmarkConfig(), seed=args.seed, trial=trial,
+                                 target_in_start=False if args.start_without_target else None)
     proc = None
     server = args.server
     if not server:

@@ -73,7 +73,7 @@ class BenchmarkConfig:
     the planner's default."""
     target_in_start: bool | None = None
     """Whether the planners' start check includes the target in its learned occupancy (ProposeOptions.target_in_start;
-    `--target-in-start` gives True); None: the planner's default (False)."""
+    `--start-without-target` gives False); None: the planner's default (True)."""
     trial: TrialConfig = field(default_factory=TrialConfig)
 
 

@@ -330,8 +330,8 @@ class GraspPlannerClient:
         approach_distance of approach (and of the place at the goal), at approach_steps poses (0: 4); 0: off.
         opening_margin: m per finger beyond each grasp's width that the fingers open on the approach (at most the
         gripper's max_width); None: the server's default (0.005). target_in_start: whether the start check's learned
-        occupancy includes the target (True; False: the scene without it, the target's observed points still tested;
-        None: the server's default, False).
+        occupancy includes the target (False: the scene without it, the target's observed points still tested; None:
+        the server's default, True).
         """
         request = self._propose_request(points, points_in_world, camera_pose, T_target, robot, backend, max_grasps, score_threshold,
                                         collision_checks, collision_checker, seed, approach_distance, approach_steps, opening_margin,

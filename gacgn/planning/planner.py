@@ -184,14 +184,16 @@ class PlanOptions:
     approach_steps: int = 4
     """Poses checked along each approach, evenly spaced from approach_distance / approach_steps to
     approach_distance (the grasp pose itself is the start check)."""
-    target_in_start: bool = False
-    """Whether the start check's learned occupancy includes the target. False (the default): the start check decodes
+    target_in_start: bool = True
+    """Whether the start check's learned occupancy includes the target (the default). False: the start check decodes
     the goal scene's encoding (the rest of the scene without the target) and still tests every observed point, the
     target's included (start_without_target), so the target's hidden parts are left to the backend's width and
     depth, and one encoding per target serves both checks. The network's 1.4 cm planes blur the target into the
-    millimetres between it and the fingers: with the target in, the occupancy checker passed 17-22 % of the
-    truly feasible label grasps of the benchmark's validation scenes, without it 63-72 %, at a higher precision
-    (`python bench/audit_checker.py --split val`; docs/decisions.md, 2026-12-18). True: the check before then."""
+    millimetres between it and the fingers: with the target in, the occupancy checker passed 17-22 % of the truly
+    feasible label grasps of the benchmark's validation scenes, without it 63-72 %, at a higher precision (`python
+    bench/audit_checker.py --split val`). In the pick-and-place benchmark False raised the label oracle's coverage
+    and left GACGN's and the geometric sampler's level (docs/decisions.md, 2026-12-18), and a grasp it returns can
+    collide in a CheckCollision of the whole scene, so True stays the default."""
 
 
 @dataclass(frozen=True)

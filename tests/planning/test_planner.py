@@ -333,7 +333,7 @@ def test_planned_grasps_with_the_approach_check_have_free_approaches(table_scene
 
 
 def test_the_start_check_leaves_the_target_out_of_the_learned_occupancy(table_scene):
-    """PlanOptions.target_in_start False (the default), the occupancy checker: one encoding per target (the scene
+    """PlanOptions.target_in_start False, the occupancy checker: one encoding per target (the scene
     without it) serves the start and the goal check, and the start check still rejects a grasp whose gripper holds
     an observed point of the target; True encodes the whole scene for the start as well. The point-cloud checker
     encodes the whole scene for the start either way."""
@@ -356,14 +356,14 @@ def test_the_start_check_leaves_the_target_out_of_the_learned_occupancy(table_sc
     moved = np.eye(4)
     moved[0, 3] = 0.05
     rest = int((~scene.target_mask).sum())
-    without = plan_grasps(scene, moved, PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5))
-    assert PlanOptions().target_in_start is False and encoded == [rest]
+    without = plan_grasps(scene, moved, PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5, target_in_start=False))
+    assert PlanOptions().target_in_start is True and encoded == [rest]
     assert len(without.grasps.T_world_base) > 0
     for T, opening in zip(without.grasps.T_world_base, without.grasps.openings, strict=True):
         assert points_inside_gripper(scene.points_world.astype(np.float64), T, PRESETS["panda"], opening) == 0
     encoded.clear()
-    plan_grasps(scene, moved, PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5, target_in_start=True))
+    plan_grasps(scene, moved, PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5))
     assert sorted(encoded) == sorted([len(scene.points_world), rest])
     encoded.clear()
-    plan_grasps(scene, np.eye(4), PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5))
+    plan_grasps(scene, np.eye(4), PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5, target_in_start=False))
     assert encoded == [rest], "a target left in place: the scene without it, once"

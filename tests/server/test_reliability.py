@@ -294,10 +294,7 @@ def test_a_far_outlier_is_cropped_and_counted(client, table_scene):
     near = client.propose_grasps(table_scene.points_world, table_scene.mask(0), **kwargs)
     assert far.cropped_points == 1 and near.cropped_points == 0
     assert len(far) == len(near) > 0
-    # ProposeGrasps' start check decodes the scene without the target (PlanOptions.target_in_start): CheckCollision
-    # asks the same question with the target left out, at each grasp's opening.
-    check = client.check_collision(points, far.base_poses, "panda", camera_pose=table_scene.T_world_camera, points_in_world=True,
-                                   ignore_mask=mask, openings=far.opening_widths)
+    check = client.check_collision(points, far.base_poses, "panda", camera_pose=table_scene.T_world_camera, points_in_world=True)
     assert check.cropped_points == 1 and not check.in_collision.any()
     assert client.server_info().limits.workspace_radius == 10.0
 

@@ -302,9 +302,9 @@ def test_approach_check_through_the_service(client, table_scene):
 
 
 def test_target_in_start_reaches_the_planner(client, table_scene):
-    """options.target_in_start over gRPC: unset, the occupancy checker's start check leaves the target's learned
-    occupancy out (PlanOptions' default); true decodes it too, which rejects more candidates at the start on this
-    scene (its blur reaches the fingers beside the target). The decoded request carries the field, unset as False."""
+    """options.target_in_start over gRPC: unset, the occupancy checker's start check decodes the target's learned
+    occupancy too (PlanOptions' default); false leaves it out, which rejects fewer candidates at the start on this
+    scene (the target's blur reaches the fingers beside it). The decoded request carries the field, unset as True."""
     from gacgn_client import codec
     from gacgn_client.client import gripper_message
 
@@ -312,10 +312,10 @@ def test_target_in_start_reaches_the_planner(client, table_scene):
     from gacgn_server.config import ServerConfig
 
     kwargs = dict(**camera_frame_request(table_scene), gripper="panda", max_grasps=50, backend="geometric", collision_checker="occupancy")
-    default, inside = client.propose_grasps(**kwargs), client.propose_grasps(**kwargs, target_in_start=True)
-    assert inside.rejected["start_collision"] > default.rejected["start_collision"]
-    assert len(default) >= len(inside)
-    for given, expected in ((None, False), (True, True), (False, False)):
+    default, without = client.propose_grasps(**kwargs), client.propose_grasps(**kwargs, target_in_start=False)
+    assert default.rejected["start_collision"] > without.rejected["start_collision"]
+    assert len(without) >= len(default)
+    for given, expected in ((None, True), (True, True), (False, False)):
         request = GraspPlannerClient._propose_request(table_scene.points_camera, False, table_scene.T_world_camera, None, None, "", 5,
                                                       0.0, "start_and_goal", "", 0, 0.0, 0, None, given)
         request.target_mask.CopyFrom(codec.encode_tensor(table_scene.mask(0)))

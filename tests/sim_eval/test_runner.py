@@ -275,14 +275,17 @@ def test_the_opening_margin_reaches_the_planners(eval_server, tmp_path):
 
 
 def test_trials_on_ray_are_the_local_pools(eval_server, tmp_path):
-    """`gacgn-sim-eval run --ray local`: the same records as the local pool (apart from measured latencies)."""
+    """`gacgn-sim-eval run --ray local`: the same records as the local pool (apart from measured latencies and what the
+    executions measured: DECIDED)."""
     pytest.importorskip("ray")
     from gacgn_sim_eval.runner import BenchmarkConfig, read_records, run
 
     config = BenchmarkConfig(trials=2, grippers=("panda",), methods=("geometric",), workers=2, proposals=10)
 
     def cells(out):
-        return {(r["trial"], r["gripper"], r["method"]): {k: v for k, v in r.items() if k != "latency_ms"} for r in read_records(out)}
+        return {(r["trial"], r["gripper"], r["method"]): {**{k: v for k, v in r.items() if k != "latency_ms"},
+                                                          "grasps": [{k: g[k] for k in DECIDED if k in g} for g in r.get("grasps", [])]}
+                for r in read_records(out)}
 
     server = f"127.0.0.1:{eval_server.port}"
     run(server, tmp_path / "local", config, progress=False)
