@@ -280,8 +280,14 @@ def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, opt
 def _encode_goal(scene: Scene, T_target: np.ndarray, checker: CollisionChecker, options: PlanOptions) -> tuple[SceneCollisionModel, bool]:
     """The goal scene (the start's without the target) encoded by checker, and whether the target itself,
     moved by T_target, hits it (_target_collides_at_goal): neither needs the candidates."""
-    model = checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
+    model = _encode_rest(scene, checker)
     return model, _target_collides_at_goal(scene, T_target, model, options)
+
+
+def _encode_rest(scene: Scene, checker: CollisionChecker) -> SceneCollisionModel:
+    """The scene without its target, encoded by checker (the goal scene, and the start's learned part when
+    PlanOptions.target_in_start is False)."""
+    return checker.encode(scene.points_world[~scene.target_mask], scene.camera_position_world)
 
 
 def start_without_target(rest: SceneCollisionModel, scene: Scene, checker: CollisionChecker) -> SceneCollisionModel:
@@ -685,7 +691,7 @@ def plan_many(
             if check_goal and not goal_is_start[i]:
                 goals[i] = _encode_goal(scenes[i], T_targets[i], checker, options)
             if apart:
-                rest = goals[i][0] if i in goals else checker.encode(points_world[~targets[i].mask], camera_position_world)
+                rest = goals[i][0] if i in goals else _encode_rest(scenes[i], checker)
                 starts[i] = start_without_target(rest, scenes[i], checker)
         return starts, goals
 
