@@ -27,8 +27,11 @@ COPY client ./client
 COPY gacgn ./gacgn
 COPY gacgn_server ./gacgn_server
 COPY gacgn_sim_eval ./gacgn_sim_eval
+# The check below also compiles numba's kernels (the observed-point test, the free-space cull) into the installed
+# package's __pycache__, which the final stage reads: its user cannot write there, and each start would compile again.
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
-    && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))"
+    && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))" \
+    && /opt/venv/bin/python -c "import numpy as np; from gacgn.core.box_points import VoxelBuckets, count_in_boxes; from gacgn.core.pointcloud import DepthBuffer; p = np.random.default_rng(0).random((500, 3)); print('kernels', count_in_boxes(VoxelBuckets.create(p), np.eye(4)[None], np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]]), np.zeros((1, 1))), DepthBuffer(p, np.array([0.5, 0.5, -1.0]), np.eye(3)).is_free(p).sum())"
 
 FROM ${PYTHON_IMAGE}
 LABEL org.opencontainers.image.title="gacgn-server" \

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fpsample
+import numba
 import numpy as np
 
 from gacgn.core.errors import InvalidInput
@@ -129,7 +130,7 @@ class DepthBuffer:
         rel = rel[rel[:, 2] > 1e-6]
         uv = rel[:, :2] / rel[:, 2:3]
         if len(uv) < 2:
-            self.lo, self.pixel, self.depth = np.zeros(2), 1.0, np.full((1, 1), -np.inf)
+            self.lo, self.pixel, self.depth = np.zeros(2), 1.0, np.full((1, 1), -np.inf, dtype=np.float32)
             return
         sub = uv[:: max(1, len(uv) // 2000)]
         spacing = kdtree(sub).query(sub, k=2)[0][:, 1] * np.sqrt(len(sub) / len(uv))
@@ -148,14 +149,29 @@ class DepthBuffer:
         return self.is_free_in_frame((np.asarray(query, dtype=np.float32) - self.viewpoint.astype(np.float32)) @ self.R.astype(np.float32), margin)
 
     def is_free_in_frame(self, rel: np.ndarray, margin: float = 0.01) -> np.ndarray:
-        """is_free for points (M, 3) already in the buffer's frame: (query - viewpoint) @ R."""
-        z = rel[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fij = np.floor((rel[:, :2] / z[:, None] - self.lo) / self.pixel)
-        shape = np.asarray(self.depth.shape)
-        valid = (z > 1e-6) & (fij >= 0).all(axis=1) & (fij < shape).all(axis=1)
-        ij = np.clip(np.nan_to_num(fij, nan=0.0, posinf=0.0, neginf=0.0), 0, shape - 1).astype(np.int64)
-        return valid & (z < self.depth[ij[:, 0], ij[:, 1]] - margin)
+        """is_free for points (M, 3) already in the buffer's frame: (query - viewpoint) @ R (float32 m).
+
+        One compiled pass (the planner culls some 100,000 query points a call, where numpy's projection, bounds
+        tests and gather took about 1 ms per 10,000), in the float32 arithmetic of the numpy expression it replaced:
+        free where z > 1e-6, the pixel floor((x / z, y / z) - lo) / pixel lies in the buffer and z < depth - margin."""
+        rel = np.ascontiguousarray(rel, dtype=np.float32).reshape(-1, 3)
+        return _free_in_frame(rel, np.asarray(self.lo, dtype=np.float64), float(self.pixel), self.depth, np.float32(margin))
+
+
+@numba.njit(cache=True, nogil=True)
+def _free_in_frame(rel, lo, pixel, depth, margin):  # pragma: no cover (compiled)
+    free = np.zeros(rel.shape[0], dtype=np.bool_)
+    rows, cols = depth.shape
+    for m in range(rel.shape[0]):
+        z = rel[m, 2]
+        if not z > np.float32(1e-6):
+            continue
+        i = np.floor((np.float64(rel[m, 0] / z) - lo[0]) / pixel)
+        j = np.floor((np.float64(rel[m, 1] / z) - lo[1]) / pixel)
+        if not (0 <= i < rows and 0 <= j < cols):
+            continue
+        free[m] = z < depth[int(i), int(j)] - margin
+    return free
 
 
 def viewing_frame(points_world: np.ndarray, camera_position: np.ndarray) -> np.ndarray:

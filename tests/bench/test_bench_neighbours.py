@@ -17,7 +17,7 @@ def test_the_neighbour_benchmark_runs_and_leaves_the_index_as_it_was(tmp_path):
     assert bench_neighbours.main(["--points", "3000", "--repeats", "1", "--out", str(out)]) == 0
     assert neighbours.NeighbourIndex.query is query and neighbours.query_threads() == 1  # the swaps are undone
     result = json.loads(out.read_text())
-    assert {"ball_query", "surface_index", "_any_in_cells"} <= set(result["sites"])
+    assert {"ball_query", "surface_index"} <= set(result["sites"])
     for site in result["sites"].values():
         assert site["calls"] >= 1 and site["queries"] >= 1
         assert {"ckdtree 1 worker", "ckdtree all cores", "pykdtree 1 thread", "pykdtree cores"} <= set(site)

@@ -86,24 +86,19 @@ def test_early_stopping_count_decides_collisions_as_the_full_count(gripper, clou
 
 
 @pytest.mark.parametrize("gripper", ["panda", "panda_large", "robotiq_2f_140"])
-def test_a_lone_point_on_a_face_between_cells_counts_once(gripper):
-    """A point exactly on a face shared by two cells of a box (box_cells), or on a cell's mid-plane (where its
-    octants meet), lies in exactly one cell (half-open cells): a cloud of that one point collides, counted once."""
-    from gacgn.planning.collision import box_cells
-
+def test_a_lone_point_just_inside_each_face_counts_once(gripper):
+    """A point just inside each face of each box collides, counted once; the same point on the face does not (the
+    boxes are open), whatever voxel of the scene's grid it falls in."""
     g = PRESETS[gripper]
     pose = np.eye(4)[None]
-    planes = []
-    for _, lo, hi, cell_lo, cell_hi in box_cells(g.boxes(g.max_width)):
-        centre = 0.5 * (cell_lo + cell_hi)
+    for lo, hi in g.boxes(g.max_width):
+        centre = 0.5 * (lo + hi)
         for axis in range(3):
-            for value in (cell_lo[axis], centre[axis]):  # a cell's face, its octants' plane
-                if lo[axis] < value < hi[axis]:
+            for face, inward in ((lo[axis], 1e-7), (hi[axis], -1e-7)):
+                for offset, expected in ((inward, 1), (0.0, 0)):
                     point = centre.copy()
-                    point[axis] = value
-                    planes.append(point)
-    assert len(planes) > 10
-    for point in planes:
-        scene = PointCloudCollisionChecker().encode(point[None], np.zeros(3))
-        assert scene.count_inside(pose, g, g.max_width).tolist() == [1], point
-        assert scene.count_inside(pose, g, g.max_width, stop_at=1).tolist() == [1], point
+                    point[axis] = face + offset
+                    cloud = np.array([point, [1.0, 1.0, 1.0], [-1.0, -1.0, -1.0]])  # the grid spans beyond the gripper
+                    scene = PointCloudCollisionChecker().encode(cloud, np.zeros(3))
+                    assert scene.count_inside(pose, g, g.max_width).tolist() == [expected], point
+                    assert scene.count_inside(pose, g, g.max_width, stop_at=1).tolist() == [expected], point

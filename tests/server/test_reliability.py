@@ -200,11 +200,9 @@ def test_a_huge_gripper_is_refused_before_any_work(running_server, client):
 
 
 def test_a_thin_finger_costs_what_a_normal_one_does(client, table_scene):
-    """A 1 um finger used to mean millions of point-cloud cells per box; now a box has at most MAX_CELLS_PER_BOX."""
-    from gacgn.planning.collision import MAX_CELLS_PER_BOX, box_cells
-
+    """A 1 um finger once meant millions of point-cloud cells per box; the voxel buckets visit only the voxels of its
+    bounding box, so a thin finger is answered as quickly as a normal one."""
     thin = {**PRESETS["panda"].as_dict(), "name": "thin", "finger_thickness": 1e-6}
-    assert len(box_cells(dataclasses.replace(PRESETS["panda"], finger_thickness=1e-6).boxes(0.08))) <= 3 * MAX_CELLS_PER_BOX
     poses = np.repeat(np.eye(4)[None], 50, axis=0)
     poses[:, :3, 3] = table_scene.points_world[table_scene.mask(0)][:50]
     t0 = time.perf_counter()
