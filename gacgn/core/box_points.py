@@ -14,8 +14,8 @@ Why written here: the spatial indexes the project uses answer balls and k neares
 pykdtree), and Open3D's oriented-box crop tests every point for one box per call; none answers many oriented boxes
 with an early stop. The tree version before this one (each box split into cells, the k nearest points of each cell's
 centre, octants where they did not decide) spent about 28 ms of a Panda pick-and-place request in its vectorised
-numpy steps; this loop, compiled by numba, answers the same 1,582 poses in 1-3 ms
-(`python bench/bench_collision.py`). The loop releases the interpreter lock, so a call's lanes
+numpy steps; this loop, compiled by numba, answers the same 1,582 poses in 1-3 ms (the request's 13 calls
+captured and replayed through both in one process, with the same answers). The loop releases the interpreter lock, so a call's lanes
 (gacgn.planning.lanes) run it side by side.
 """
 

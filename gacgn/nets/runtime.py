@@ -16,7 +16,9 @@ per-operator overhead rather than arithmetic; a compiler fuses them into few loo
 
 `compiled_package` exports a module with torch.export and compiles it with AOTInductor into a package cached
 under cache_dir(), keyed by the weights' sha256, the torch version and the CPU's vector instructions; a later
-start loads it in milliseconds. Compiling needs a C++ compiler (the container image has none); `auto` compiles
+start loads it in milliseconds. A package runs through its C interface (`ReleasedPackage`), with the interpreter
+lock released for the call, so that the planner's threads (the scene encodings beside the network, a call's lanes)
+go on while it runs. Compiling needs a C++ compiler (the container image has none); `auto` compiles
 where it can and otherwise runs eager, saying why. Outputs agree with eager within 1e-5 (tests/nets/test_runtime.py);
 `python bench/bench_runtime.py` times eager, compiled and (the decoder) ONNX Runtime side by side.
 
@@ -27,10 +29,13 @@ metres; Grouping indices int64; contacts (1, M, 3) and features (1, M, F).
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import pathlib
 import tempfile
+import weakref
+import zipfile
 from collections.abc import Callable
 from typing import Protocol, TypeVar
 
@@ -38,7 +43,6 @@ import numpy as np
 import torch
 from filelock import FileLock
 from torch import nn
-from torch._inductor.package import load_package
 
 from gacgn.nets.grasp_network import GACGN, Grouping
 from gacgn.nets.occupancy_network import PLANES, ConvOccupancyNetwork
@@ -161,7 +165,8 @@ def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | 
     stem: what the package is and the weights it holds (their sha256). Raises whatever the export or the compiler
     raises (no C++ compiler, say); a failed compile leaves nothing in folder. Processes starting together (the
     server's workers) take the folder's COMPILE_LOCK to compile: one compiles, the others wait and load what it wrote.
-    runners: how many threads the loaded package serves at once (more wait for a free one)."""
+    runners: how many threads the loaded package serves at once (more wait for a free one); it runs as a
+    ReleasedPackage."""
     folder = pathlib.Path(folder) if folder is not None else cache_dir()
     path = folder / f"{stem}_torch{torch.__version__}_{torch.backends.cpu.get_cpu_capability()}.pt2"
     if not path.exists():
@@ -169,7 +174,83 @@ def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | 
         with FileLock(str(folder / COMPILE_LOCK)):
             if not path.exists():
                 _compile(module, example, dynamic_shapes, path)
-    return load_package(str(path), num_runners=runners), path
+    return ReleasedPackage(path, runners), path
+
+
+class ReleasedPackage:
+    """An AOTInductor package's model called through the C interface of its compiled library by ctypes, which
+    releases the interpreter lock for the call.
+
+    Why not torch's own loader (torch._inductor.package.load_package): in torch 2.13 its binding holds the lock while
+    the model runs, so every other Python thread of the process waits. Measured (a script outside the repository): a
+    pure-Python loop of 0.1 s took 1.2 s beside the compiled occupancy decoder called in a loop on another thread
+    through the loader, and 0.1 s beside the same calls through this class, whose outputs are the loader's, bit for
+    bit (tests/nets/test_runtime.py compares them). torch's own runtime provides what the call needs: the tensors'
+    handles (torch._C._aoti) and the library's AOTInductorModelContainer* functions (torch/csrc/inductor/aoti_runtime/
+    interface.h).
+
+    package: the .pt2 file; its library (constants compiled in) is extracted beside it once, as `<package>.so`.
+    runners: how many threads the model serves at once (more wait for a free one). Calls take CPU tensors, in the
+    exported module's input order, and return its outputs as a list."""
+
+    def __init__(self, package: pathlib.Path, runners: int = 1) -> None:
+        self.library_path = _extract_library(pathlib.Path(package))
+        self._lib = ctypes.CDLL(str(self.library_path))
+        for name, args in (("AOTInductorModelContainerCreateWithDevice", [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_char_p, ctypes.c_char_p]),
+                           ("AOTInductorModelContainerGetNumInputs", [ctypes.c_void_p, ctypes.c_void_p]),
+                           ("AOTInductorModelContainerGetNumOutputs", [ctypes.c_void_p, ctypes.c_void_p]),
+                           ("AOTInductorModelContainerRun", [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p,
+                                                             ctypes.c_size_t, ctypes.c_void_p, ctypes.c_void_p]),
+                           ("AOTInductorModelContainerDelete", [ctypes.c_void_p])):
+            getattr(self._lib, name).argtypes = args
+            getattr(self._lib, name).restype = ctypes.c_int32
+        self._container = ctypes.c_void_p()
+        self._check(self._lib.AOTInductorModelContainerCreateWithDevice(ctypes.byref(self._container), max(1, runners), b"cpu", None),
+                    "create the model")
+        counts = [ctypes.c_size_t(), ctypes.c_size_t()]
+        self._check(self._lib.AOTInductorModelContainerGetNumInputs(self._container, ctypes.byref(counts[0])), "count its inputs")
+        self._check(self._lib.AOTInductorModelContainerGetNumOutputs(self._container, ctypes.byref(counts[1])), "count its outputs")
+        self.inputs, self.outputs = counts[0].value, counts[1].value
+        weakref.finalize(self, self._lib.AOTInductorModelContainerDelete, self._container)
+
+    def _check(self, code: int, what: str) -> None:
+        if code != 0:
+            raise RuntimeError(f"the compiled package {self.library_path.name}: could not {what} (AOTInductor error {code})")
+
+    def __call__(self, *tensors: torch.Tensor) -> list[torch.Tensor]:
+        if len(tensors) != self.inputs:
+            raise ValueError(f"the compiled package {self.library_path.name} takes {self.inputs} tensors, got {len(tensors)}")
+        handles = [_capsule_pointer(h, None) for h in torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(
+            [t.detach().contiguous() for t in tensors])]  # new handles, which the run takes over
+        inputs = (ctypes.c_void_p * len(handles))(*handles)
+        outputs = (ctypes.c_void_p * self.outputs)()
+        self._check(self._lib.AOTInductorModelContainerRun(self._container, inputs, len(handles), outputs, self.outputs, None, None), "run")
+        return torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs([_new_capsule(o, None, None) for o in outputs])
+
+
+_capsule_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+_capsule_pointer.restype, _capsule_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+_new_capsule = ctypes.pythonapi.PyCapsule_New
+_new_capsule.restype, _new_capsule.argtypes = ctypes.py_object, [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
+
+
+def _extract_library(package: pathlib.Path) -> pathlib.Path:
+    """`<package>.so`: the package's one compiled model library, extracted once (written aside, then renamed whole)."""
+    target = package.with_name(package.name + ".so")
+    if target.exists() and target.stat().st_mtime >= package.stat().st_mtime:
+        return target
+    with zipfile.ZipFile(package) as archive:
+        names = [n for n in archive.namelist() if n.endswith(".wrapper.so")]
+        if len(names) != 1:
+            raise RuntimeError(f"the compiled package {package.name} holds {len(names)} model libraries, expected 1")
+        fd, tmp = tempfile.mkstemp(dir=package.parent, prefix=".", suffix=".tmp.so")
+        try:
+            with os.fdopen(fd, "wb") as out:
+                out.write(archive.read(names[0]))
+            os.replace(tmp, target)
+        finally:
+            pathlib.Path(tmp).unlink(missing_ok=True)
+    return target
 
 
 def _compile(module: nn.Module, example: tuple, dynamic_shapes: tuple | None, path: pathlib.Path) -> None:
@@ -208,7 +289,7 @@ class CompiledDecoder:
             return np.zeros(0, np.float32)
         q = torch.from_numpy(np.ascontiguousarray(queries, np.float32))
         with torch.inference_mode():
-            out = self.compiled(prepared, q) if len(q) >= 2 else self.module(prepared, q)
+            out = self.compiled(prepared, q)[0] if len(q) >= 2 else self.module(prepared, q)
         return out.numpy()
 
 

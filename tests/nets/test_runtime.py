@@ -144,3 +144,26 @@ def test_on_a_cuda_device_the_networks_answer_as_on_the_cpu(table_scene):
     cpu, cuda = plans
     assert len(cpu.grasps) > 0 and abs(len(cpu.grasps) - len(cuda.grasps)) <= 2
     np.testing.assert_allclose(cuda.grasps.scores[:3], cpu.grasps.scores[:3], atol=1e-3)
+
+
+def test_a_package_run_through_its_c_interface_answers_as_torchs_loader(bundled, compiled):
+    """ReleasedPackage (the interpreter lock released for the call) gives the outputs of torch's own loader bit for bit,
+    from several threads at once, and refuses a wrong number of inputs by name."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from torch._inductor.package import load_package
+
+    from gacgn.nets.runtime import ReleasedPackage
+
+    model, _, planes, queries = bundled
+    prepared = compiled.prepare(planes)
+    q = torch.from_numpy(queries)
+    with torch.inference_mode():
+        expected = load_package(str(compiled.path))(prepared, q).numpy()
+    released = ReleasedPackage(compiled.path, runners=2)
+    assert released.library_path.exists() and (released.inputs, released.outputs) == (2, 1)
+    with ThreadPoolExecutor(3) as pool:
+        outs = list(pool.map(lambda _: released(prepared, q)[0].numpy(), range(6)))
+    assert all(np.array_equal(out, expected) for out in outs)
+    with pytest.raises(ValueError, match="takes 2 tensors, got 1"):
+        released(prepared)
