@@ -13,6 +13,9 @@ per-operator overhead rather than arithmetic; a compiler fuses them into few loo
   (3 R R, C) -> (3 R R, h x blocks) (`project_planes`), instead of to every query point; the lookup is a gather
   of the four neighbouring cells per plane and a bilinear blend, which the compiler fuses with the layers after
   it. Exported with the query count dynamic.
+- The occupancy encoder (ConvOccupancyNetwork.encode: the point encoder's scatter-max poolings and the planes'
+  U-Net), for batch 1 and the checker's fixed number of input points; a cloud of fewer points is padded with
+  repeats of its own points, which leave every plane cell's maximum, and so the planes, unchanged.
 
 `compiled_package` exports a module with torch.export and compiles it with AOTInductor into a package cached
 under cache_dir(), keyed by the weights' sha256, the torch version and the CPU's vector instructions; a later
@@ -293,6 +296,66 @@ class CompiledDecoder:
         return out.numpy()
 
 
+SCENE_ENCODER_RUNNERS = 4
+"""Threads the compiled occupancy encoder serves at once: the encoding threads of gacgn.planning.planner
+(ENCODE_THREADS) each encode their calls' scenes with it."""
+
+
+class SceneEncoder(Protocol):
+    """The occupancy network's encoder: normalised points (1, N, 3) float32 -> the plane table (3 R R, C)."""
+
+    name: str
+
+    def encode(self, points: torch.Tensor) -> torch.Tensor: ...
+
+
+class EagerSceneEncoder:
+    """ConvOccupancyNetwork.encode under torch eager, inference mode."""
+
+    name = "eager"
+
+    def __init__(self, model: ConvOccupancyNetwork) -> None:
+        self.model = model
+
+    def encode(self, points: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode():
+            return self.model.encode(points)
+
+
+class _SceneEncoderModule(nn.Module):
+    """ConvOccupancyNetwork.encode as a module's forward (what torch.export takes)."""
+
+    def __init__(self, model: ConvOccupancyNetwork) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.model.encode(points)
+
+
+class CompiledSceneEncoder:
+    """ConvOccupancyNetwork.encode compiled by AOTInductor for batch 1 and `points` input points (module docstring):
+    fewer points are padded with repeats of the cloud's own, more (or another batch, dtype or device) run eager."""
+
+    name = "compiled"
+
+    def __init__(self, model: ConvOccupancyNetwork, points: int, weights_sha256: str, folder: pathlib.Path | None = None) -> None:
+        self.model = model
+        self.points = int(points)
+        self.compiled, self.path = compiled_package(_SceneEncoderModule(model).eval(), (torch.zeros(1, self.points, 3),), None,
+                                                    f"occupancy_encoder_{weights_sha256[:16]}_{self.points}", folder,
+                                                    SCENE_ENCODER_RUNNERS)
+
+    def encode(self, points: torch.Tensor) -> torch.Tensor:
+        B, N, _ = points.shape
+        if B != 1 or not 0 < N <= self.points or points.device.type != "cpu" or points.dtype != torch.float32:
+            with torch.inference_mode():
+                return self.model.encode(points)
+        if N < self.points:  # repeats of its own points: the same per-cell maxima
+            points = points[:, torch.arange(self.points) % N]
+        return self.compiled(points)[0]
+
+
 class Encoder(Protocol):
     """The grasp network's encoder: xyz (1, N, 3), Grouping -> contacts (1, M, 3), features (1, M, F)."""
 
@@ -375,6 +438,18 @@ def make_decoder(model: ConvOccupancyNetwork, runtime: str = "auto", weights_sha
         raise ValueError("a compiled occupancy decoder needs the weights' sha256 to key its cached package")
     return _compiled_or_eager(runtime, lambda: CompiledDecoder(model, weights_sha256, folder), lambda: EagerDecoder(model),
                               "occupancy decoder")
+
+
+def make_scene_encoder(model: ConvOccupancyNetwork, points: int, runtime: str = "auto", weights_sha256: str = "",
+                       folder: pathlib.Path | None = None) -> SceneEncoder:
+    """The occupancy network's encoder under `runtime` (RUNTIMES), compiled for `points` input points (0: clouds of
+    any size, which run eager), as make_decoder."""
+    if runtime != "eager" and not weights_sha256:
+        raise ValueError("a compiled occupancy encoder needs the weights' sha256 to key its cached package")
+    if points <= 0 and runtime in RUNTIMES:
+        return EagerSceneEncoder(model)
+    return _compiled_or_eager(runtime, lambda: CompiledSceneEncoder(model, points, weights_sha256, folder),
+                              lambda: EagerSceneEncoder(model), "occupancy encoder")
 
 
 def make_encoder(model: GACGN, runtime: str = "auto", weights_sha256: str = "", folder: pathlib.Path | None = None) -> Encoder:

@@ -26,7 +26,7 @@ import torch
 from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
-from gacgn.nets.runtime import device_name, make_decoder
+from gacgn.nets.runtime import device_name, make_decoder, make_scene_encoder
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
 
@@ -83,7 +83,7 @@ class OccupancyScene:
         with torch.inference_mode():
             pts = torch.from_numpy(view.astype(np.float32))[None].to(checker.device)
             centre = torch.from_numpy(self.centre.astype(np.float32))[None].to(checker.device)
-            self.planes = model.encode(model.normalise(pts, centre))
+            self.planes = checker.encoder.encode(model.normalise(pts, centre))
         self.prepared = checker.decoder.prepare(self.planes)
 
     def with_observed(self, points_world: np.ndarray) -> OccupancyScene:
@@ -206,7 +206,7 @@ class OccupancyCollisionChecker:
     """Also reject poses with observed points inside the gripper's boxes (the pointcloud checker's test):
     the network's 1.4 cm planes blur thin visible geometry that the points show exactly."""
     runtime: str = "auto"
-    """Where the decoder runs (gacgn.nets.runtime.RUNTIMES): "eager" torch, "compiled" by AOTInductor
+    """Where the encoder (compiled for input_points points) and the decoder run (gacgn.nets.runtime.RUNTIMES): "eager" torch, "compiled" by AOTInductor
     (cached per weights, torch version and CPU), or "auto": compiled where a C++ compiler is found, else eager."""
     device: str = "cpu"
     """The torch device of the network ("cpu" or "cuda"; gacgn.nets.runtime.resolve_device): on a CUDA device it
@@ -225,8 +225,11 @@ class OccupancyCollisionChecker:
         if self.threshold < 0:
             self.threshold = stored
         digest = sha256_of(self.weights)
-        self.decoder = make_decoder(self.model, self.runtime if self.device == "cpu" else "eager", digest)
-        self.description = f"{DESCRIPTION} (decoder: {self.decoder.name} on {device_name(self.device)})"
+        runtime = self.runtime if self.device == "cpu" else "eager"
+        self.encoder = make_scene_encoder(self.model, self.input_points, runtime, digest)
+        self.decoder = make_decoder(self.model, runtime, digest)
+        self.description = (f"{DESCRIPTION} (encoder: {self.encoder.name}, decoder: {self.decoder.name} on "
+                            f"{device_name(self.device)})")
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 
     def query_points_per_pose(self, gripper: GripperSpec) -> int:

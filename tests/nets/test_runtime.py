@@ -125,7 +125,7 @@ def test_the_registry_names_its_device():
 
     registry = default_registry(runtime="eager", device="cpu")
     assert "(encoder: eager on cpu; up to 768 prediction points on the target)" in registry.backend("gacgn").description
-    assert "(decoder: eager on cpu)" in registry.checker("occupancy").description
+    assert "(encoder: eager, decoder: eager on cpu)" in registry.checker("occupancy").description
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -167,3 +167,21 @@ def test_a_package_run_through_its_c_interface_answers_as_torchs_loader(bundled,
     assert all(np.array_equal(out, expected) for out in outs)
     with pytest.raises(ValueError, match="takes 2 tensors, got 1"):
         released(prepared)
+
+
+def test_the_compiled_occupancy_encoder_is_the_eager_encoder_for_any_cloud_size(bundled):
+    """The checker's 10,000 input points, fewer (padded with repeats of the cloud's own points: the same planes as the
+    eager encoder on the cloud as it is), one point, and more than it was compiled for (eager)."""
+    from gacgn.nets.runtime import CompiledSceneEncoder, EagerSceneEncoder, make_scene_encoder
+
+    model, sha, _, _ = bundled
+    compiled = make_scene_encoder(model, 10_000, "compiled", sha)  # the cache the checker uses
+    assert isinstance(compiled, CompiledSceneEncoder)
+    eager = EagerSceneEncoder(model)
+    rng = np.random.default_rng(1)
+    for n in (10_000, 3_333, 1, 12_000):
+        points = torch.from_numpy(rng.uniform(-0.9, 0.9, (1, n, 3)).astype(np.float32))
+        expected, got = eager.encode(points), compiled.encode(points)
+        assert got.shape == expected.shape == (3 * model.config.resolution ** 2, model.config.channels)
+        np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=1e-5)
+    assert make_scene_encoder(model, 0, "auto", sha).name == "eager"  # clouds of any size: eager
