@@ -549,20 +549,8 @@ class ManyPlans:
 @functools.lru_cache(maxsize=1)
 def _encode_pool() -> ThreadPoolExecutor:
     """The long-lived threads that encode the scenes of calls beside their candidates (one call's encodings run
-    one after the other on one of them; ENCODE_THREADS calls at once, later ones queue), each on one torch thread."""
-    return ThreadPoolExecutor(max_workers=ENCODE_THREADS, thread_name_prefix="gacgn-encode", initializer=_one_torch_thread)
-
-
-def _one_torch_thread() -> None:
-    """Run this thread's torch operations and compiled networks on one OpenMP thread (the setting is per thread).
-
-    The encodings run beside the backend's network, which takes the call's threads (the server's share of the cores);
-    on more threads they only oversubscribe the cores. Measured in-process on the bench scene (bench_service's, two
-    lanes, interleaved, a script outside the repository): one gripper 135 -> 131 ms, three grippers level, four targets
-    292 -> 281 ms."""
-    import torch  # the backends and checkers that encode with torch have loaded it already
-
-    torch.set_num_threads(1)
+    one after the other on one of them; ENCODE_THREADS calls at once, later ones queue)."""
+    return ThreadPoolExecutor(max_workers=ENCODE_THREADS, thread_name_prefix="gacgn-encode")
 
 
 def generate_many(generator: GraspGenerator, scenes: list[Scene], grippers: list[GripperSpec], seed: int) -> list[list[GraspCandidates]]:
