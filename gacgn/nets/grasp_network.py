@@ -20,6 +20,7 @@ Index computations (sampling, grouping) run in numpy/scipy (gacgn.nets.pointnet2
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -223,8 +224,12 @@ class GACGN(nn.Module):
     ) -> torch.Tensor:
         """(B, M, surface_channels): max-pooled grasp-frame geometry of the points near each grasp axis
         (trees: as surface_index)."""
+        return self.surface_pool(xyz, contacts, axis, *self.surface_index(xyz, contacts, axis, trees))
+
+    def surface_pool(self, xyz: torch.Tensor, contacts: torch.Tensor, axis: torch.Tensor, index: torch.Tensor,
+                     missing: torch.Tensor) -> torch.Tensor:
+        """surface_features from surface_index's (index, missing) (B, M, S * k): the torch part, no index queries."""
         cfg = self.config
-        index, missing = self.surface_index(xyz, contacts, axis, trees)
         rel = gather(xyz, index) - contacts[:, :, None, :]  # (B, M, S*k, 3)
         view = torch.zeros_like(axis)
         view[..., 2] = 1.0  # the viewing axis: u, v = a frame about b that keeps its roll with the view
@@ -266,12 +271,14 @@ class GACGN(nn.Module):
         axis: torch.Tensor,
         select: torch.Tensor | None = None,
         trees: list[NeighbourIndex] | None = None,
+        stage_two: Callable[..., torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Stage two: input points xyz (B, N, 3), all contacts (B, M, 3) with their features (B, M, F);
         select (B, M') the contacts to predict for (default all) and axis (B, M', 3) their grasp axes
         -> width (B, M') m (with width bins: the median of their distribution), width_logit (B, M', W)
         (with W width bins only), approach_logit (B, M', K), depth (B, M', K) m. Cylinders gather among all contacts.
-        trees: B KD-trees over xyz to reuse for the surface pooling (surface_index)."""
+        trees: B KD-trees over xyz to reuse for the surface pooling (surface_index). stage_two: what runs
+        stage_two_from_indices (default this module; gacgn.nets.runtime.CompiledHeads, a compiled one)."""
         cfg = self.config
         if select is not None:
             own = gather(contacts, select[..., None])[:, :, 0]
@@ -279,15 +286,8 @@ class GACGN(nn.Module):
         else:
             own, own_feat = contacts, feat
         index = self.cylinder_index(contacts, axis, own, select)  # (B, M', S*k)
-        rel = gather(contacts, index) - own[:, :, None, :]  # (B, M', S*k, 3)
-        along = (rel * axis[:, :, None, :]).sum(dim=3, keepdim=True)
-        radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
-        geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
-        pooled = self.cylinder.forward_gathered(geometry, feat, index).amax(dim=2)  # (B, M', cc)
-        parts = [own_feat, pooled]
-        if self.surface is not None:
-            parts.append(self.surface_features(xyz, own, axis, trees))
-        two = self.stage_two(torch.cat(parts, dim=2))
+        surface = self.surface_index(xyz, own, axis, trees) if self.surface is not None else ()
+        two = (stage_two or self.stage_two_from_indices)(xyz, contacts, feat, own, own_feat, axis, index, *surface)
         K, W = cfg.num_approach_bins, self.num_width_outputs
         out = {"approach_logit": two[..., W : W + K], "depth": torch.sigmoid(two[..., W + K :]) * cfg.max_depth}
         if cfg.width_edges:
@@ -297,6 +297,24 @@ class GACGN(nn.Module):
         else:
             out["width"] = torch.sigmoid(two[..., 0]) * cfg.max_width
         return out
+
+    def stage_two_from_indices(self, xyz: torch.Tensor, contacts: torch.Tensor, feat: torch.Tensor, own: torch.Tensor,
+                               own_feat: torch.Tensor, axis: torch.Tensor, cylinder: torch.Tensor,
+                               surface: torch.Tensor | None = None, surface_missing: torch.Tensor | None = None) -> torch.Tensor:
+        """Stage two's torch part, its index queries done: xyz (B, N, 3), contacts (B, M, 3) and feat (B, M, F) of every
+        contact; own (B, M', 3), own_feat (B, M', F) and axis (B, M', 3) of the selected ones; cylinder (B, M', S * k)
+        from cylinder_index, and (with surface pooling) surface_index's (index, missing) (B, M', S * k') -> the head's
+        outputs (B, M', W + 2 K) before grasp_heads splits them."""
+        cfg = self.config
+        rel = gather(contacts, cylinder) - own[:, :, None, :]  # (B, M', S*k, 3)
+        along = (rel * axis[:, :, None, :]).sum(dim=3, keepdim=True)
+        radial = (rel - along * axis[:, :, None, :]).norm(dim=3, keepdim=True)
+        geometry = torch.cat([along / cfg.cylinder_length, radial / cfg.cylinder_radius, (along < 0).float()], dim=3)
+        pooled = self.cylinder.forward_gathered(geometry, feat, cylinder).amax(dim=2)  # (B, M', cc)
+        parts = [own_feat, pooled]
+        if self.surface is not None:
+            parts.append(self.surface_pool(xyz, own, axis, surface, surface_missing))
+        return self.stage_two(torch.cat(parts, dim=2))
 
 
 def width_quantile(prob: np.ndarray, edges: tuple[float, ...], q: float, low: float = 0.0, high: float = np.inf) -> np.ndarray:

@@ -13,6 +13,8 @@ per-operator overhead rather than arithmetic; a compiler fuses them into few loo
   (3 R R, C) -> (3 R R, h x blocks) (`project_planes`), instead of to every query point; the lookup is a gather
   of the four neighbouring cells per plane and a bilinear blend, which the compiler fuses with the layers after
   it. Exported with the query count dynamic.
+- The grasp network's heads (GACGN.stage_two_from_indices: the cylinder and surface poolings and the stage-two MLP,
+  their index queries done before), for batch 1 and any number of selected prediction points (dynamic).
 - The occupancy encoder (ConvOccupancyNetwork.encode: the point encoder's scatter-max poolings and the planes'
   U-Net), for batch 1 and the checker's fixed number of input points; a cloud of fewer points is padded with
   repeats of its own points, which leave every plane cell's maximum, and so the planes, unchanged.
@@ -411,6 +413,50 @@ class CompiledEncoder:
         return contacts, features
 
 
+class _HeadsModule(nn.Module):
+    """GACGN.stage_two_from_indices with surface pooling as a module's forward (what torch.export takes)."""
+
+    def __init__(self, model: GACGN) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, xyz: torch.Tensor, contacts: torch.Tensor, feat: torch.Tensor, own: torch.Tensor, own_feat: torch.Tensor,
+                axis: torch.Tensor, cylinder: torch.Tensor, surface: torch.Tensor, surface_missing: torch.Tensor) -> torch.Tensor:
+        return self.model.stage_two_from_indices(xyz, contacts, feat, own, own_feat, axis, cylinder, surface, surface_missing)
+
+
+class CompiledHeads:
+    """GACGN.stage_two_from_indices (the grasp heads' torch part) compiled by AOTInductor for batch 1, the config's input
+    and contact counts, and any number (at least 2) of selected contacts; called as that method (GACGN.grasp_heads'
+    stage_two), other shapes run it eager. Only for networks with surface pooling (the bundled ones)."""
+
+    name = "compiled"
+
+    def __init__(self, model: GACGN, weights_sha256: str, folder: pathlib.Path | None = None) -> None:
+        if model.surface is None:
+            raise ValueError("CompiledHeads: the network has no surface pooling")
+        self.model = model
+        cfg = model.config
+        m, f = cfg.centres[0], model.cylinder.layers[0].in_features - 3  # contacts; their features (the cylinder's input)
+        s, k, ks, sel = len(cfg.cylinder_positions), cfg.cylinder_neighbours, cfg.surface_neighbours, 16
+        example = (torch.zeros(1, cfg.num_points, 3), torch.zeros(1, m, 3), torch.zeros(1, m, f), torch.zeros(1, sel, 3),
+                   torch.zeros(1, sel, f), torch.nn.functional.normalize(torch.ones(1, sel, 3), dim=2),
+                   torch.zeros(1, sel, s * k, dtype=torch.int64), torch.zeros(1, sel, s * ks, dtype=torch.int64),
+                   torch.zeros(1, sel, s * ks, dtype=torch.bool))
+        self.shapes = [tuple(t.shape) for t in example]
+        selected = torch.export.Dim("selected", min=2, max=m)
+        dynamic = ({}, {}, {}, {1: selected}, {1: selected}, {1: selected}, {1: selected}, {1: selected}, {1: selected})
+        self.compiled, self.path = compiled_package(_HeadsModule(model).eval(), example, dynamic,
+                                                    f"grasp_heads_{weights_sha256[:16]}", folder)
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        fixed = [tuple(t.shape) for t in inputs[:3]]
+        if (len(inputs) != 9 or fixed != self.shapes[:3] or inputs[3].shape[1] < 2
+                or any(t.device.type != "cpu" for t in inputs)):
+            return self.model.stage_two_from_indices(*inputs)
+        return self.compiled(*inputs)[0]
+
+
 T = TypeVar("T")
 
 
@@ -450,6 +496,16 @@ def make_scene_encoder(model: ConvOccupancyNetwork, points: int, runtime: str = 
         return EagerSceneEncoder(model)
     return _compiled_or_eager(runtime, lambda: CompiledSceneEncoder(model, points, weights_sha256, folder),
                               lambda: EagerSceneEncoder(model), "occupancy encoder")
+
+
+def make_heads(model: GACGN, runtime: str = "auto", weights_sha256: str = "", folder: pathlib.Path | None = None) -> CompiledHeads | None:
+    """The grasp heads' torch part under `runtime` (RUNTIMES), as make_decoder: a CompiledHeads, or None where it runs
+    eager (GACGN.grasp_heads' own stage_two_from_indices; also for a network without surface pooling)."""
+    if runtime != "eager" and not weights_sha256:
+        raise ValueError("compiled grasp heads need the weights' sha256 to key their cached package")
+    if model.surface is None and runtime in RUNTIMES:
+        return None
+    return _compiled_or_eager(runtime, lambda: CompiledHeads(model, weights_sha256, folder), lambda: None, "grasp heads")
 
 
 def make_encoder(model: GACGN, runtime: str = "auto", weights_sha256: str = "", folder: pathlib.Path | None = None) -> Encoder:

@@ -47,7 +47,7 @@ from gacgn.nets.grasp_network import (
     widths_for_range,
 )
 from gacgn.nets.pointnet2 import farthest_point_indices
-from gacgn.nets.runtime import device_name, make_encoder
+from gacgn.nets.runtime import device_name, make_encoder, make_heads
 from gacgn.nets.weights import ModelInfo, load_network, sha256_of
 from gacgn.planning.planner import GraspCandidates, PlanOptions, Scene
 
@@ -124,7 +124,7 @@ class LearnedGraspGenerator:
     """The torch device of the network ("cpu" or "cuda"; gacgn.nets.runtime.resolve_device): on a CUDA device it
     runs eager."""
     runtime: str = "auto"
-    """Where the network's encoder runs (gacgn.nets.runtime.RUNTIMES): eager, compiled by AOTInductor (cached per
+    """Where the network's encoder and its grasp heads' torch part run (gacgn.nets.runtime.RUNTIMES): eager, compiled by AOTInductor (cached per
     weights, torch version and CPU), or auto: compiled where a C++ compiler is found, else eager."""
     models: tuple[ModelInfo, ...] = field(default=())
     _model: GACGN | None = field(default=None, repr=False)
@@ -135,7 +135,9 @@ class LearnedGraspGenerator:
         if self.target_contacts < 1:
             raise ValueError(f"target_contacts {self.target_contacts}: must be at least 1 (prediction points on the target)")
         digest = sha256_of(self.weights)
-        self._encoder = make_encoder(self._model, self.runtime if self.device == "cpu" else "eager", digest)
+        runtime = self.runtime if self.device == "cpu" else "eager"
+        self._encoder = make_encoder(self._model, runtime, digest)
+        self._heads = make_heads(self._model, runtime, digest)
         self.description = (f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)}; "
                             f"up to {min(self.target_contacts, self._model.config.num_contacts)} prediction points on the target)")
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
@@ -226,7 +228,7 @@ class LearnedGraspGenerator:
             one = model.stage_one(feat)
             select = torch.from_numpy(sel)[None].to(self.device)
             baseline_t = F.normalize(one[0, sel, 1:4], dim=1)[None]
-            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select, trees=[net_input.tree])
+            heads = model.grasp_heads(x, contacts_t, feat, baseline_t, select, trees=[net_input.tree], stage_two=self._heads)
         return Prediction(
             confidence=torch.sigmoid(one[0, sel, 0]).cpu().numpy().astype(np.float64),
             baselines_view=baseline_t[0].cpu().numpy().astype(np.float64),

@@ -37,6 +37,19 @@ def bundled():
 
 
 @pytest.fixture(scope="module")
+def grasp_input():
+    """The bundled grasp model and a real input of it: the learned backend's prepare on a synthetic scene."""
+    from gacgn.data import synthetic
+    from gacgn.planning.learned import LearnedGraspGenerator
+    from gacgn.planning.planner import Scene
+
+    generator = LearnedGraspGenerator(bundled_weights("gacgn_grasp"), runtime="eager")
+    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
+    net_input = generator.prepare(Scene(sc.points_world, sc.T_world_camera[:3, 3], sc.mask(0)), np.random.default_rng(0))
+    return generator._model, net_input
+
+
+@pytest.fixture(scope="module")
 def compiled(bundled):
     model, sha, _, _ = bundled
     return CompiledDecoder(model, sha)  # the cache the server and the rest of the suite use: compiled once per machine
@@ -83,18 +96,12 @@ def test_a_compiled_package_is_reused_and_a_failed_compile_is_reported(bundled, 
         make_decoder(model, "fast", sha)
 
 
-def test_the_compiled_grasp_encoder_is_the_eager_encoder(monkeypatch):
+def test_the_compiled_grasp_encoder_is_the_eager_encoder(grasp_input):
     """On a real input of the bundled model (the learned backend's prepare on a synthetic scene); another shape (two
     scenes in one batch) runs eager."""
-    from gacgn.data import synthetic
     from gacgn.nets.runtime import CompiledEncoder, EagerEncoder, make_encoder
-    from gacgn.planning.learned import LearnedGraspGenerator
-    from gacgn.planning.planner import Scene
 
-    generator = LearnedGraspGenerator(bundled_weights("gacgn_grasp"), runtime="eager")
-    sc = synthetic.table_scene(seed=0, resolution=(120, 90))
-    net_input = generator.prepare(Scene(sc.points_world, sc.T_world_camera[:3, 3], sc.mask(0)), np.random.default_rng(0))
-    model = generator._model
+    model, net_input = grasp_input
     compiled = make_encoder(model, "compiled", sha256_of(bundled_weights("gacgn_grasp")))
     assert isinstance(compiled, CompiledEncoder)
     xyz = torch.from_numpy(net_input.xyz)[None]
@@ -185,3 +192,26 @@ def test_the_compiled_occupancy_encoder_is_the_eager_encoder_for_any_cloud_size(
         assert got.shape == expected.shape == (3 * model.config.resolution ** 2, model.config.channels)
         np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=1e-5)
     assert make_scene_encoder(model, 0, "auto", sha).name == "eager"  # clouds of any size: eager
+
+
+def test_the_compiled_grasp_heads_are_the_eager_heads(grasp_input):
+    """On a real input of the bundled model: the heads' outputs for the selected prediction points within 1e-4 of eager,
+    for several counts of selected points (the export's dynamic dimension), and eager below 2."""
+    from gacgn.nets.runtime import CompiledHeads, make_heads
+
+    model, net_input = grasp_input
+    heads = make_heads(model, "compiled", sha256_of(bundled_weights("gacgn_grasp")))
+    assert isinstance(heads, CompiledHeads)
+    x = torch.from_numpy(net_input.xyz)[None]
+    with torch.inference_mode():
+        contacts, feat = model.encode(x, net_input.grouping)
+        one = model.stage_one(feat)
+        for n in (1, 2, 37, len(net_input.on_target)):
+            sel = net_input.on_target[:n]
+            select = torch.from_numpy(sel)[None]
+            axis = torch.nn.functional.normalize(one[0, sel, 1:4], dim=1)[None]
+            expected = model.grasp_heads(x, contacts, feat, axis, select, trees=[net_input.tree])
+            got = model.grasp_heads(x, contacts, feat, axis, select, trees=[net_input.tree], stage_two=heads)
+            assert set(got) == set(expected)
+            for key in expected:
+                np.testing.assert_allclose(got[key].numpy(), expected[key].numpy(), atol=1e-4, err_msg=key)
