@@ -1,11 +1,12 @@
 """Lanes: one call's independent pieces of work on the calling thread and threads of a pool the process shares.
 
 plan_many walks each (target, gripper) pair of a request on its own (filter, rank, the reach and collision
-walk); the pairs only read what the call encoded, so they can run side by side. Part of a walk releases the
-GIL (the k-nearest queries, numpy's large array operations, the occupancy decoder), so on a machine with free
-cores a request for three grippers costs less than three walks one after the other; much of it is Python and
-small numpy operations that hold the GIL, so two lanes buy far less than 2x (`bench/bench_many.py` prints both
-lanes' times and the walks' summed time). No library does this small thing (concurrent.futures maps over a pool, but a
+walk); the pairs only read what the call encoded, so they can run side by side. Most of a walk's time releases
+the GIL (the compiled observed-point test and free-space cull, gacgn.core.box_points and DepthBuffer; the compiled
+occupancy decoder, run through gacgn.nets.runtime.ReleasedPackage; numpy's large array operations), so on a
+machine with free cores a request for three grippers costs less than three walks one after the other; the Python
+and small numpy operations around them still hold it (`bench/bench_many.py` prints both lanes' times and the
+walks' summed time). No library does this small thing (concurrent.futures maps over a pool, but a
 call must also make progress when every pool thread is busy with other calls, and stop its lanes when one
 item fails), hence this module.
 """
