@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from gacgn.core.pointcloud import bounds
+
 VOXEL = 0.015
 """Voxel side, m: about a finger's width, so a thin finger's bounding box visits few voxels and a voxel of a dense
 cloud holds few points (1 to 2 cm answer the bench scene's walks in 1-3 ms)."""
@@ -56,8 +58,8 @@ class VoxelBuckets:
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if not len(points):
             return cls(np.zeros(3), float(voxel), np.ones(3, dtype=np.int64), np.zeros(2, dtype=np.int64), points)
-        lo = points.min(axis=0)
-        span = points.max(axis=0) - lo
+        lo, hi = bounds(points)
+        span = hi - lo
         voxel = max(float(voxel), float(np.prod(np.maximum(span, voxel)) / max_voxels) ** (1.0 / 3.0))
         dims = np.floor(span / voxel).astype(np.int64) + 1
         while int(np.prod(dims)) > max_voxels:  # the cube root's rounding, or a flat cloud's floor + 1

@@ -9,6 +9,7 @@ geometry, which is what the learned occupancy checker adds.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from gacgn.core.box_points import VoxelBuckets, count_in_boxes
 from gacgn.core.grippers import GripperSpec
-from gacgn.core.neighbours import kdtree
+from gacgn.core.neighbours import NeighbourIndex, kdtree
 
 BOX_SIDES = np.array([0.0, -1.0, 1.0])
 """How each box of GripperSpec.boxes (palm, left finger, right finger) moves along the base x axis
@@ -78,7 +79,6 @@ class PointCloudScene:
 
     def __init__(self, points_world: np.ndarray, min_points: int, score_points: int) -> None:
         self.points = np.asarray(points_world, dtype=np.float64)
-        self.tree = kdtree(self.points) if len(self.points) else None
         self.buckets = VoxelBuckets.create(self.points)
         self.min_points = min_points
         self.score_points = score_points
@@ -99,7 +99,7 @@ class PointCloudScene:
         T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
         K = len(T)
         openings = np.broadcast_to(np.asarray(opening, dtype=np.float64), (K,))
-        if self.tree is None or K == 0:
+        if not len(self.points) or K == 0:
             return np.zeros(K, dtype=np.int64)
         boxes = gripper.boxes(gripper.max_width)
         half_shift = 0.5 * (openings - gripper.max_width)  # (K,) m
@@ -117,6 +117,12 @@ class PointCloudScene:
             keep[keep] = gripper.body_mesh.contains(local[keep])
             counts[active] += np.bincount(pose_idx[keep], minlength=len(active))
         return counts
+
+    @functools.cached_property
+    def tree(self) -> NeighbourIndex:
+        """A KD-tree over the points, built on first use (the moved target's test and a body mesh's points need it; the
+        boxes do not)."""
+        return kdtree(self.points)
 
     def _near(self, T: np.ndarray, centre_base: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Observed points within radius (m) of each pose's centre_base (K, 3), base frame, at poses
@@ -141,7 +147,7 @@ class PointCloudScene:
         """A body's surface points (M, 3) collide when at least min_fraction of them lie within clearance
         of an observed point: a few stragglers near a support surface are sensor noise, a crossing of two
         surfaces is a band of points. Score: that fraction / (2 min_fraction), capped at 1."""
-        if self.tree is None or len(points_world) == 0:
+        if not len(self.points) or len(points_world) == 0:
             return False, 0.0
         dist, _ = self.tree.query(np.asarray(points_world, dtype=np.float64), k=1, distance_upper_bound=clearance)
         fraction = float(np.isfinite(dist).mean())
