@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     keep = np.sort(np.random.default_rng(0).choice(len(sc.points_world), 20_000, replace=False))
     points, mask = sc.points_camera[keep], sc.mask(0)[keep]
     T_target = planar_move(sc.meshes[0].centroid, -0.15, -0.15, 30)
-    proc, target = serve_until_ready(*(["--backend", args.backend] if args.backend else []), timeout=180)
+    proc, target = serve_until_ready(*(["--backend", args.backend] if args.backend else []), timeout=600)
     latencies: list[float] = []
     codes: Counter = Counter()
     rss: list[tuple[float, float]] = []

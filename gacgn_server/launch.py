@@ -25,7 +25,7 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def wait_serving(target: str, timeout: float = 120.0) -> None:
+def wait_serving(target: str, timeout: float = 600.0) -> None:
     """Block until the server at `target` (HOST:PORT) reports SERVING; TimeoutError after `timeout` seconds."""
     end = time.monotonic() + timeout
     with grpc.insecure_channel(target) as channel:
@@ -40,7 +40,7 @@ def wait_serving(target: str, timeout: float = 120.0) -> None:
     raise TimeoutError(f"gacgn-server at {target} did not report SERVING within {timeout:.0f} s")
 
 
-def serve_until_ready(*args: str, port: int = 0, log_level: str = "WARNING", timeout: float = 120.0,
+def serve_until_ready(*args: str, port: int = 0, log_level: str = "WARNING", timeout: float = 600.0,
                       stdout: IO | None = None, env: dict | None = None) -> tuple[subprocess.Popen, str]:
     """(process, "127.0.0.1:PORT") of a `gacgn-server` started with extra `args` on loopback, once SERVING.
 

@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     proc = None
     server = args.server
     if not server:
-        proc, server = serve_until_ready(timeout=120)
+        proc, server = serve_until_ready(timeout=600)
     try:
         t0 = time.perf_counter()
         records = run(server, args.out, config, progress=not args.quiet, command=command)
@@ -191,7 +191,7 @@ def _trial(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     proc = None
     server = args.server
     if not server:
-        proc, server = serve_until_ready(timeout=120)
+        proc, server = serve_until_ready(timeout=600)
     try:
         record = watch_trial(server, args.out, config, args.index, args.gripper, args.method, gif=args.gif, gui=args.gui, speed=args.speed)
     finally:

@@ -138,7 +138,8 @@ class LearnedGraspGenerator:
         runtime = self.runtime if self.device == "cpu" else "eager"
         self._encoder = make_encoder(self._model, runtime, digest)
         self._heads = make_heads(self._model, runtime, digest)
-        self.description = (f"{DESCRIPTION} (encoder: {self._encoder.name} on {device_name(self.device)}; "
+        self.description = (f"{DESCRIPTION} (encoder: {self._encoder.name}, heads: {'compiled' if self._heads else 'eager'} on "
+                            f"{device_name(self.device)}; "
                             f"up to {min(self.target_contacts, self._model.config.num_contacts)} prediction points on the target)")
         self.models = (ModelInfo(self.weights.stem, f"{self.weights.stem}@{digest[:12]}", digest),)
 

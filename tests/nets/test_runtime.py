@@ -131,7 +131,7 @@ def test_the_registry_names_its_device():
     from gacgn.planning.backends import default_registry
 
     registry = default_registry(runtime="eager", device="cpu")
-    assert "(encoder: eager on cpu; up to 768 prediction points on the target)" in registry.backend("gacgn").description
+    assert "(encoder: eager, heads: eager on cpu; up to 768 prediction points on the target)" in registry.backend("gacgn").description
     assert "(encoder: eager, decoder: eager on cpu)" in registry.checker("occupancy").description
 
 

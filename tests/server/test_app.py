@@ -34,7 +34,7 @@ def test_server_process_serves_logs_and_drains(tmp_path):
     with open(log_path, "w") as log:
         proc = subprocess.Popen([str(SERVER), "--host", "127.0.0.1", "--port", str(port), "--log-level", "DEBUG"], stdout=log, stderr=log, env=env)
     try:
-        wait_serving(f"127.0.0.1:{port}", 180)  # an empty compile cache on a loaded machine
+        wait_serving(f"127.0.0.1:{port}", 600)  # an empty compile cache (six packages) on a loaded machine
         scene = synthetic.table_scene(seed=1, resolution=(400, 300))  # ~84k points: a call of about a second
         # A client in yet another process, as a robot stack would call it.
         script = (
