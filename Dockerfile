@@ -27,8 +27,9 @@ COPY client ./client
 COPY gacgn ./gacgn
 COPY gacgn_server ./gacgn_server
 COPY gacgn_sim_eval ./gacgn_sim_eval
-# The check below also compiles numba's kernels (the observed-point test, the free-space cull) into the installed
-# package's __pycache__, which the final stage reads: its user cannot write there, and each start would compile again.
+# The check below also compiles numba's kernels (the observed-point test, the free-space cull) into NUMBA_CACHE_DIR,
+# which the final stage gives to its user (numba caches only where it can write): a start loads them, not compiles.
+ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
     && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))" \
     && /opt/venv/bin/python -c "import numpy as np; from gacgn.core.box_points import VoxelBuckets, count_in_boxes; from gacgn.core.pointcloud import DepthBuffer; p = np.random.default_rng(0).random((500, 3)); print('kernels', count_in_boxes(VoxelBuckets.create(p), np.eye(4)[None], np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]]), np.zeros((1, 1))), DepthBuffer(p, np.array([0.5, 0.5, -1.0]), np.eye(3)).is_free(p).sum())"
@@ -38,6 +39,7 @@ LABEL org.opencontainers.image.title="gacgn-server" \
       org.opencontainers.image.description="Gripper-Aware GraspNet grasp planning over gRPC (CPU)"
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin gacgn
 COPY --from=build /opt/venv /opt/venv
+COPY --from=build --chown=10001:10001 /opt/numba-cache /opt/numba-cache
 # Configuration: any GACGN_* variable of `gacgn-server --help` (GACGN_BACKEND, GACGN_COLLISION_CHECKER,
 # GACGN_WORKERS, GACGN_PROCESSES, GACGN_THREADS, GACGN_MAX_POINTS, GACGN_LOG_LEVEL, ...): GACGN_PROCESSES=2 (the
 # default) holds the models twice (about 1.6 GB), GACGN_PROCESSES=1 once; GACGN_THREADS caps torch's threads.
@@ -45,6 +47,7 @@ COPY --from=build /opt/venv /opt/venv
 # every start and fall back).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
+    NUMBA_CACHE_DIR=/opt/numba-cache \
     GACGN_RUNTIME=eager \
     GACGN_HOST=0.0.0.0 \
     GACGN_PORT=50051 \

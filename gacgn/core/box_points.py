@@ -23,9 +23,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from gacgn.core.jit import compiled
 from gacgn.core.pointcloud import bounds
 
 VOXEL = 0.015
@@ -86,7 +86,7 @@ def count_in_boxes(buckets: VoxelBuckets, T: np.ndarray, boxes: np.ndarray, shif
     return _count(T, boxes, shifts, int(stop_at), buckets.origin, buckets.voxel, buckets.dims, buckets.starts, buckets.points)
 
 
-@numba.njit(cache=True, nogil=True)
+@compiled
 def _count(T, boxes, shifts, stop_at, origin, voxel, dims, starts, points):  # pragma: no cover (compiled)
     K, B = T.shape[0], boxes.shape[0]
     counts = np.zeros(K, dtype=np.int64)

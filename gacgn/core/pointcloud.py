@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import fpsample
-import numba
 import numpy as np
 
 from gacgn.core.errors import InvalidInput
+from gacgn.core.jit import compiled
 from gacgn.core.neighbours import kdtree
 
 
@@ -167,7 +167,7 @@ class DepthBuffer:
         return _free_in_frame(rel, np.asarray(self.lo, dtype=np.float64), float(self.pixel), self.depth, np.float32(margin))
 
 
-@numba.njit(cache=True, nogil=True)
+@compiled
 def _free_in_frame(rel, lo, pixel, depth, margin):  # pragma: no cover (compiled)
     free = np.zeros(rel.shape[0], dtype=np.bool_)
     rows, cols = depth.shape
