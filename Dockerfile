@@ -28,7 +28,8 @@ COPY gacgn ./gacgn
 COPY gacgn_server ./gacgn_server
 COPY gacgn_sim_eval ./gacgn_sim_eval
 # The check below also compiles numba's kernels (the observed-point test, the free-space cull) into NUMBA_CACHE_DIR,
-# which the final stage gives to its user (numba caches only where it can write): a start loads them, not compiles.
+# which the final stage gives to its user (numba caches only where it can write): a start loads them, not compiles
+# (with a read-only root file system, as deploy/kubernetes runs it, each start compiles them, about 2 s).
 ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
     && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))" \
