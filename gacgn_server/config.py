@@ -58,9 +58,10 @@ class ServerConfig:
     weights: str = ""
     """Folder with model weights for the learned backends; empty = the weights bundled in the package."""
     runtime: str = "auto"
-    """Where the grasp network's encoder and the occupancy checker's decoder run (gacgn.nets.runtime): eager torch,
-    compiled by AOTInductor (once per weights, torch version and CPU, cached under $GACGN_CACHE_DIR or
-    ~/.cache/gacgn; needs a C++ compiler the first time), or auto: compiled where it can be, else eager."""
+    """Where the grasp networks' encoders and heads and the occupancy checker's encoder and decoder run
+    (gacgn.nets.runtime): eager torch, compiled by AOTInductor (once per weights, torch version and CPU, cached under
+    $GACGN_CACHE_DIR or ~/.cache/gacgn; needs a C++ compiler the first time), or auto: compiled where it can be, else
+    eager."""
     target_contacts: int = 0
     """Prediction points on the target of the learned backends (gacgn.planning.learned.LearnedGraspGenerator
     .target_contacts): fewer make a call cheaper and offer fewer grasps per target; 0: the backends' own (768)."""
