@@ -4,8 +4,8 @@ Usage: python bench/bench_neighbours.py [--points 20000] [--repeats 10] [--out F
 
 Records every k-nearest query of in-process plan_many calls (the bench scene of bench/bench_service.py: 20,000
 points, the Panda on target 0 moved by dx -0.15 m, dy -0.15 m and 30 deg; then three grippers; then four targets),
-grouped by the function that asked (the network's groupings, cylinders and surface pooling, the observed-point
-test, the free-space cull, normals, ...), then replays them with each index side by side, interleaved, with their
+grouped by the function that asked (the network's groupings, cylinders and surface pooling, the moved target's
+test, normals, ...; the observed-point test counts on voxel buckets, gacgn.core.box_points, and asks no tree), then replays them with each index side by side, interleaved, with their
 builds: cKDTree with one worker and with `workers=-1` (the cores), and pykdtree on one OpenMP thread (the default,
 gacgn.core.neighbours.query_threads) and on the cores; `x` is pykdtree's time on one thread over the better cKDTree.
 Checks that the answers have the same distances. Then the whole in-process calls with the index's queries on
