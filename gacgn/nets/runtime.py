@@ -324,15 +324,15 @@ class EagerSceneEncoder:
             return self.model.encode(points)
 
 
-class _SceneEncoderModule(nn.Module):
-    """ConvOccupancyNetwork.encode as a module's forward (what torch.export takes)."""
+class _MethodModule(nn.Module):
+    """One tensor method of a network (`method`, e.g. "encode") as a module's forward (what torch.export takes)."""
 
-    def __init__(self, model: ConvOccupancyNetwork) -> None:
+    def __init__(self, model: nn.Module, method: str) -> None:
         super().__init__()
-        self.model = model
+        self.model, self.method = model, method
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.model.encode(points)
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        return getattr(self.model, self.method)(*tensors)
 
 
 class CompiledSceneEncoder:
@@ -344,7 +344,7 @@ class CompiledSceneEncoder:
     def __init__(self, model: ConvOccupancyNetwork, points: int, weights_sha256: str, folder: pathlib.Path | None = None) -> None:
         self.model = model
         self.points = int(points)
-        self.compiled, self.path = compiled_package(_SceneEncoderModule(model).eval(), (torch.zeros(1, self.points, 3),), None,
+        self.compiled, self.path = compiled_package(_MethodModule(model, "encode").eval(), (torch.zeros(1, self.points, 3),), None,
                                                     f"occupancy_encoder_{weights_sha256[:16]}_{self.points}", folder,
                                                     SCENE_ENCODER_RUNNERS)
 
@@ -413,18 +413,6 @@ class CompiledEncoder:
         return contacts, features
 
 
-class _HeadsModule(nn.Module):
-    """GACGN.stage_two_from_indices with surface pooling as a module's forward (what torch.export takes)."""
-
-    def __init__(self, model: GACGN) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, xyz: torch.Tensor, contacts: torch.Tensor, feat: torch.Tensor, own: torch.Tensor, own_feat: torch.Tensor,
-                axis: torch.Tensor, cylinder: torch.Tensor, surface: torch.Tensor, surface_missing: torch.Tensor) -> torch.Tensor:
-        return self.model.stage_two_from_indices(xyz, contacts, feat, own, own_feat, axis, cylinder, surface, surface_missing)
-
-
 class CompiledHeads:
     """GACGN.stage_two_from_indices (the grasp heads' torch part) compiled by AOTInductor for batch 1, the config's input
     and contact counts, and any number (at least 2) of selected contacts; called as that method (GACGN.grasp_heads'
@@ -443,15 +431,15 @@ class CompiledHeads:
                    torch.zeros(1, sel, f), torch.nn.functional.normalize(torch.ones(1, sel, 3), dim=2),
                    torch.zeros(1, sel, s * k, dtype=torch.int64), torch.zeros(1, sel, s * ks, dtype=torch.int64),
                    torch.zeros(1, sel, s * ks, dtype=torch.bool))
-        self.shapes = [tuple(t.shape) for t in example]
+        self.fixed = [tuple(t.shape) for t in example[:3]]  # xyz, contacts, feat: the config's sizes
         selected = torch.export.Dim("selected", min=2, max=m)
         dynamic = ({}, {}, {}, {1: selected}, {1: selected}, {1: selected}, {1: selected}, {1: selected}, {1: selected})
-        self.compiled, self.path = compiled_package(_HeadsModule(model).eval(), example, dynamic,
+        # _MethodModule's forward takes *tensors: torch.export reads their shapes as one argument's
+        self.compiled, self.path = compiled_package(_MethodModule(model, "stage_two_from_indices").eval(), example, (dynamic,),
                                                     f"grasp_heads_{weights_sha256[:16]}", folder)
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
-        fixed = [tuple(t.shape) for t in inputs[:3]]
-        if (len(inputs) != 9 or fixed != self.shapes[:3] or inputs[3].shape[1] < 2
+        if (len(inputs) != 9 or [tuple(t.shape) for t in inputs[:3]] != self.fixed or inputs[3].shape[1] < 2
                 or any(t.device.type != "cpu" for t in inputs)):
             return self.model.stage_two_from_indices(*inputs)
         return self.compiled(*inputs)[0]
@@ -460,9 +448,12 @@ class CompiledHeads:
 T = TypeVar("T")
 
 
-def _compiled_or_eager(runtime: str, compiled: Callable[[], T], eager: Callable[[], T], what: str) -> T:
+def _compiled_or_eager(runtime: str, compiled: Callable[[], T], eager: Callable[[], T], what: str, weights_sha256: str) -> T:
     """compiled() under "compiled" (a failure a RuntimeError naming `what`) and "auto" (a failure logged, then eager());
-    eager() under "eager"; ValueError for another runtime."""
+    eager() under "eager"; ValueError for another runtime, or for a compiled one without the weights' sha256 (which keys
+    the cached package)."""
+    if runtime != "eager" and not weights_sha256:
+        raise ValueError(f"a compiled {what} needs the weights' sha256 to key its cached package")
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
     if runtime == "eager":
@@ -480,37 +471,30 @@ def make_decoder(model: ConvOccupancyNetwork, runtime: str = "auto", weights_sha
                  folder: pathlib.Path | None = None) -> Decoder:
     """The occupancy decoder of `model` under `runtime` (RUNTIMES). weights_sha256 keys the compiled package (the
     weights are compiled into it); folder: where packages are cached (default cache_dir())."""
-    if runtime != "eager" and not weights_sha256:
-        raise ValueError("a compiled occupancy decoder needs the weights' sha256 to key its cached package")
     return _compiled_or_eager(runtime, lambda: CompiledDecoder(model, weights_sha256, folder), lambda: EagerDecoder(model),
-                              "occupancy decoder")
+                              "occupancy decoder", weights_sha256)
 
 
 def make_scene_encoder(model: ConvOccupancyNetwork, points: int, runtime: str = "auto", weights_sha256: str = "",
                        folder: pathlib.Path | None = None) -> SceneEncoder:
     """The occupancy network's encoder under `runtime` (RUNTIMES), compiled for `points` input points (0: clouds of
     any size, which run eager), as make_decoder."""
-    if runtime != "eager" and not weights_sha256:
-        raise ValueError("a compiled occupancy encoder needs the weights' sha256 to key its cached package")
     if points <= 0 and runtime in RUNTIMES:
         return EagerSceneEncoder(model)
     return _compiled_or_eager(runtime, lambda: CompiledSceneEncoder(model, points, weights_sha256, folder),
-                              lambda: EagerSceneEncoder(model), "occupancy encoder")
+                              lambda: EagerSceneEncoder(model), "occupancy encoder", weights_sha256)
 
 
 def make_heads(model: GACGN, runtime: str = "auto", weights_sha256: str = "", folder: pathlib.Path | None = None) -> CompiledHeads | None:
     """The grasp heads' torch part under `runtime` (RUNTIMES), as make_decoder: a CompiledHeads, or None where it runs
     eager (GACGN.grasp_heads' own stage_two_from_indices; also for a network without surface pooling)."""
-    if runtime != "eager" and not weights_sha256:
-        raise ValueError("compiled grasp heads need the weights' sha256 to key their cached package")
     if model.surface is None and runtime in RUNTIMES:
         return None
-    return _compiled_or_eager(runtime, lambda: CompiledHeads(model, weights_sha256, folder), lambda: None, "grasp heads")
+    return _compiled_or_eager(runtime, lambda: CompiledHeads(model, weights_sha256, folder), lambda: None, "grasp heads",
+                              weights_sha256)
 
 
 def make_encoder(model: GACGN, runtime: str = "auto", weights_sha256: str = "", folder: pathlib.Path | None = None) -> Encoder:
     """The grasp network's encoder under `runtime` (RUNTIMES), as make_decoder."""
-    if runtime != "eager" and not weights_sha256:
-        raise ValueError("a compiled grasp encoder needs the weights' sha256 to key its cached package")
     return _compiled_or_eager(runtime, lambda: CompiledEncoder(model, weights_sha256, folder), lambda: EagerEncoder(model),
-                              "grasp encoder")
+                              "grasp encoder", weights_sha256)
