@@ -75,7 +75,7 @@ class EmptyScene:
 
 
 class PointCloudScene:
-    """Observed points in a KD-tree, tested against the gripper's boxes."""
+    """Observed points bucketed by voxel (gacgn.core.box_points), tested against the gripper's boxes; a KD-tree over them on first use."""
 
     def __init__(self, points_world: np.ndarray, min_points: int, score_points: int) -> None:
         self.points = np.asarray(points_world, dtype=np.float64)
