@@ -367,3 +367,56 @@ def test_the_start_check_leaves_the_target_out_of_the_learned_occupancy(table_sc
     encoded.clear()
     plan_grasps(scene, np.eye(4), PRESETS["panda"], GeometricGraspGenerator(), checker, PlanOptions(max_grasps=5, target_in_start=False))
     assert encoded == [rest], "a target left in place: the scene without it, once"
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+def _one_by_one(cands: GraspCandidates, posed, gripper, models, options: PlanOptions) -> list[int]:
+    """The walk's reference: each candidate in rank order checked alone unless near one kept before it, until
+    max_grasps are kept."""
+    kept: list[int] = []
+    for i in range(len(cands)):
+        if len(kept) >= options.max_grasps:
+            break
+        t, a = posed.T_world_tcp[[i], :3, 3], cands.approaches[[i]]
+        if kept and np.any((np.linalg.norm(posed.T_world_tcp[kept, :3, 3] - t, axis=1) < options.nms_distance)
+                           & (cands.approaches[kept] @ a[0] > np.cos(options.nms_angle))):
+            continue
+        out = first_free_insertion(posed.T_world_tcp[[i]], posed.T_world_base[[i]], posed.T_world_base_goal[[i]], cands.depths[[i]],
+                                   posed.openings[[i]], np.eye(4), gripper, models, None, options)
+        if out.free[0]:
+            kept.append(i)
+    return kept
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 160), seed=st.integers(0, 2**31 - 1), free_share=st.floats(0.0, 1.0), max_grasps=st.integers(1, 30),
+       batch=st.integers(1, 64), rounds=st.integers(1, 3))
+def test_the_walk_keeps_what_checking_one_by_one_keeps(n, seed, free_share, max_grasps, batch, rounds):
+    """Candidates crowded on a 10 cm line (many within nms_distance of each other), free where a pseudo-random
+    function of the pose's x says so: the batched walk, its rounds (candidates waiting for a near one's check) and its
+    yield-sized batches keep exactly the grasps, and the final insertions, of checking the candidates one by one; every
+    candidate is counted once."""
+    from gacgn.planning import planner
+
+    rng = np.random.default_rng(seed)
+    g = PRESETS["panda"]
+    cands, _ = _candidates(n)
+    cands.contacts[:, 0] = rng.uniform(0.0, 0.1, n)
+    phase = rng.uniform(0, 2 * np.pi)
+    blocked = _Fake(lambda T: np.sin(997.0 * T[:, 0, 3] + phase) > 2.0 * free_share - 1.0)
+    options = PlanOptions(max_grasps=max_grasps, collision_batch=batch)
+    posed = pose_grasps(cands, g, np.eye(4), options)
+    models = SceneModels(blocked, None)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(planner, "BATCH_ROUNDS", rounds)
+        sel = select_free(cands, posed, np.eye(4), g, models, options)
+    reference = _one_by_one(cands, posed, g, models, options)
+    assert sel.kept.tolist() == reference
+    if reference:
+        alone = [first_free_insertion(posed.T_world_tcp[[i]], posed.T_world_base[[i]], posed.T_world_base_goal[[i]], cands.depths[[i]],
+                                      posed.openings[[i]], np.eye(4), g, models, None, options).T_world_base[0] for i in reference]
+        np.testing.assert_array_equal(sel.T_world_base[sel.kept], np.stack(alone))
+    assert sum(sel.rejected.values()) + len(sel.kept) == n
