@@ -108,11 +108,6 @@ class NeighbourIndex:
         """Indices of the points within r of each query x (M, D), as cKDTree.query_ball_point (an object array of lists)."""
         return self._balls.query_ball_point(x, r, return_sorted=return_sorted)
 
-    def query_pairs(self, r: float) -> np.ndarray:
-        """(P, 2) int64 index pairs i < j of the points within distance r of each other (cKDTree.query_pairs, r
-        inclusive), in no particular order."""
-        return self._balls.query_pairs(r, output_type="ndarray").astype(np.int64).reshape(-1, 2)
-
 
 def kdtree(points: np.ndarray) -> NeighbourIndex:
     """A NeighbourIndex over (N, D) points (exact k-nearest and within-radius queries)."""

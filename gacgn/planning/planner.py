@@ -72,16 +72,10 @@ BATCH_ROUNDS = 2
 in the batch, and the candidates near one ranked before them wait; the last checks all that are still undecided. A
 check's fixed cost keeps the rounds few."""
 MIN_WAITING = 16
-MAX_WAITING_BATCH = 512
-"""Batches of more candidates are checked in one round: their near pairs (up to the batch's size squared on crowded
-label grasps) would cost more to resolve in Python than the checks they spare."""
 """Fewer waiting candidates than this are checked in the first round (a second round would cost more than it spares)."""
 WAIT_PAYOFF = 0.25
 """The walk keeps making candidates wait while at least this share of those that waited were spared their check (a
 near one before them was kept); below it, each batch is checked in one round."""
-MAX_BATCH = 4096
-"""Most candidates in one batch of the walk after the first: a label oracle's walk of 100,000 candidates that all
-collide would otherwise double its batches past 65,000, and a batch's near pairs and checks grow with it."""
 BATCH_YIELD_MARGIN = 1.5
 """How many more candidates than the yield so far predicts the walk checks in its next batch (next_batch_size):
 fewer and a short batch needs another; more and the checks of free grasps beyond max_grasps are wasted."""
@@ -500,34 +494,24 @@ def next_batch_size(previous: int, kept: int, walked: int, options: PlanOptions)
     """Candidates the walk checks next, after `walked` candidates gave `kept` grasps in batches the last of which
     was `previous` long: twice `previous` while none is kept yet, else what the yield so far (kept / walked) needs
     for the grasps still missing, with BATCH_YIELD_MARGIN to spare, at least options.collision_batch / 4 and at most
-    twice `previous`; never more than MAX_BATCH (or `previous`, where collision_batch asked for more). The batches
-    change the walk's cost, never its answer (select_free)."""
+    twice `previous`. The batches change the walk's cost, never its answer (select_free)."""
     if kept == 0:
-        return min(2 * previous, max(previous, MAX_BATCH))
+        return 2 * previous
     wanted = (options.max_grasps - kept) * walked / kept * BATCH_YIELD_MARGIN
-    return int(min(2 * previous, max(previous, MAX_BATCH), max(max(1, options.collision_batch // 4), np.ceil(wanted))))
+    return int(min(2 * previous, max(max(1, options.collision_batch // 4), np.ceil(wanted))))
 
 
-def _near_before(t: np.ndarray, a: np.ndarray, options: PlanOptions) -> list[list[int]]:
-    """For each of M ranked grasps (TCP positions t (M, 3) m, approaches a (M, 3)), the grasps ranked before it that
-    it duplicates (as _not_near_kept: TCPs closer than nms_distance, approaches within nms_angle), ascending. A KD-tree
-    finds the close pairs, so memory grows with the pairs, not with M squared."""
-    if len(t) < 2:
-        return [[] for _ in range(len(t))]
-    pairs = kdtree(t).query_pairs(options.nms_distance * (1 + 1e-9))  # inclusive; the strict test below decides
-    i, j = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
-    near = (np.linalg.norm(t[i] - t[j], axis=1) < options.nms_distance) & (np.einsum("kd,kd->k", a[i], a[j]) > np.cos(options.nms_angle))
-    i, j = i[near], j[near]
-    order = np.lexsort((i, j))
-    before: list[list[int]] = [[] for _ in range(len(t))]
-    for later, earlier in zip(j[order].tolist(), i[order].tolist(), strict=True):
-        before[later].append(earlier)
-    return before
+def _near_pairs(t: np.ndarray, a: np.ndarray, options: PlanOptions) -> np.ndarray:
+    """(M, M) bool, symmetric, False on the diagonal: which pairs of M grasps (TCP positions t (M, 3) m, approaches
+    a (M, 3)) duplicate each other (as _not_near_kept)."""
+    near = (np.linalg.norm(t[:, None, :] - t[None], axis=2) < options.nms_distance) & (a @ a.T > np.cos(options.nms_angle))
+    np.fill_diagonal(near, False)
+    return near
 
 
 def _resolve_batch(before: list[list[int]], checked: np.ndarray, free: np.ndarray, room: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which of a batch's B candidates (rank order, none near a grasp kept before it) the walk keeps, as far as the
-    checks so far decide it: before[i] the candidates ranked before i that are near it (_near_before), checked and
+    checks so far decide it: before[i] the candidates ranked before i that are near it (_near_pairs), checked and
     free (B,) bool, room the grasps still wanted.
 
     Returns (kept, dropped, to_check), each (B,) bool: kept and dropped are decided (a candidate is dropped as a
@@ -578,62 +562,49 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
     kept_a: list[np.ndarray] = []
     position, batch_size = 0, max(1, options.collision_batch)
     waited = saved = 0  # candidates that waited for a near one's check in the batches so far, and those it spared
-
-    def check(rows: np.ndarray) -> np.ndarray:
-        """first_free_insertion of the candidates at rows, recorded; (len(rows),) bool, free."""
-        nonlocal reach_ms
-        out = first_free_insertion(posed.T_world_tcp[rows], posed.T_world_base[rows], posed.T_world_base_goal[rows],
-                                   cands.depths[rows], posed.openings[rows], T_target, gripper, models, robot, options, deadline)
-        T_world_base[rows], T_world_base_goal[rows] = out.T_world_base, out.T_world_base_goal
-        start_score[rows], goal_score[rows] = out.start_score, out.goal_score
-        flipped[rows], q_grasp[rows], q_goal[rows] = out.flipped, out.q_grasp, out.q_goal
-        reach_ms += out.reach_ms
-        rejected["start_collision"] += out.start_collisions
-        rejected["goal_collision"] += out.goal_collisions
-        rejected["unreachable_start"] += out.unreachable_start
-        rejected["unreachable_goal"] += out.unreachable_goal
-        rejected["approach_collision"] += out.approach_collisions
-        return out.free
-
-    def keep(i: int) -> None:
-        kept.append(i)
-        kept_t.append(posed.T_world_tcp[i, :3, 3])
-        kept_a.append(cands.approaches[i])
     while position < len(cands) and len(kept) < options.max_grasps:
         batch = np.arange(position, min(position + batch_size, len(cands)))
         position = batch[-1] + 1
         idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(idx)
+        near = _near_pairs(posed.T_world_tcp[idx, :3, 3], cands.approaches[idx], options)
+        before = [np.flatnonzero(row[:i]).tolist() for i, row in enumerate(near)]
+        checked, free = np.zeros(len(idx), bool), np.zeros(len(idx), bool)
         room = options.max_grasps - len(kept)
-        if BATCH_ROUNDS <= 1 or len(idx) > MAX_WAITING_BATCH or saved < WAIT_PAYOFF * waited:  # one round, then keep in rank order
-            for i in idx[check(idx)]:
-                if len(kept) >= options.max_grasps:
-                    rejected["truncated"] += 1
-                elif _not_near_kept(posed.T_world_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
-                    keep(int(i))
-                else:
-                    rejected["duplicate"] += 1
-        else:
-            before = _near_before(posed.T_world_tcp[idx, :3, 3], cands.approaches[idx], options)
-            checked, free = np.zeros(len(idx), bool), np.zeros(len(idx), bool)
-            waiting = None
-            for round_ in itertools.count():
-                batch_kept, dropped, to_check = _resolve_batch(before, checked, free, room)
-                undecided = ~checked & ~batch_kept & ~dropped
-                if waiting is None:
-                    waiting = undecided & ~to_check
-                if round_ >= BATCH_ROUNDS - 1 or waiting.sum() < MIN_WAITING:
-                    to_check = undecided
-                if not to_check.any():
-                    break
-                checked[to_check], free[to_check] = True, check(idx[to_check])
-            for j in np.flatnonzero(batch_kept):
-                keep(int(idx[j]))
+        rounds = BATCH_ROUNDS if saved >= WAIT_PAYOFF * waited else 1
+        waiting = None
+        for round_ in itertools.count():
+            batch_kept, dropped, to_check = _resolve_batch(before, checked, free, room)
+            undecided = ~checked & ~batch_kept & ~dropped
+            if waiting is None:
+                waiting = undecided & ~to_check
+            if round_ >= rounds - 1 or waiting.sum() < MIN_WAITING:
+                to_check = undecided
+            if not to_check.any():
+                break
+            rows = idx[to_check]
+            out = first_free_insertion(posed.T_world_tcp[rows], posed.T_world_base[rows], posed.T_world_base_goal[rows],
+                                       cands.depths[rows], posed.openings[rows], T_target, gripper, models, robot, options, deadline)
+            T_world_base[rows], T_world_base_goal[rows] = out.T_world_base, out.T_world_base_goal
+            start_score[rows], goal_score[rows] = out.start_score, out.goal_score
+            flipped[rows], q_grasp[rows], q_goal[rows] = out.flipped, out.q_grasp, out.q_goal
+            reach_ms += out.reach_ms
+            rejected["start_collision"] += out.start_collisions
+            rejected["goal_collision"] += out.goal_collisions
+            rejected["unreachable_start"] += out.unreachable_start
+            rejected["unreachable_goal"] += out.unreachable_goal
+            rejected["approach_collision"] += out.approach_collisions
+            checked[to_check], free[to_check] = True, out.free
+        for j in np.flatnonzero(batch_kept):
+            kept.append(int(idx[j]))
+            kept_t.append(posed.T_world_tcp[idx[j], :3, 3])
+            kept_a.append(cands.approaches[idx[j]])
+        if rounds > 1:
             waited += int(waiting.sum())
             saved += int((waiting & ~checked).sum())
-            past_room = dropped & ~(checked & ~free) & (np.cumsum(batch_kept) >= room)
-            rejected["truncated"] += int(past_room.sum())
-            rejected["duplicate"] += int((dropped & ~(checked & ~free) & ~past_room).sum())
+        past_room = dropped & ~(checked & ~free) & (np.cumsum(batch_kept) >= room)
+        rejected["truncated"] += int(past_room.sum())
+        rejected["duplicate"] += int((dropped & ~(checked & ~free) & ~past_room).sum())
         batch_size = next_batch_size(batch_size, len(kept), int(position), options)
     rejected["truncated"] += int(len(cands) - position)
     return Selection(np.asarray(kept, dtype=np.int64), T_world_base, T_world_base_goal, start_score, goal_score, rejected,

@@ -420,20 +420,3 @@ def test_the_walk_keeps_what_checking_one_by_one_keeps(n, seed, free_share, max_
                                       posed.openings[[i]], np.eye(4), g, models, None, options).T_world_base[0] for i in reference]
         np.testing.assert_array_equal(sel.T_world_base[sel.kept], np.stack(alone))
     assert sum(sel.rejected.values()) + len(sel.kept) == n
-
-
-def test_a_walk_of_many_crowded_candidates_that_all_collide_keeps_its_batches_bounded():
-    """A label oracle's walk: 100,000 candidates on 10 cm, none free. The batches stop growing at MAX_BATCH (each
-    check call asks about at most that many poses), and every candidate is counted once."""
-    from gacgn.planning.planner import MAX_BATCH
-
-    n = 100_000
-    cands, _ = _candidates(n)
-    cands.contacts[:, 0] = np.random.default_rng(0).uniform(0.0, 0.1, n)
-    g = PRESETS["panda"]
-    sizes = []
-    blocked = _Fake(lambda T: sizes.append(len(T)) or np.ones(len(T), bool))
-    options = PlanOptions(max_grasps=20)
-    sel = select_free(cands, pose_grasps(cands, g, np.eye(4), options), np.eye(4), g, SceneModels(blocked, None), options)
-    assert len(sel.kept) == 0 and sel.rejected["start_collision"] == n
-    assert max(sizes) <= MAX_BATCH and sum(sel.rejected.values()) == n
