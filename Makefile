@@ -42,7 +42,6 @@ bench: $(STAMP)
 	$(PY) bench/bench_reach.py --out runs/bench/reach.json
 	$(PY) bench/bench_many.py --out runs/bench/many.json
 	$(PY) bench/bench_neighbours.py --out runs/bench/neighbours.json
-	$(PY) bench/bench_walk.py --out runs/bench/walk.json
 
 proto: $(STAMP)
 	$(PY) scripts/gen_proto.py

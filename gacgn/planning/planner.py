@@ -25,7 +25,6 @@ origin at the contact midpoint c + (w / 2) b; base frame as in gacgn.core.grippe
 from __future__ import annotations
 
 import functools
-import itertools
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -67,18 +66,6 @@ ENCODE_THREADS = 4
 """Threads encoding scenes beside the candidates, shared by the calls of a process (plan_many)."""
 MAX_APPROACH_STEPS = 16
 """Most poses checked along one approach (PlanOptions.approach_steps): the check's cost is this many times a pose's."""
-BATCH_ROUNDS = 2
-"""Rounds of checks per batch of the walk (select_free): the first checks the candidates near none ranked before them
-in the batch, and the candidates near one ranked before them wait; the last checks all that are still undecided. A
-check's fixed cost keeps the rounds few."""
-MIN_WAITING = 16
-"""Fewer waiting candidates than this are checked in the first round (a second round would cost more than it spares)."""
-WAIT_PAYOFF = 0.25
-"""The walk keeps making candidates wait while at least this share of those that waited were spared their check (a
-near one before them was kept); below it, each batch is checked in one round."""
-BATCH_YIELD_MARGIN = 1.5
-"""How many more candidates than the yield so far predicts the walk checks in its next batch (next_batch_size):
-fewer and a short batch needs another; more and the checks of free grasps beyond max_grasps are wasted."""
 
 
 @dataclass(frozen=True)
@@ -184,9 +171,9 @@ class PlanOptions:
     nms_angle: float = float(np.deg2rad(30.0))
     """Radians, see nms_distance."""
     collision_batch: int = 64
-    """Candidates collision-checked in the first batch; each further batch is sized from the yield so far, at most
-    twice the one before (next_batch_size: the walk stops once max_grasps are found; where most candidates collide,
-    few large batches cost less than many small ones, and the grasps returned are the same)."""
+    """Candidates collision-checked in the first batch; each further batch is twice the one before
+    (the walk stops once max_grasps are found; where most candidates collide, few large batches cost
+    less than many small ones, and the grasps returned are the same)."""
     resting_clearance: float = 0.01
     """Target points within this (m) of other points at the start count as resting contacts and are
     left out of the check of the moved target at the goal."""
@@ -490,63 +477,12 @@ def first_free_insertion(
                      flipped, q_grasp, q_goal, count(3), count(4), reach_ms, count(5))
 
 
-def next_batch_size(previous: int, kept: int, walked: int, options: PlanOptions) -> int:
-    """Candidates the walk checks next, after `walked` candidates gave `kept` grasps in batches the last of which
-    was `previous` long: twice `previous` while none is kept yet, else what the yield so far (kept / walked) needs
-    for the grasps still missing, with BATCH_YIELD_MARGIN to spare, at least options.collision_batch / 4 and at most
-    twice `previous`. The batches change the walk's cost, never its answer (select_free)."""
-    if kept == 0:
-        return 2 * previous
-    wanted = (options.max_grasps - kept) * walked / kept * BATCH_YIELD_MARGIN
-    return int(min(2 * previous, max(max(1, options.collision_batch // 4), np.ceil(wanted))))
-
-
-def _near_pairs(t: np.ndarray, a: np.ndarray, options: PlanOptions) -> np.ndarray:
-    """(M, M) bool, symmetric, False on the diagonal: which pairs of M grasps (TCP positions t (M, 3) m, approaches
-    a (M, 3)) duplicate each other (as _not_near_kept)."""
-    near = (np.linalg.norm(t[:, None, :] - t[None], axis=2) < options.nms_distance) & (a @ a.T > np.cos(options.nms_angle))
-    np.fill_diagonal(near, False)
-    return near
-
-
-def _resolve_batch(before: list[list[int]], checked: np.ndarray, free: np.ndarray, room: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which of a batch's B candidates (rank order, none near a grasp kept before it) the walk keeps, as far as the
-    checks so far decide it: before[i] the candidates ranked before i that are near it (_near_pairs), checked and
-    free (B,) bool, room the grasps still wanted.
-
-    Returns (kept, dropped, to_check), each (B,) bool: kept and dropped are decided (a candidate is dropped as a
-    duplicate of a kept one before it, as past the room, or as not free), the rest undecided; to_check are the
-    undecided unchecked ones that no undecided candidate before them could make duplicates. The first undecided
-    candidate is always kept (checked and free) or in to_check, so repeated checks of to_check decide the batch:
-    the outcome is the one-by-one walk's (each free candidate kept unless near one kept before it, until room)."""
-    state = [0] * len(before)  # 0 undecided, 1 kept, 2 dropped
-    to_check = np.zeros(len(before), bool)
-    n_kept = n_undecided = 0
-    is_checked, is_free = checked.tolist(), free.tolist()
-    for i, near in enumerate(before):
-        if n_kept >= room or (is_checked[i] and not is_free[i]) or any(state[j] == 1 for j in near):
-            state[i] = 2
-            continue
-        waits = any(state[j] == 0 for j in near)
-        if is_checked[i] and not waits and n_kept + n_undecided < room:
-            state[i] = 1
-            n_kept += 1
-            continue
-        to_check[i] = not is_checked[i] and not waits
-        n_undecided += 1
-    states = np.asarray(state, dtype=np.int8)
-    return states == 1, states == 2, to_check
-
-
 def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels,
                 options: PlanOptions, robot: Robot | None = None, deadline: Deadline = NO_DEADLINE) -> Selection:
-    """Walk the ranked candidates in batches (collision_batch, then next_batch_size), dropping near-duplicates of
-    those kept and checking the rest (first_free_insertion: reach, then collisions), until max_grasps are kept or
-    the candidates run out. Only kept grasps (reachable and free) suppress their neighbours, so a grasp the arm
-    cannot execute never hides one it can. Within a batch, a candidate near one ranked before it waits for that
-    one's check (_resolve_batch, BATCH_ROUNDS): when the one before is kept, the later one is its duplicate and needs
-    no check. The grasps are those of checking the candidates one by one, whatever the batches and rounds; only the
-    rejection counts differ (a candidate never checked counts as a duplicate or as truncated)."""
+    """Walk the ranked candidates in batches (collision_batch, doubling), dropping near-duplicates of those kept and
+    checking the rest (first_free_insertion: reach, then collisions), until max_grasps are kept or the candidates
+    run out. Only kept grasps (reachable and free) suppress their neighbours, so a grasp the arm cannot execute
+    never hides one it can."""
     K = len(cands)
     J = robot.arm.dof if robot is not None else 0
     T_world_base, T_world_base_goal = posed.T_world_base.copy(), posed.T_world_base_goal.copy()  # final insertions
@@ -561,51 +497,31 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
     kept_t: list[np.ndarray] = []
     kept_a: list[np.ndarray] = []
     position, batch_size = 0, max(1, options.collision_batch)
-    waited = saved = 0  # candidates that waited for a near one's check in the batches so far, and those it spared
     while position < len(cands) and len(kept) < options.max_grasps:
         batch = np.arange(position, min(position + batch_size, len(cands)))
-        position = batch[-1] + 1
+        position, batch_size = batch[-1] + 1, 2 * batch_size
         idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
         rejected["duplicate"] += len(batch) - len(idx)
-        near = _near_pairs(posed.T_world_tcp[idx, :3, 3], cands.approaches[idx], options)
-        before = [np.flatnonzero(row[:i]).tolist() for i, row in enumerate(near)]
-        checked, free = np.zeros(len(idx), bool), np.zeros(len(idx), bool)
-        room = options.max_grasps - len(kept)
-        rounds = BATCH_ROUNDS if saved >= WAIT_PAYOFF * waited else 1
-        waiting = None
-        for round_ in itertools.count():
-            batch_kept, dropped, to_check = _resolve_batch(before, checked, free, room)
-            undecided = ~checked & ~batch_kept & ~dropped
-            if waiting is None:
-                waiting = undecided & ~to_check
-            if round_ >= rounds - 1 or waiting.sum() < MIN_WAITING:
-                to_check = undecided
-            if not to_check.any():
-                break
-            rows = idx[to_check]
-            out = first_free_insertion(posed.T_world_tcp[rows], posed.T_world_base[rows], posed.T_world_base_goal[rows],
-                                       cands.depths[rows], posed.openings[rows], T_target, gripper, models, robot, options, deadline)
-            T_world_base[rows], T_world_base_goal[rows] = out.T_world_base, out.T_world_base_goal
-            start_score[rows], goal_score[rows] = out.start_score, out.goal_score
-            flipped[rows], q_grasp[rows], q_goal[rows] = out.flipped, out.q_grasp, out.q_goal
-            reach_ms += out.reach_ms
-            rejected["start_collision"] += out.start_collisions
-            rejected["goal_collision"] += out.goal_collisions
-            rejected["unreachable_start"] += out.unreachable_start
-            rejected["unreachable_goal"] += out.unreachable_goal
-            rejected["approach_collision"] += out.approach_collisions
-            checked[to_check], free[to_check] = True, out.free
-        for j in np.flatnonzero(batch_kept):
-            kept.append(int(idx[j]))
-            kept_t.append(posed.T_world_tcp[idx[j], :3, 3])
-            kept_a.append(cands.approaches[idx[j]])
-        if rounds > 1:
-            waited += int(waiting.sum())
-            saved += int((waiting & ~checked).sum())
-        past_room = dropped & ~(checked & ~free) & (np.cumsum(batch_kept) >= room)
-        rejected["truncated"] += int(past_room.sum())
-        rejected["duplicate"] += int((dropped & ~(checked & ~free) & ~past_room).sum())
-        batch_size = next_batch_size(batch_size, len(kept), int(position), options)
+        checked = first_free_insertion(posed.T_world_tcp[idx], posed.T_world_base[idx], posed.T_world_base_goal[idx],
+                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot, options, deadline)
+        T_world_base[idx], T_world_base_goal[idx] = checked.T_world_base, checked.T_world_base_goal
+        start_score[idx], goal_score[idx] = checked.start_score, checked.goal_score
+        flipped[idx], q_grasp[idx], q_goal[idx] = checked.flipped, checked.q_grasp, checked.q_goal
+        reach_ms += checked.reach_ms
+        rejected["start_collision"] += checked.start_collisions
+        rejected["goal_collision"] += checked.goal_collisions
+        rejected["unreachable_start"] += checked.unreachable_start
+        rejected["unreachable_goal"] += checked.unreachable_goal
+        rejected["approach_collision"] += checked.approach_collisions
+        for i in idx[checked.free]:
+            if len(kept) >= options.max_grasps:
+                rejected["truncated"] += 1
+            elif _not_near_kept(posed.T_world_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
+                kept.append(int(i))
+                kept_t.append(posed.T_world_tcp[i, :3, 3])
+                kept_a.append(cands.approaches[i])
+            else:
+                rejected["duplicate"] += 1
     rejected["truncated"] += int(len(cands) - position)
     return Selection(np.asarray(kept, dtype=np.int64), T_world_base, T_world_base_goal, start_score, goal_score, rejected,
                      flipped, q_grasp, q_goal, reach_ms)
