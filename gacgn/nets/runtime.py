@@ -452,10 +452,10 @@ def _compiled_or_eager(runtime: str, compiled: Callable[[], T], eager: Callable[
     """compiled() under "compiled" (a failure a RuntimeError naming `what`) and "auto" (a failure logged, then eager());
     eager() under "eager"; ValueError for another runtime, or for a compiled one without the weights' sha256 (which keys
     the cached package)."""
-    if runtime != "eager" and not weights_sha256:
-        raise ValueError(f"a compiled {what} needs the weights' sha256 to key its cached package")
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    if runtime != "eager" and not weights_sha256:
+        raise ValueError(f"a compiled {what} needs the weights' sha256 to key its cached package")
     if runtime == "eager":
         return eager()
     try:
