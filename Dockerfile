@@ -34,6 +34,11 @@ ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
     && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))" \
     && /opt/venv/bin/python -c "import numpy as np; from gacgn.core.box_points import VoxelBuckets, count_in_boxes; from gacgn.core.pointcloud import DepthBuffer; p = np.random.default_rng(0).random((500, 3)); print('kernels', count_in_boxes(VoxelBuckets.create(p), np.eye(4)[None], np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]]), np.zeros((1, 1))), DepthBuffer(p, np.array([0.5, 0.5, -1.0]), np.eye(3)).is_free(p).sum())"
+# The networks compiled ahead of time by AOTInductor (`gacgn-compile`, about 80 s on 2 cores), for any x86-64 CPU
+# with AVX2 (x86-64-v3): the final stage has no compiler and loads these packages at each start, without writing to
+# their folder. Elsewhere (another architecture) the folder stays empty and the networks run eager.
+RUN mkdir -p /opt/gacgn-packages \
+    && if [ "$(uname -m)" = x86_64 ]; then /opt/venv/bin/gacgn-compile --out /opt/gacgn-packages; fi
 
 FROM ${PYTHON_IMAGE}
 LABEL org.opencontainers.image.title="gacgn-server" \
@@ -41,15 +46,18 @@ LABEL org.opencontainers.image.title="gacgn-server" \
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin gacgn
 COPY --from=build /opt/venv /opt/venv
 COPY --from=build --chown=10001:10001 /opt/numba-cache /opt/numba-cache
+COPY --from=build /opt/gacgn-packages /opt/gacgn-packages
 # Configuration: any GACGN_* variable of `gacgn-server --help` (GACGN_BACKEND, GACGN_COLLISION_CHECKER,
 # GACGN_WORKERS, GACGN_PROCESSES, GACGN_THREADS, GACGN_MAX_POINTS, GACGN_LOG_LEVEL, ...): GACGN_PROCESSES=2 (the
 # default) holds the models twice (about 1.6 GB), GACGN_PROCESSES=1 once; GACGN_THREADS caps torch's threads.
-# This stage has no C++ compiler, so the networks run eager (GACGN_RUNTIME=auto would try to compile them at
-# every start and fall back).
+# The networks run from the packages compiled above (GACGN_RUNTIME=auto); on a CPU without AVX2, or with weights of
+# your own (GACGN_WEIGHTS), there is no package for them and no compiler here, so they run eager, saying why in the log
+# (GACGN_RUNTIME=eager skips the packages).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/opt/numba-cache \
-    GACGN_RUNTIME=eager \
+    GACGN_CACHE_DIR=/opt/gacgn-packages \
+    GACGN_RUNTIME=auto \
     GACGN_HOST=0.0.0.0 \
     GACGN_PORT=50051 \
     OMP_NUM_THREADS=2

@@ -21,10 +21,12 @@ per-operator overhead rather than arithmetic; a compiler fuses them into few loo
 
 `compiled_package` exports a module with torch.export and compiles it with AOTInductor into a package cached
 under cache_dir(), keyed by the weights' sha256, the torch version and the CPU's vector instructions; a later
-start loads it in milliseconds. A package runs through its C interface (`ReleasedPackage`), with the interpreter
+start loads it in milliseconds. Packages compiled within `portable_packages()` are built for PORTABLE_TARGET instead
+of this CPU (`gacgn-compile`: the container image's build stage compiles them, and any x86-64 CPU with AVX2 loads
+them); a folder's package for this CPU is preferred to its portable one. A package runs through its C interface (`ReleasedPackage`), with the interpreter
 lock released for the call, so that the planner's threads (the scene encodings beside the network, a call's lanes)
-go on while it runs. Compiling needs a C++ compiler (the container image has none); `auto` compiles
-where it can and otherwise runs eager, saying why. Outputs agree with eager within 1e-5 (tests/nets/test_runtime.py);
+go on while it runs. Compiling needs a C++ compiler (the container image has none: it ships portable packages);
+`auto` compiles where it can and otherwise runs eager, saying why. Outputs agree with eager within 1e-5 (tests/nets/test_runtime.py);
 `python bench/bench_runtime.py` times eager, compiled and (the decoder) ONNX Runtime side by side.
 
 Shapes: plane table (3 R R, C) float32 of one scene (B = 1); queries (Q, 3) float32 in the occupancy network's
@@ -34,14 +36,16 @@ metres; Grouping indices int64; contacts (1, M, 3) and features (1, M, F).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import os
 import pathlib
+import platform
 import tempfile
 import weakref
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Protocol, TypeVar
 
 import numpy as np
@@ -165,21 +169,79 @@ def cache_dir() -> pathlib.Path:
 
 def compiled_package(module: nn.Module, example: tuple, dynamic_shapes: tuple | None, stem: str,
                      folder: pathlib.Path | None = None, runners: int = 1) -> tuple[Callable, pathlib.Path]:
-    """(the loaded package, its path) of `module` exported on `example` and compiled by AOTInductor for this CPU,
-    compiled only when folder (default cache_dir()) has no package of this stem, torch version and CPU capability.
+    """(the loaded package, its path) of `module` exported on `example` and compiled by AOTInductor for this CPU
+    (within portable_packages(): for PORTABLE_TARGET), compiled only when folder (default cache_dir()) has no package
+    of this stem and torch version that this CPU runs (package_path: its own, else a portable one).
     stem: what the package is and the weights it holds (their sha256). Raises whatever the export or the compiler
     raises (no C++ compiler, say); a failed compile leaves nothing in folder. Processes starting together (the
     server's workers) take the folder's COMPILE_LOCK to compile: one compiles, the others wait and load what it wrote.
     runners: how many threads the loaded package serves at once (more wait for a free one); it runs as a
     ReleasedPackage."""
     folder = pathlib.Path(folder) if folder is not None else cache_dir()
-    path = folder / f"{stem}_torch{torch.__version__}_{torch.backends.cpu.get_cpu_capability()}.pt2"
+    path = package_path(folder, stem, portable=_portable_build)
     if not path.exists():
         folder.mkdir(parents=True, exist_ok=True)
         with FileLock(str(folder / COMPILE_LOCK)):
             if not path.exists():
-                _compile(module, example, dynamic_shapes, path)
+                with _compile_target(_portable_build):
+                    _compile(module, example, dynamic_shapes, path)
     return ReleasedPackage(path, runners), path
+
+
+PORTABLE_TARGET = "x86-64-v3"
+"""The CPU level portable packages are compiled for (gcc's -march): x86-64 with AVX2, FMA, BMI1/2, F16C, MOVBE and
+LZCNT, which Intel's CPUs have had since 2013 (Haswell) and AMD's since 2015; their vectors are AVX2's 256 bits."""
+PORTABLE_FLAGS = ("avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm")
+"""The /proc/cpuinfo flags of PORTABLE_TARGET's instructions (abm: LZCNT)."""
+_portable_build = False
+
+
+@contextlib.contextmanager
+def portable_packages() -> Iterator[None]:
+    """Within it, compiled_package builds a missing package for PORTABLE_TARGET (and names it so) instead of for this
+    CPU, so that a folder compiled once (an image's build stage, `gacgn-compile`) serves any CPU that runs_portable().
+    ValueError on a CPU that is not x86-64. Not for threads that compile at the same time (a process-wide switch)."""
+    global _portable_build
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        raise ValueError(f"portable packages are built for {PORTABLE_TARGET} CPUs; this one is {platform.machine()}")
+    previous, _portable_build = _portable_build, True
+    try:
+        yield
+    finally:
+        _portable_build = previous
+
+
+def runs_portable(cpuinfo: pathlib.Path = pathlib.Path("/proc/cpuinfo")) -> bool:
+    """Whether this CPU runs PORTABLE_TARGET's code: x86-64 whose cpuinfo (Linux) lists every PORTABLE_FLAGS flag."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    try:
+        flags_line = next(line for line in cpuinfo.read_text().splitlines() if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return False
+    return set(PORTABLE_FLAGS) <= set(flags_line.split(":", 1)[-1].split())
+
+
+def package_path(folder: pathlib.Path, stem: str, portable: bool = False) -> pathlib.Path:
+    """The package file of `stem` in `folder` for this torch version: compiled for this CPU (its vector capability in
+    the name), or with portable for PORTABLE_TARGET. Without portable, a folder holding no package for this CPU but a
+    portable one that this CPU runs (runs_portable) gives the portable one."""
+    base = f"{stem}_torch{torch.__version__}"
+    target = folder / f"{base}_{PORTABLE_TARGET}.pt2"
+    if portable:
+        return target
+    native = folder / f"{base}_{torch.backends.cpu.get_cpu_capability()}.pt2"
+    return target if not native.exists() and target.exists() and runs_portable() else native
+
+
+@contextlib.contextmanager
+def _compile_target(portable: bool) -> Iterator[None]:
+    """Inductor's C++ settings for a portable package (PORTABLE_TARGET's -march, 256-bit vectors); none otherwise."""
+    if not portable:
+        yield
+        return
+    with torch._inductor.config.patch({"cpp.march": PORTABLE_TARGET, "cpp.simdlen": 256}):
+        yield
 
 
 class ReleasedPackage:

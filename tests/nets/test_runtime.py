@@ -215,3 +215,72 @@ def test_the_compiled_grasp_heads_are_the_eager_heads(grasp_input):
             assert set(got) == set(expected)
             for key in expected:
                 np.testing.assert_allclose(got[key].numpy(), expected[key].numpy(), atol=1e-4, err_msg=key)
+
+
+def test_a_folders_package_for_this_cpu_comes_before_its_portable_one(tmp_path, monkeypatch):
+    """package_path: this CPU's package where the folder has it, else a portable one where this CPU runs it, else the
+    name of this CPU's package (to compile); within portable_packages() always the portable name."""
+    import gacgn.nets.runtime as runtime
+
+    stem = "net_0123"
+    base = f"{stem}_torch{torch.__version__}"
+    native = tmp_path / f"{base}_{torch.backends.cpu.get_cpu_capability()}.pt2"
+    portable = tmp_path / f"{base}_{runtime.PORTABLE_TARGET}.pt2"
+    monkeypatch.setattr(runtime, "runs_portable", lambda: True)
+    assert runtime.package_path(tmp_path, stem) == native  # nothing there: compile for this CPU
+    assert runtime.package_path(tmp_path, stem, portable=True) == portable
+    portable.touch()
+    assert runtime.package_path(tmp_path, stem) == portable
+    monkeypatch.setattr(runtime, "runs_portable", lambda: False)  # a CPU without the portable target's instructions
+    assert runtime.package_path(tmp_path, stem) == native
+    monkeypatch.setattr(runtime, "runs_portable", lambda: True)
+    native.touch()
+    assert runtime.package_path(tmp_path, stem) == native
+
+
+def test_a_cpu_runs_portable_packages_when_its_flags_have_every_instruction_they_use(tmp_path, monkeypatch):
+    import gacgn.nets.runtime as runtime
+
+    monkeypatch.setattr(runtime.platform, "machine", lambda: "x86_64")
+    full, short = tmp_path / "full", tmp_path / "short"
+    full.write_text("processor\t: 0\nflags\t\t: fpu sse2 " + " ".join(runtime.PORTABLE_FLAGS) + " sha_ni\n")
+    short.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx fma\n")  # an AVX CPU without AVX2
+    assert runtime.runs_portable(full) and not runtime.runs_portable(short)
+    assert not runtime.runs_portable(tmp_path / "missing")
+    monkeypatch.setattr(runtime.platform, "machine", lambda: "aarch64")
+    assert not runtime.runs_portable(full)
+    with pytest.raises(ValueError, match="aarch64"):
+        with runtime.portable_packages():
+            pass
+
+
+@pytest.mark.skipif(not __import__("gacgn.nets.runtime", fromlist=["runs_portable"]).runs_portable(),
+                    reason="this CPU does not run the portable target's code")
+def test_a_portable_package_is_compiled_for_the_portable_target_and_then_loaded_without_a_compiler(tmp_path, monkeypatch):
+    """Within portable_packages() the compiler is asked for PORTABLE_TARGET and 256-bit vectors; afterwards a process
+    without a compiler loads that package (the image's case) and it answers as the module does."""
+    import gacgn.nets.runtime as runtime
+
+    module = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2)).eval()
+    x = torch.randn(5, 3)
+    asked = []
+    compile_ = torch._inductor.aoti_compile_and_package
+
+    def spy(*args, **kwargs):
+        asked.append((torch._inductor.config.cpp.march, torch._inductor.config.cpp.simdlen))
+        return compile_(*args, **kwargs)
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", spy)
+    with runtime.portable_packages():
+        _, path = runtime.compiled_package(module, (x,), None, "tiny_net", tmp_path)
+    assert asked == [(runtime.PORTABLE_TARGET, 256)] and path.name.endswith(f"_{runtime.PORTABLE_TARGET}.pt2")
+    assert torch._inductor.config.cpp.march != runtime.PORTABLE_TARGET  # the settings end with the block
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", refuse)
+    loaded, again = runtime.compiled_package(module, (x,), None, "tiny_net", tmp_path)
+    assert again == path
+    with torch.inference_mode():
+        np.testing.assert_allclose(loaded(x)[0].numpy(), module(x).numpy(), atol=1e-6)
