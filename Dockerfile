@@ -34,7 +34,7 @@ ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN /opt/venv/bin/pip install --quiet --constraint requirements.txt ./client . \
     && /opt/venv/bin/python -c "import gacgn.planning.backends as b; r = b.default_registry(runtime='eager'); print('backends', sorted(r.backends), 'checkers', sorted(r.checkers))" \
     && /opt/venv/bin/python -c "import numpy as np; from gacgn.core.box_points import VoxelBuckets, count_in_boxes; from gacgn.core.pointcloud import DepthBuffer; p = np.random.default_rng(0).random((500, 3)); print('kernels', count_in_boxes(VoxelBuckets.create(p), np.eye(4)[None], np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]]), np.zeros((1, 1))), DepthBuffer(p, np.array([0.5, 0.5, -1.0]), np.eye(3)).is_free(p).sum())"
-# The networks compiled ahead of time by AOTInductor (`gacgn-compile`, about 80 s on 2 cores), for any x86-64 CPU
+# The networks compiled ahead of time by AOTInductor (`gacgn-compile`, about 90 s on 2 cores), for any x86-64 CPU
 # with AVX2 (x86-64-v3): the final stage has no compiler and loads these packages at each start, without writing to
 # their folder. Elsewhere (another architecture) the folder stays empty and the networks run eager.
 RUN mkdir -p /opt/gacgn-packages \
