@@ -43,15 +43,33 @@ the gripper's max_width (1.0: fully open)."""
 THRESHOLDS = (0.45, 0.6, 0.75, 0.9)
 
 
-def _below(T_world_base: np.ndarray, openings: np.ndarray, gripper, z: float) -> np.ndarray:
-    """(K,) bool: some corner of the gripper's boxes at base poses T_world_base (K, 4, 4), fingers at openings (K,) m,
-    lies below height z (m, world): the hand is inside the table, infeasible whatever the checker says."""
-    low = np.zeros(len(T_world_base), dtype=bool)
-    for k, (T, o) in enumerate(zip(T_world_base, openings, strict=True)):
-        corners = np.array([[x, y, w] for lo, hi in gripper.boxes(float(o)) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                            for w in (lo[2], hi[2])])
-        low[k] = (corners @ T[:3, :3].T + T[:3, 3])[:, 2].min() < z
-    return low
+def hand_below(T_world_base: np.ndarray, openings: np.ndarray, gripper, z: float) -> np.ndarray:
+    """(K,) bool: some corner of the gripper's boxes at base poses T_world_base (K, 4, 4) world frame, fingers at
+    openings (K,) m, lies below height z (m, world): the hand is inside the table, infeasible whatever else."""
+    from gacgn.planning.collision import BOX_SIDES
+
+    boxes = gripper.boxes(gripper.max_width)
+    corners = np.array([[x, y, w] for lo, hi in boxes for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for w in (lo[2], hi[2])])
+    sides = np.repeat(np.asarray(BOX_SIDES, dtype=np.float64), 8)  # the finger boxes move along x with the opening
+    shift = 0.5 * (np.asarray(openings, dtype=np.float64) - gripper.max_width)  # (K,)
+    T = np.asarray(T_world_base, dtype=np.float64).reshape(-1, 4, 4)
+    heights = corners @ T[:, 2, :3].transpose() + T[:, 2, 3][None, :]  # (C, K) world z of each corner at max_width
+    heights += (sides[:, None] * shift[None, :]) * T[:, 2, 0][None, :]
+    return heights.min(axis=0) < z
+
+
+def trial_target(worker, index: int, gripper_name: str):
+    """Trial `index`'s scene for `gripper_name` as the benchmark sets it up (gacgn_sim_eval.runner.Worker.setup) and its
+    target: (the trial, the GripperSpec, the target's PyBullet body, its labels), or None when the scene failed (as
+    in the benchmark, the index is then replaced)."""
+    from gacgn.core.grippers import PRESETS
+    from gacgn_sim_eval.methods import object_labels
+
+    trial, _ = worker.setup(index, gripper_name)
+    if trial is None:
+        return None
+    labels = object_labels(trial.models[trial.target], worker.cache / "labels")
+    return trial, PRESETS[gripper_name], trial.world.objects[trial.target], labels
 
 
 def _trial_rows(worker, index: int, gripper_name: str, samples: int, checker, margins: tuple[float, ...]) -> dict | None:
@@ -59,18 +77,15 @@ def _trial_rows(worker, index: int, gripper_name: str, samples: int, checker, ma
     the scene failed (as in the benchmark, the index is then replaced)."""
     import pybullet as p
 
-    from gacgn.core.grippers import PRESETS
     from gacgn.planning.collision import PointCloudScene
     from gacgn.planning.planner import PlanOptions, Scene, _encode_goal
-    from gacgn_sim_eval.methods import label_candidates, object_labels
+    from gacgn_sim_eval.methods import label_candidates
 
-    trial, _ = worker.setup(index, gripper_name)
-    if trial is None:
+    target = trial_target(worker, index, gripper_name)
+    if target is None:
         return None
-    gripper = PRESETS[gripper_name]
+    trial, gripper, body, labels = target
     world, obs = trial.world, trial.observation
-    body = world.objects[trial.target]
-    labels = object_labels(trial.models[trial.target], worker.cache / "labels")
     cam = obs.T_world_camera[:3, 3]
     scene = Scene.create(obs.points_world, obs.mask, cam)
     start_all = checker.encode(obs.points_world, cam)
@@ -84,7 +99,7 @@ def _trial_rows(worker, index: int, gripper_name: str, samples: int, checker, ma
     variants = {m: np.minimum(gripper.max_width, widths + 2.0 * m) for m in margins}
     low = np.zeros(len(T_base), dtype=bool)
     for openings in variants.values():
-        low |= _below(T_base, openings, gripper, table_top + 0.002)
+        low |= hand_below(T_base, openings, gripper, table_top + 0.002)
     out["label_grasps"], out["below_table"] = len(T_base), int(low.sum())
     keep = np.flatnonzero(~low)
     if len(keep) > samples:

@@ -1,0 +1,231 @@
+"""How many of the benchmark's trials have a feasible grasp at all: a ceiling on its coverage, from label grasps.
+
+The benchmark counts a trial covered when a method's top grasps include one that is free at the start and after
+T_target by ground truth (`gacgn-sim-eval run`'s "trials with a feasible grasp"). This asks whether such a grasp
+exists for any method. On the benchmark's trials (the same scene indices, seed, cameras and T_target) it takes the
+label grasps of the target's true mesh that the gripper's width and finger depth allow (the oracle's candidates),
+leaves out those whose hand reaches into the table at every opening and insertion tried, samples up to --samples of
+the rest per trial, and checks them with ground truth (PyBullet's exact query of the generated hand, the benchmark's
+`start_feasible` and `goal_feasible`) at each insertion of INSERTIONS and each opening of OPENINGS, in a random order,
+stopping at the first feasible one. A trial with none has no feasible grasp in the sampled label set: the share of
+trials with one is a ceiling on what the checker and the ranking can cover, and its interval says how firm it is.
+
+With the records of a benchmark run (--records, its trials.jsonl; the same trial indices), each method's coverage
+is set beside the ceiling, and trials a method covered although the sampled labels have no feasible grasp are
+counted: where there are any, the label set does not bound what a planner finds there.
+
+    python bench/coverage_ceiling.py --trials 60 --samples 3000 --records docs/reports/sim_eval/trials.jsonl --out runs/coverage_ceiling
+
+Writes trials_<gripper>.jsonl (one record per trial, resumable: a rerun continues where a killed one stopped),
+ceiling.json (every figure, the commit and the inputs) and report.md, and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from audit_checker import hand_below, trial_target  # noqa: E402 - the benchmark's trials and table test, shared
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+INSERTIONS = (0.75, 0.9, 0.5)
+"""Where the contacts sit along the fingers (gacgn.core.grippers.base_poses' fraction): the planner's two
+(CONTACT_FRACTIONS), then a shallower grasp that it does not try, which keeps the hand higher above the table."""
+OPENINGS = ("planner", "fully open")
+"""The planner's opening (the label's width plus 5 mm per finger, capped at the gripper's max_width), then fully open."""
+
+
+def trial_record(worker, index: int, gripper_name: str, samples: int) -> dict | None:
+    """Trial `index`'s search for a feasible label grasp; None when its scene failed (the benchmark replaces it)."""
+    import pybullet as p
+
+    from gacgn.core.grippers import base_poses
+    from gacgn.planning.planner import grasp_frames
+    from gacgn_sim_eval.methods import label_grasps
+
+    target = trial_target(worker, index, gripper_name)
+    if target is None:
+        return None
+    trial, gripper, body, labels = target
+    world, obs = trial.world, trial.observation
+    c = label_grasps(labels, obs.T_world_object)
+    c = c.subset((c.widths <= gripper.max_width - 0.005) & (c.widths >= gripper.min_width) & (c.depths <= gripper.finger_depth))
+    T_tcp = grasp_frames(c)
+    openings = {"planner": np.minimum(gripper.max_width, c.widths + 0.01), "fully open": np.full(len(c), gripper.max_width)}
+    poses = {f: base_poses(T_tcp, gripper, c.depths, f) for f in INSERTIONS}
+    table_top = p.getAABB(world.sim.table, physicsClientId=world.client)[1][2]
+    above = {(f, o): ~hand_below(poses[f], openings[o], gripper, table_top + 0.002) for f in INSERTIONS for o in OPENINGS}
+    candidates = np.flatnonzero(np.any(list(above.values()), axis=0)) if len(c) else np.zeros(0, dtype=np.int64)
+    rng = np.random.default_rng([index, 11])
+    order = rng.permutation(candidates)[:samples]
+    record = {"trial": index, "target": trial.models[trial.target].spec.object_id, "label_grasps": len(c),
+              "above_table": int(len(candidates)), "sampled": int(len(order)), "checks": 0, "feasible": False, "found": None}
+    t0 = time.perf_counter()
+    for i in order:
+        for f in INSERTIONS:
+            for o in OPENINGS:
+                if not above[(f, o)][i]:
+                    continue
+                record["checks"] += 1
+                result = world.checker.check(poses[f][i], float(openings[o][i]), world.obstacles, body, obs.T_target)
+                if result.start and result.goal:
+                    record["feasible"] = True
+                    record["found"] = {"label": int(i), "insertion": f, "opening": o, "width": float(c.widths[i])}
+                    break
+            if record["feasible"]:
+                break
+        if record["feasible"]:
+            break
+    record["check_s"] = round(time.perf_counter() - t0, 2)
+    return record
+
+
+def run_gripper(gripper_name: str, trials: int, samples: int, split: str, out: pathlib.Path) -> str:
+    """Records for the first `trials` valid trials of `gripper_name` in out/trials_<gripper>.jsonl (those there are kept)."""
+    from gacgn.core.files import append_jsonl, end_torn_line, read_jsonl
+    from gacgn.data.objects import library
+    from gacgn_sim_eval.runner import BenchmarkConfig, Worker, git_state
+
+    commit, dirty = git_state(ROOT)
+    path = out / f"trials_{gripper_name}.jsonl"
+    end_torn_line(path)  # a killed run's half-written last record is skipped by read_jsonl, then redone
+    done = read_jsonl(path)
+    have = {t["trial"] for t in done}
+    valid = sum(1 for t in done if t["status"] == "ok")
+    specs = [s for s in library() if s.split == split]  # as test_objects() orders the test split
+    worker = Worker("", BenchmarkConfig(), out / "cache", specs=specs)
+    index, t0 = 0, time.perf_counter()
+    try:
+        while valid < trials and index < 3 * trials:
+            if index not in have:
+                row = trial_record(worker, index, gripper_name, samples)
+                record = {"gripper": gripper_name, "trial": index, "status": "ok" if row else "scene_failed", "commit": commit,
+                          "dirty": dirty, "samples": samples, **(row or {})}
+                append_jsonl(path, [record])
+                valid += row is not None
+                state = "scene failed" if row is None else ("feasible" if row["feasible"] else "none feasible")
+                print(f"{gripper_name} trial {index}: {state} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            index += 1
+    finally:
+        worker.close()
+    return gripper_name
+
+
+def covered_by_method(records_path: pathlib.Path, gripper_name: str) -> dict[str, dict[int, tuple[str, bool]]]:
+    """From a benchmark run's trials.jsonl: per method, trial index -> (target id, whether a proposed grasp was free at the
+    start and the goal by ground truth), for `gripper_name`'s valid trials."""
+    out: dict[str, dict[int, tuple[str, bool]]] = {}
+    for line in records_path.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("gripper") != gripper_name or r.get("status") != "ok":
+            continue
+        feasible = any(g.get("start_feasible") and g.get("goal_feasible") for g in r.get("grasps", []))
+        out.setdefault(r["method"], {})[r["trial"]] = (r["target"], feasible)
+    return out
+
+
+def summarise(trials: list[dict], methods: dict[str, dict[int, tuple[str, bool]]]) -> dict:
+    """The ceiling (trials with a feasible sampled label grasp, Wilson 95 %) and, per method of a benchmark run, its
+    coverage on the same trials and the trials it covered where the sampled labels have no feasible grasp."""
+    from gacgn_sim_eval.metrics import wilson
+
+    n = len(trials)
+    feasible = {t["trial"] for t in trials if t["feasible"]}
+    rate, low, high = wilson(len(feasible), n)
+    found = [t["found"] for t in trials if t["feasible"]]
+    result = {"trials": n, "with_a_feasible_grasp": len(feasible), "ceiling": [rate, low, high],
+              "found_at": {f"{f} insertion, {o}": sum(1 for x in found if x["insertion"] == f and x["opening"] == o)
+                           for f in INSERTIONS for o in OPENINGS},
+              "checks_median": float(np.median([t["checks"] for t in trials])) if trials else 0.0, "methods": {}}
+    for method, by_trial in methods.items():
+        rows = [(t, by_trial[t["trial"]]) for t in trials if t["trial"] in by_trial]
+        mismatched = [t["trial"] for t, (target, _) in rows if target != t["target"]]
+        if mismatched:
+            raise ValueError(f"the records' targets differ from these trials' at trials {mismatched[:5]} ({method}): "
+                             "not the same scenes (seed, objects or code)")
+        covered = {t["trial"] for t, (_, ok) in rows if ok}
+        m_rate, m_low, m_high = wilson(len(covered), len(rows))
+        result["methods"][method] = {"trials": len(rows), "coverage": [m_rate, m_low, m_high],
+                                     "covered_of_the_feasible": len(covered & feasible),
+                                     "covered_without_a_feasible_label": sorted(covered - feasible)}
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--trials", type=int, default=60, help="valid trials per gripper (the benchmark's first ones)")
+    parser.add_argument("--samples", type=int, default=3000, help="label grasps checked at most per trial")
+    parser.add_argument("--grippers", default="panda,panda_large,robotiq_2f_140")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"), help="the objects' split (the benchmark's: test)")
+    parser.add_argument("--records", type=pathlib.Path, default=None,
+                        help="a benchmark run's trials.jsonl: its methods' coverage on the same trials")
+    parser.add_argument("--workers", type=int, default=2, help="grippers searched side by side (one process each)")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/coverage_ceiling"))
+    args = parser.parse_args(argv)
+    if args.trials < 1 or args.samples < 1 or args.workers < 1:
+        parser.error(f"--trials, --samples and --workers must be at least 1 (got {args.trials}, {args.samples}, {args.workers})")
+    if args.records is not None and not args.records.is_file():
+        parser.error(f"--records {args.records}: no such file")
+
+    from gacgn.core.files import read_jsonl
+    from gacgn_sim_eval.runner import git_state
+
+    grippers = args.grippers.split(",")
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.workers == 1 or len(grippers) == 1:
+        for name in grippers:
+            run_gripper(name, args.trials, args.samples, args.split, args.out)
+    else:
+        with ProcessPoolExecutor(min(args.workers, len(grippers))) as pool:
+            n = len(grippers)
+            list(pool.map(run_gripper, grippers, [args.trials] * n, [args.samples] * n, [args.split] * n, [args.out] * n))
+
+    commit, dirty = git_state(ROOT)
+    result = {"command": "python bench/coverage_ceiling.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "commit": commit, "dirty": dirty, "split": args.split, "samples": args.samples, "insertions": INSERTIONS,
+              "openings": OPENINGS, "records": str(args.records) if args.records else None, "grippers": {}}
+    made = set()
+    for name in grippers:
+        records = read_jsonl(args.out / f"trials_{name}.jsonl")
+        made |= {(r.get("commit", ""), r.get("dirty", False), r.get("samples")) for r in records}
+        trials = [t for t in records if t["status"] == "ok"][: args.trials]
+        methods = covered_by_method(args.records, name) if args.records else {}
+        result["grippers"][name] = summarise(trials, methods)
+    result["records_made_at"] = [{"commit": c, "dirty": d, "samples": s} for c, d, s in sorted(made, key=str)]
+    (args.out / "ceiling.json").write_text(json.dumps(result, indent=2))
+
+    pct = lambda r: f"{100 * r[0]:.0f}% [{100 * r[1]:.0f}, {100 * r[2]:.0f}]"  # noqa: E731
+    lines = ["# Trials with a feasible grasp at all: a ceiling on the benchmark's coverage", "",
+             f"`{result['command']}` (commit {commit[:7]}{' with local changes' if dirty else ''}; records made at "
+             f"{', '.join(c[:7] + (' with local changes' if d else '') + f' ({s} samples)' for c, d, s in sorted(made, key=str))}). "
+             f"Up to {args.samples} label grasps per trial (the target's true mesh, those the gripper can make and whose hand stays "
+             f"above the table), each checked with ground truth at the insertions {', '.join(map(str, INSERTIONS))} and the "
+             f"openings {', '.join(OPENINGS)} until one is free at the start and the goal. Rates with Wilson 95 % intervals.", "",
+             "| gripper | trials | with a feasible grasp (ceiling) | found at | checks per trial (median) |", "|---|---|---|---|---|"]
+    for name, r in result["grippers"].items():
+        where = ", ".join(f"{k} {v}" for k, v in r["found_at"].items() if v)
+        lines.append(f"| {name} | {r['trials']} | {pct(r['ceiling'])} | {where} | {r['checks_median']:.0f} |")
+    if args.records:
+        lines += ["", f"Each method's coverage in `{args.records}` on the same trials (trials with a proposed grasp free at the start "
+                      "and the goal), how many of the ceiling's trials it covered, and the trials it covered where the sampled "
+                      "labels have no feasible grasp:", "",
+                  "| gripper | method | coverage | covered of the ceiling's | covered without a feasible label |", "|---|---|---|---|---|"]
+        for name, r in result["grippers"].items():
+            for method, m in r["methods"].items():
+                lines.append(f"| {name} | {method} | {pct(m['coverage'])} | {m['covered_of_the_feasible']} of {r['with_a_feasible_grasp']} | "
+                             f"{len(m['covered_without_a_feasible_label'])} {m['covered_without_a_feasible_label'][:6] or ''} |")
+    (args.out / "report.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {args.out / 'ceiling.json'} and {args.out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
