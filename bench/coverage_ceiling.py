@@ -4,7 +4,8 @@ The benchmark counts a trial covered when a method's top grasps include one that
 T_target by ground truth (`gacgn-sim-eval run`'s "trials with a feasible grasp"). This asks whether such a grasp
 exists for any method. On the benchmark's trials (the same scene indices, seed, cameras and T_target) it takes the
 label grasps of the target's true mesh that the gripper's width and finger depth allow (the oracle's candidates),
-leaves out those whose hand reaches into the table at every opening and insertion tried, samples up to --samples of
+leaves out those whose hand reaches INTO_TABLE into the table at every opening and insertion tried (ground truth would
+find them in collision), samples up to --samples of
 the rest per trial, and checks them with ground truth (PyBullet's exact query of the generated hand, the benchmark's
 `start_feasible` and `goal_feasible`) at each insertion of INSERTIONS and each opening of OPENINGS, in a random order,
 stopping at the first feasible one. A trial with none has no feasible grasp in the sampled label set: the share of
@@ -38,6 +39,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 INSERTIONS = (0.75, 0.9, 0.5)
 """Where the contacts sit along the fingers (gacgn.core.grippers.base_poses' fraction): the planner's two
 (CONTACT_FRACTIONS), then a shallower grasp that it does not try, which keeps the hand higher above the table."""
+INTO_TABLE = 0.003
+"""m: a grasp whose hand has a box corner this far below the table top at an insertion and opening is not checked there:
+ground truth finds it in collision (it allows 1 mm of penetration), so leaving it out changes no verdict."""
 OPENINGS = ("planner", "fully open")
 """The planner's opening (the label's width plus 5 mm per finger, capped at the gripper's max_width), then fully open."""
 
@@ -61,7 +65,7 @@ def trial_record(worker, index: int, gripper_name: str, samples: int) -> dict | 
     openings = {"planner": np.minimum(gripper.max_width, c.widths + 0.01), "fully open": np.full(len(c), gripper.max_width)}
     poses = {f: base_poses(T_tcp, gripper, c.depths, f) for f in INSERTIONS}
     table_top = p.getAABB(world.sim.table, physicsClientId=world.client)[1][2]
-    above = {(f, o): ~hand_below(poses[f], openings[o], gripper, table_top + 0.002) for f in INSERTIONS for o in OPENINGS}
+    above = {(f, o): ~hand_below(poses[f], openings[o], gripper, table_top - INTO_TABLE) for f in INSERTIONS for o in OPENINGS}
     candidates = np.flatnonzero(np.any(list(above.values()), axis=0)) if len(c) else np.zeros(0, dtype=np.int64)
     rng = np.random.default_rng([index, 11])
     order = rng.permutation(candidates)[:samples]
@@ -205,8 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# Trials with a feasible grasp at all: a ceiling on the benchmark's coverage", "",
              f"`{result['command']}` (commit {commit[:7]}{' with local changes' if dirty else ''}; records made at "
              f"{', '.join(c[:7] + (' with local changes' if d else '') + f' ({s} samples)' for c, d, s in sorted(made, key=str))}). "
-             f"Up to {args.samples} label grasps per trial (the target's true mesh, those the gripper can make and whose hand stays "
-             f"above the table), each checked with ground truth at the insertions {', '.join(map(str, INSERTIONS))} and the "
+             f"Up to {args.samples} label grasps per trial (the target's true mesh, those the gripper can make and whose hand is not {1000 * INTO_TABLE:g} mm or more inside the table "
+             f"at some insertion and opening), each checked with ground truth at the insertions {', '.join(map(str, INSERTIONS))} and the "
              f"openings {', '.join(OPENINGS)} until one is free at the start and the goal. Rates with Wilson 95 % intervals.", "",
              "| gripper | trials | with a feasible grasp (ceiling) | found at | checks per trial (median) |", "|---|---|---|---|---|"]
     for name, r in result["grippers"].items():
