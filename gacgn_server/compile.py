@@ -35,14 +35,16 @@ def main(argv: list[str] | None = None) -> int:
     from gacgn.planning.backends import default_registry
 
     t0 = time.perf_counter()
-    try:
-        build = contextlib.nullcontext() if args.native else portable_packages()
-    except ValueError as e:
-        parser.error(f"{e}; --native compiles for this CPU")
-    with build:
+    with contextlib.ExitStack() as build:
+        if not args.native:
+            try:
+                build.enter_context(portable_packages())
+            except ValueError as e:  # not an x86-64 CPU
+                parser.error(f"{e}; --native compiles for this CPU")
         registry = default_registry(weights_dir=args.weights, runtime="compiled")
     for path in args.out.iterdir():  # packages are written private to their writer; the server may run as another user
-        path.chmod(0o644)
+        if path.is_file():
+            path.chmod(0o644)
     described = [f"{name}: {b.description}" for name, b in registry.backends.items()]
     described += [f"{name}: {c.description}" for name, c in registry.checkers.items()]
     packages = sorted(p for p in args.out.glob("*.pt2"))

@@ -28,3 +28,14 @@ def test_the_servers_packages_are_compiled_ahead_for_the_portable_target(tmp_pat
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
     assert main(["--out", str(out), "--weights", str(weights)]) == 0  # nothing to compile again
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+
+
+def test_portable_packages_are_refused_by_name_on_another_architecture(tmp_path, monkeypatch, capsys):
+    import gacgn.nets.runtime as runtime
+
+    monkeypatch.setattr(runtime.platform, "machine", lambda: "aarch64")
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "packages")])
+    err = capsys.readouterr().err
+    assert "aarch64" in err and "--native compiles for this CPU" in err
+    assert not (tmp_path / "packages").exists() or not list((tmp_path / "packages").glob("*.pt2"))
