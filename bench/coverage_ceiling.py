@@ -15,7 +15,12 @@ With the records of a benchmark run (--records, its trials.jsonl; the same trial
 is set beside the ceiling, and trials a method covered although the sampled labels have no feasible grasp are
 counted: where there are any, the label set does not bound what a planner finds there.
 
-    python bench/coverage_ceiling.py --trials 60 --samples 3000 --records docs/reports/sim_eval/trials.jsonl --out runs/coverage_ceiling
+    python bench/coverage_ceiling.py --trials 60 --samples 200000 --keep 64 --records docs/reports/sim_eval/trials.jsonl --out runs/coverage_ceiling
+
+With --keep N the search goes on to N feasible label grasps per trial (one per label, each at the first insertion and
+opening where it is free) and the deployed occupancy checker is asked about each, as the planner asks it: the trials
+where it passes one of them bound what a perfect ranking of perfect candidates would cover through this checker (a
+lower bound on that, rising with N).
 
 Writes trials_<gripper>.jsonl (one record per trial, resumable: a rerun continues where a killed one stopped),
 ceiling.json (every figure, the commit and the inputs) and report.md, and prints the table.
@@ -24,6 +29,7 @@ ceiling.json (every figure, the commit and the inputs) and report.md, and prints
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import pathlib
 import sys
@@ -46,12 +52,24 @@ OPENINGS = ("planner", "fully open")
 """The planner's opening (the label's width plus 5 mm per finger, capped at the gripper's max_width), then fully open."""
 
 
-def trial_record(worker, index: int, gripper_name: str, samples: int) -> dict | None:
-    """Trial `index`'s search for a feasible label grasp; None when its scene failed (the benchmark replaces it)."""
+@functools.lru_cache(maxsize=1)
+def deployed_checker():
+    """The server's default collision checker (the bundled occupancy network at its calibrated threshold)."""
+    from gacgn.nets.weights import bundled_weights
+    from gacgn.planning.backends import OCCUPANCY_WEIGHTS
+    from gacgn.planning.occupancy import OccupancyCollisionChecker
+
+    return OccupancyCollisionChecker(bundled_weights(OCCUPANCY_WEIGHTS))
+
+
+def trial_record(worker, index: int, gripper_name: str, samples: int, keep: int = 1) -> dict | None:
+    """Trial `index`'s search for feasible label grasps (up to `keep`, one per label, each at the first insertion and
+    opening where ground truth finds it free), with the deployed checker's verdict on each as the planner asks it (the
+    start scene with the target, the goal scene without it); None when the scene failed (the benchmark replaces it)."""
     import pybullet as p
 
     from gacgn.core.grippers import base_poses
-    from gacgn.planning.planner import grasp_frames
+    from gacgn.planning.planner import PlanOptions, Scene, _encode_goal, grasp_frames
     from gacgn_sim_eval.methods import label_grasps
 
     target = trial_target(worker, index, gripper_name)
@@ -70,28 +88,42 @@ def trial_record(worker, index: int, gripper_name: str, samples: int) -> dict | 
     rng = np.random.default_rng([index, 11])
     order = rng.permutation(candidates)[:samples]
     record = {"trial": index, "target": trial.models[trial.target].spec.object_id, "label_grasps": len(c),
-              "above_table": int(len(candidates)), "sampled": int(len(order)), "checks": 0, "feasible": False, "found": None}
+              "above_table": int(len(candidates)), "sampled": int(len(order)), "checks": 0, "feasible": False, "found": None,
+              "feasible_found": 0, "checker_kept": 0}
     t0 = time.perf_counter()
+    found = []
     for i in order:
-        for f in INSERTIONS:
-            for o in OPENINGS:
-                if not above[(f, o)][i]:
-                    continue
-                record["checks"] += 1
-                result = world.checker.check(poses[f][i], float(openings[o][i]), world.obstacles, body, obs.T_target)
-                if result.start and result.goal:
-                    record["feasible"] = True
-                    record["found"] = {"label": int(i), "insertion": f, "opening": o, "width": float(c.widths[i])}
-                    break
-            if record["feasible"]:
+        variant = next(((f, o) for f in INSERTIONS for o in OPENINGS if above[(f, o)][i] and _free(world, obs, body, poses[f][i],
+                                                                                                    openings[o][i], record)), None)
+        if variant is not None:
+            found.append((int(i), *variant))
+            if len(found) >= keep:
                 break
-        if record["feasible"]:
-            break
     record["check_s"] = round(time.perf_counter() - t0, 2)
+    if found:
+        i, f, o = found[0]
+        record.update(feasible=True, feasible_found=len(found),
+                      found={"label": i, "insertion": f, "opening": o, "width": float(c.widths[i])})
+        checker = deployed_checker()
+        cam = obs.T_world_camera[:3, 3]
+        start = checker.encode(obs.points_world, cam)
+        goal, target_hits_goal = _encode_goal(Scene.create(obs.points_world, obs.mask, cam), obs.T_target, checker, PlanOptions())
+        T = np.stack([poses[f][i] for i, f, _ in found])
+        widths = np.array([openings[o][i] for i, _, o in found])
+        free = ~start.check(T, gripper, widths).in_collision & ~goal.check(obs.T_target @ T, gripper, widths).in_collision
+        record["checker_kept"] = 0 if target_hits_goal else int(free.sum())
     return record
 
 
-def run_gripper(gripper_name: str, trials: int, samples: int, split: str, out: pathlib.Path) -> str:
+def _free(world, obs, body, T_world_base: np.ndarray, opening: float, record: dict) -> bool:
+    """Whether ground truth finds the hand at T_world_base (4, 4), fingers at `opening` m, free at the start and the goal
+    (counting the check in record["checks"])."""
+    record["checks"] += 1
+    result = world.checker.check(T_world_base, float(opening), world.obstacles, body, obs.T_target)
+    return bool(result.start and result.goal)
+
+
+def run_gripper(gripper_name: str, trials: int, samples: int, split: str, out: pathlib.Path, keep: int = 1) -> str:
     """Records for the first `trials` valid trials of `gripper_name` in out/trials_<gripper>.jsonl (those there are kept)."""
     from gacgn.core.files import append_jsonl, end_torn_line, read_jsonl
     from gacgn.data.objects import library
@@ -109,9 +141,9 @@ def run_gripper(gripper_name: str, trials: int, samples: int, split: str, out: p
     try:
         while valid < trials and index < 3 * trials:
             if index not in have:
-                row = trial_record(worker, index, gripper_name, samples)
+                row = trial_record(worker, index, gripper_name, samples, keep)
                 record = {"gripper": gripper_name, "trial": index, "status": "ok" if row else "scene_failed", "commit": commit,
-                          "dirty": dirty, "samples": samples, **(row or {})}
+                          "dirty": dirty, "samples": samples, "keep": keep, **(row or {})}
                 append_jsonl(path, [record])
                 valid += row is not None
                 state = "scene failed" if row is None else ("feasible" if row["feasible"] else "none feasible")
@@ -136,15 +168,18 @@ def covered_by_method(records_path: pathlib.Path, gripper_name: str) -> dict[str
 
 
 def summarise(trials: list[dict], methods: dict[str, dict[int, tuple[str, bool]]]) -> dict:
-    """The ceiling (trials with a feasible sampled label grasp, Wilson 95 %) and, per method of a benchmark run, its
+    """The ceiling (trials with a feasible sampled label grasp, Wilson 95 %), the trials where the deployed checker passes
+    one of the feasible grasps found, and, per method of a benchmark run, its
     coverage on the same trials and the trials it covered where the sampled labels have no feasible grasp."""
     from gacgn_sim_eval.metrics import wilson
 
     n = len(trials)
     feasible = {t["trial"] for t in trials if t["feasible"]}
     rate, low, high = wilson(len(feasible), n)
+    passed = sum(1 for t in trials if t.get("checker_kept", 0) > 0)
     found = [t["found"] for t in trials if t["feasible"]]
     result = {"trials": n, "with_a_feasible_grasp": len(feasible), "ceiling": [rate, low, high],
+              "checker_passes_a_found_grasp": passed, "checker_passes": list(wilson(passed, n)),
               "found_at": {f"{f} insertion, {o}": sum(1 for x in found if x["insertion"] == f and x["opening"] == o)
                            for f in INSERTIONS for o in OPENINGS},
               "checks_median": float(np.median([t["checks"] for t in trials])) if trials else 0.0, "methods": {}}
@@ -166,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--trials", type=int, default=60, help="valid trials per gripper (the benchmark's first ones)")
     parser.add_argument("--samples", type=int, default=3000, help="label grasps checked at most per trial")
+    parser.add_argument("--keep", type=int, default=1,
+                        help="feasible label grasps collected per trial (one per label) for the deployed checker's verdict")
     parser.add_argument("--grippers", default="panda,panda_large,robotiq_2f_140")
     parser.add_argument("--split", default="test", choices=("train", "val", "test"), help="the objects' split (the benchmark's: test)")
     parser.add_argument("--records", type=pathlib.Path, default=None,
@@ -173,8 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="grippers searched side by side (one process each)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/coverage_ceiling"))
     args = parser.parse_args(argv)
-    if args.trials < 1 or args.samples < 1 or args.workers < 1:
-        parser.error(f"--trials, --samples and --workers must be at least 1 (got {args.trials}, {args.samples}, {args.workers})")
+    if min(args.trials, args.samples, args.workers, args.keep) < 1:
+        parser.error(f"--trials, --samples, --keep and --workers must be at least 1 (got {args.trials}, {args.samples}, {args.keep}, "
+                     f"{args.workers})")
     if args.records is not None and not args.records.is_file():
         parser.error(f"--records {args.records}: no such file")
 
@@ -185,37 +223,41 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.workers == 1 or len(grippers) == 1:
         for name in grippers:
-            run_gripper(name, args.trials, args.samples, args.split, args.out)
+            run_gripper(name, args.trials, args.samples, args.split, args.out, args.keep)
     else:
         with ProcessPoolExecutor(min(args.workers, len(grippers))) as pool:
             n = len(grippers)
-            list(pool.map(run_gripper, grippers, [args.trials] * n, [args.samples] * n, [args.split] * n, [args.out] * n))
+            list(pool.map(run_gripper, grippers, [args.trials] * n, [args.samples] * n, [args.split] * n, [args.out] * n,
+                          [args.keep] * n))
 
     commit, dirty = git_state(ROOT)
     result = {"command": "python bench/coverage_ceiling.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "commit": commit, "dirty": dirty, "split": args.split, "samples": args.samples, "insertions": INSERTIONS,
+              "commit": commit, "dirty": dirty, "split": args.split, "samples": args.samples, "keep": args.keep, "insertions": INSERTIONS,
               "openings": OPENINGS, "records": str(args.records) if args.records else None, "grippers": {}}
     made = set()
     for name in grippers:
         records = read_jsonl(args.out / f"trials_{name}.jsonl")
-        made |= {(r.get("commit", ""), r.get("dirty", False), r.get("samples")) for r in records}
+        made |= {(r.get("commit", ""), r.get("dirty", False), r.get("samples"), r.get("keep", 1)) for r in records}
         trials = [t for t in records if t["status"] == "ok"][: args.trials]
         methods = covered_by_method(args.records, name) if args.records else {}
         result["grippers"][name] = summarise(trials, methods)
-    result["records_made_at"] = [{"commit": c, "dirty": d, "samples": s} for c, d, s in sorted(made, key=str)]
+    result["records_made_at"] = [{"commit": c, "dirty": d, "samples": s, "keep": k} for c, d, s, k in sorted(made, key=str)]
     (args.out / "ceiling.json").write_text(json.dumps(result, indent=2))
 
     pct = lambda r: f"{100 * r[0]:.0f}% [{100 * r[1]:.0f}, {100 * r[2]:.0f}]"  # noqa: E731
     lines = ["# Trials with a feasible grasp at all: a ceiling on the benchmark's coverage", "",
              f"`{result['command']}` (commit {commit[:7]}{' with local changes' if dirty else ''}; records made at "
-             f"{', '.join(c[:7] + (' with local changes' if d else '') + f' ({s} samples)' for c, d, s in sorted(made, key=str))}). "
+             f"{', '.join(c[:7] + (' with local changes' if d else '') + f' ({s} samples, keep {k})' for c, d, s, k in sorted(made, key=str))}). "
              f"Up to {args.samples} label grasps per trial (the target's true mesh, those the gripper can make and whose hand is not {1000 * INTO_TABLE:g} mm or more inside the table "
              f"at some insertion and opening), each checked with ground truth at the insertions {', '.join(map(str, INSERTIONS))} and the "
-             f"openings {', '.join(OPENINGS)} until one is free at the start and the goal. Rates with Wilson 95 % intervals.", "",
-             "| gripper | trials | with a feasible grasp (ceiling) | found at | checks per trial (median) |", "|---|---|---|---|---|"]
+             f"openings {', '.join(OPENINGS)} until {args.keep} (one per label) are free at the start and the goal; the deployed "
+             "occupancy checker is then asked about those (as the planner asks it: the start scene with the target, the goal "
+             "scene without it). Rates with Wilson 95 % intervals.", "",
+             "| gripper | trials | with a feasible grasp (ceiling) | the checker passes one of those found | found at | checks per trial (median) |",
+             "|---|---|---|---|---|---|"]
     for name, r in result["grippers"].items():
         where = ", ".join(f"{k} {v}" for k, v in r["found_at"].items() if v)
-        lines.append(f"| {name} | {r['trials']} | {pct(r['ceiling'])} | {where} | {r['checks_median']:.0f} |")
+        lines.append(f"| {name} | {r['trials']} | {pct(r['ceiling'])} | {pct(r['checker_passes'])} | {where} | {r['checks_median']:.0f} |")
     if args.records:
         lines += ["", f"Each method's coverage in `{args.records}` on the same trials (trials with a proposed grasp free at the start "
                       "and the goal), how many of the ceiling's trials it covered, and the trials it covered where the sampled "

@@ -29,11 +29,12 @@ def test_the_hand_is_below_the_table_when_any_corner_of_its_boxes_is(rng=np.rand
 
 def test_the_ceiling_on_two_trials_resumes_and_matches_a_runs_trials(tmp_path):
     records = tmp_path / "trials.jsonl"  # a benchmark run's records of the same two trials (scene indices 1 and 3)
-    args = ["--trials", "1", "--samples", "60", "--grippers", "panda", "--out", str(tmp_path / "out")]
+    args = ["--trials", "1", "--samples", "60", "--keep", "4", "--grippers", "panda", "--out", str(tmp_path / "out")]
     assert coverage_ceiling.main(args) == 0
     first = json.loads((tmp_path / "out" / "trials_panda.jsonl").read_text().splitlines()[-1])
     assert first["status"] == "ok" and first["sampled"] <= 60 and first["label_grasps"] >= first["above_table"]
     assert (first["found"] is not None) == first["feasible"] and first["checks"] >= 1
+    assert 0 <= first["checker_kept"] <= first["feasible_found"] <= 4 and first["keep"] == 4
     rows = [{"gripper": "panda", "status": "ok", "method": "m", "trial": first["trial"], "target": first["target"],
              "grasps": [{"start_feasible": True, "goal_feasible": True}]}]
     records.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
@@ -42,6 +43,7 @@ def test_the_ceiling_on_two_trials_resumes_and_matches_a_runs_trials(tmp_path):
     assert first in now and len({r["trial"] for r in now}) == len(now)  # kept, not redone
     result = json.loads((tmp_path / "out" / "ceiling.json").read_text())["grippers"]["panda"]
     assert result["trials"] == 2 and 0.0 <= result["ceiling"][1] <= result["ceiling"][0] <= result["ceiling"][2] <= 1.0
+    assert result["checker_passes_a_found_grasp"] <= result["with_a_feasible_grasp"]
     method = result["methods"]["m"]
     assert method["trials"] == 1 and method["covered_of_the_feasible"] + len(method["covered_without_a_feasible_label"]) == 1
     rows[0]["target"] = "not_the_target"
