@@ -70,17 +70,16 @@ def trial_record(worker, index: int, gripper_name: str, samples: int, keep: int 
 
     from gacgn.core.grippers import base_poses
     from gacgn.planning.planner import PlanOptions, Scene, _encode_goal, grasp_frames
-    from gacgn_sim_eval.methods import label_grasps
+    from gacgn_sim_eval.methods import gripper_label_grasps
 
     target = trial_target(worker, index, gripper_name)
     if target is None:
         return None
     trial, gripper, body, labels = target
     world, obs = trial.world, trial.observation
-    c = label_grasps(labels, obs.T_world_object)
-    c = c.subset((c.widths <= gripper.max_width - 0.005) & (c.widths >= gripper.min_width) & (c.depths <= gripper.finger_depth))
+    c, planner_openings = gripper_label_grasps(labels, obs.T_world_object, gripper)
     T_tcp = grasp_frames(c)
-    openings = {"planner": np.minimum(gripper.max_width, c.widths + 0.01), "fully open": np.full(len(c), gripper.max_width)}
+    openings = {"planner": planner_openings, "fully open": np.full(len(c), gripper.max_width)}
     poses = {f: base_poses(T_tcp, gripper, c.depths, f) for f in INSERTIONS}
     table_top = p.getAABB(world.sim.table, physicsClientId=world.client)[1][2]
     above = {(f, o): ~hand_below(poses[f], openings[o], gripper, table_top - INTO_TABLE) for f in INSERTIONS for o in OPENINGS}

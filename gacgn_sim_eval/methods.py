@@ -184,12 +184,19 @@ def label_grasps(labels: GraspLabels, T_world_object: np.ndarray, scored: bool =
     )
 
 
-def label_candidates(labels: GraspLabels, T_world_object: np.ndarray, gripper: GripperSpec, margin: float = 0.005) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every label grasp the gripper can make, world frame: base poses, openings, widths, depths, contacts."""
+def gripper_label_grasps(labels: GraspLabels, T_world_object: np.ndarray, gripper: GripperSpec,
+                         margin: float = 0.005) -> tuple[GraspCandidates, np.ndarray]:
+    """The label grasps (world frame) the gripper can make, its width less `margin` per side and its finger depth
+    allowing, and the opening (m) of each: its width plus `margin` per finger, capped at max_width."""
     c = label_grasps(labels, T_world_object)
     c = c.subset((c.widths <= gripper.max_width - margin) & (c.widths >= gripper.min_width) & (c.depths <= gripper.finger_depth))
+    return c, np.minimum(gripper.max_width, c.widths + 2 * margin)
+
+
+def label_candidates(labels: GraspLabels, T_world_object: np.ndarray, gripper: GripperSpec, margin: float = 0.005) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every label grasp the gripper can make, world frame: base poses, openings, widths, depths, contacts."""
+    c, openings = gripper_label_grasps(labels, T_world_object, gripper, margin)
     T_base = base_poses(grasp_frames(c), gripper, c.depths)
-    openings = np.minimum(gripper.max_width, c.widths + 2 * margin)
     return T_base, openings, c.widths, c.depths, c.contacts
 
 

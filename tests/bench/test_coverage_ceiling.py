@@ -61,17 +61,15 @@ def test_a_hand_left_out_as_inside_the_table_collides_by_ground_truth(tmp_path):
     from gacgn.core.grippers import base_poses
     from gacgn.data.objects import library
     from gacgn.planning.planner import grasp_frames
-    from gacgn_sim_eval.methods import label_grasps
+    from gacgn_sim_eval.methods import gripper_label_grasps
     from gacgn_sim_eval.runner import BenchmarkConfig, Worker
 
     worker = Worker("", BenchmarkConfig(), tmp_path / "cache", specs=[s for s in library() if s.split == "test"])
     try:
         trial, gripper, body, labels = coverage_ceiling.trial_target(worker, 1, "panda")
         obs = trial.observation
-        c = label_grasps(labels, obs.T_world_object)
-        c = c.subset((c.widths <= gripper.max_width - 0.005) & (c.widths >= gripper.min_width))
+        c, openings = gripper_label_grasps(labels, obs.T_world_object, gripper)
         T = base_poses(grasp_frames(c), gripper, c.depths, coverage_ceiling.INSERTIONS[0])
-        openings = np.minimum(gripper.max_width, c.widths + 0.01)
         inside = np.flatnonzero(coverage_ceiling.hand_below(T, openings, gripper, -coverage_ceiling.INTO_TABLE))
         assert len(inside) >= 30
         for i in np.random.default_rng(0).choice(inside, 30, replace=False):
