@@ -7,8 +7,8 @@ depth d the grasp needs, and a score. `plan_grasps` then composes pure stages, e
 taking and returning values: `filter_candidates` (contacts on the target mask,
 min_width <= w <= max_width - width_margin, d <= finger_depth, the score
 threshold), `rank` (best score first), `pose_grasps` (grasp and base poses at
-start and goal, openings) and `select_free`, which walks the ranking in batches,
-suppressing near-duplicates and checking each batch with `first_free_insertion`
+start and goal, openings) and `select_free`, which walks the ranking in waves,
+suppressing near-duplicates and checking each wave with `first_free_insertion`
 at the start pose (gripper at T_world_base) and the goal pose (gripper at
 T_world_base_goal = T_target @ T_world_base, against the scene without the
 target) until max_grasps are found. When the target itself, moved by T_target, would hit the
@@ -42,6 +42,7 @@ from gacgn.core.transforms import check_rigid, frames_from_axes
 from gacgn.planning.collision import CollisionChecker, SceneCollisionModel
 from gacgn.planning.lanes import run_lanes
 from gacgn.planning.reach import FLIP, Robot, check_reach
+from gacgn.planning.walk import DUPLICATE, TRUNCATED, UNDECIDED, scan
 
 REJECTION_STAGES = (
     "candidates",
@@ -66,6 +67,14 @@ ENCODE_THREADS = 4
 """Threads encoding scenes beside the candidates, shared by the calls of a process (plan_many)."""
 MAX_APPROACH_STEPS = 16
 """Most poses checked along one approach (PlanOptions.approach_steps): the check's cost is this many times a pose's."""
+WAVE_MARGIN = 1.5
+"""How many times over a wave of the collision walk is expected to fill the room still missing (select_free): fewer
+and a short wave needs another, with its checks' fixed cost; more and the checks of free grasps past max_grasps are
+wasted."""
+MIN_WAVE = 16
+"""A wave of the walk checks at least this many candidates while that many are unchecked (waiting ones fill it)."""
+MAX_WAVE = 4096
+"""Most candidates one wave of the walk checks (memory and the deadline's granularity)."""
 
 
 @dataclass(frozen=True)
@@ -171,9 +180,9 @@ class PlanOptions:
     nms_angle: float = float(np.deg2rad(30.0))
     """Radians, see nms_distance."""
     collision_batch: int = 64
-    """Candidates collision-checked in the first batch; each further batch is twice the one before
-    (the walk stops once max_grasps are found; where most candidates collide, few large batches cost
-    less than many small ones, and the grasps returned are the same)."""
+    """About how many candidates the collision walk checks in its first wave; each later wave is sized from the share
+    found free so far (select_free; the walk stops once max_grasps are found; where most candidates collide, few
+    large waves cost less than many small ones, and the grasps returned are the same)."""
     resting_clearance: float = 0.01
     """Target points within this (m) of other points at the start count as resting contacts and are
     left out of the check of the moved target at the goal."""
@@ -247,16 +256,6 @@ def grasp_frames(candidates: GraspCandidates) -> np.ndarray:
     """T_world_tcp (K, 4, 4): R = [b, a x b, a], origin at contact + (w / 2) b."""
     origins = candidates.contacts + 0.5 * candidates.widths[:, None] * candidates.baselines
     return frames_from_axes(origins, candidates.baselines, candidates.approaches)
-
-
-def _not_near_kept(t: np.ndarray, a: np.ndarray, kept_t: list, kept_a: list, options: PlanOptions) -> np.ndarray:
-    """(M,) bool: which of M grasps (TCP positions t (M, 3), approaches a (M, 3)) duplicate none of the kept ones."""
-    if not kept_t:
-        return np.ones(len(t), dtype=bool)
-    kt, ka = np.asarray(kept_t), np.asarray(kept_a)
-    near = np.linalg.norm(t[:, None, :] - kt[None], axis=2) < options.nms_distance
-    similar = a @ ka.T > np.cos(options.nms_angle)
-    return ~np.any(near & similar, axis=1)
 
 
 def _target_collides_at_goal(scene: Scene, T_target: np.ndarray, goal_model, options: PlanOptions) -> bool:
@@ -479,10 +478,14 @@ def first_free_insertion(
 
 def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray, gripper: GripperSpec, models: SceneModels,
                 options: PlanOptions, robot: Robot | None = None, deadline: Deadline = NO_DEADLINE) -> Selection:
-    """Walk the ranked candidates in batches (collision_batch, doubling), dropping near-duplicates of those kept and
-    checking the rest (first_free_insertion: reach, then collisions), until max_grasps are kept or the candidates
-    run out. Only kept grasps (reachable and free) suppress their neighbours, so a grasp the arm cannot execute
-    never hides one it can."""
+    """Walk the ranked candidates, keeping in rank order each one that is free (first_free_insertion: reach, then
+    collisions) and not a near-duplicate of one kept before it, until max_grasps are kept or the candidates run out.
+    Only kept grasps (reachable and free) suppress their neighbours, so a grasp the arm cannot execute never hides
+    one it can. The candidates are checked in waves (gacgn.planning.walk.scan): the first of about collision_batch,
+    each later one sized from the share found free so far to what is still missing (at most twice the one before
+    and MAX_WAVE), a candidate next to an undecided one ranked before it waiting for that one's check. The grasps
+    are those of checking the candidates one by one, whatever the waves; only the rejection counts differ (a
+    candidate never checked counts as a duplicate or as truncated)."""
     K = len(cands)
     J = robot.arm.dof if robot is not None else 0
     T_world_base, T_world_base_goal = posed.T_world_base.copy(), posed.T_world_base_goal.copy()  # final insertions
@@ -493,37 +496,38 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
     reach_ms = 0.0
     rejected = dict.fromkeys(("duplicate", "unreachable_start", "unreachable_goal", "start_collision", "goal_collision",
                               "approach_collision", "truncated"), 0)
-    kept: list[int] = []
-    kept_t: list[np.ndarray] = []
-    kept_a: list[np.ndarray] = []
-    position, batch_size = 0, max(1, options.collision_batch)
-    while position < len(cands) and len(kept) < options.max_grasps:
-        batch = np.arange(position, min(position + batch_size, len(cands)))
-        position, batch_size = batch[-1] + 1, 2 * batch_size
-        idx = batch[_not_near_kept(posed.T_world_tcp[batch, :3, 3], cands.approaches[batch], kept_t, kept_a, options)]
-        rejected["duplicate"] += len(batch) - len(idx)
-        checked = first_free_insertion(posed.T_world_tcp[idx], posed.T_world_base[idx], posed.T_world_base_goal[idx],
-                                       cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot, options, deadline)
-        T_world_base[idx], T_world_base_goal[idx] = checked.T_world_base, checked.T_world_base_goal
-        start_score[idx], goal_score[idx] = checked.start_score, checked.goal_score
-        flipped[idx], q_grasp[idx], q_goal[idx] = checked.flipped, checked.q_grasp, checked.q_goal
-        reach_ms += checked.reach_ms
-        rejected["start_collision"] += checked.start_collisions
-        rejected["goal_collision"] += checked.goal_collisions
-        rejected["unreachable_start"] += checked.unreachable_start
-        rejected["unreachable_goal"] += checked.unreachable_goal
-        rejected["approach_collision"] += checked.approach_collisions
-        for i in idx[checked.free]:
-            if len(kept) >= options.max_grasps:
-                rejected["truncated"] += 1
-            elif _not_near_kept(posed.T_world_tcp[i, None, :3, 3], cands.approaches[i, None], kept_t, kept_a, options)[0]:
-                kept.append(int(i))
-                kept_t.append(posed.T_world_tcp[i, :3, 3])
-                kept_a.append(cands.approaches[i])
-            else:
-                rejected["duplicate"] += 1
-    rejected["truncated"] += int(len(cands) - position)
-    return Selection(np.asarray(kept, dtype=np.int64), T_world_base, T_world_base_goal, start_score, goal_score, rejected,
+    room = options.max_grasps
+    state = np.zeros(K, dtype=np.int8)
+    checked, free = np.zeros(K, dtype=bool), np.zeros(K, dtype=bool)
+    kept = np.zeros(max(1, room), dtype=np.int64)
+    n_kept = first = n_checked = n_free = 0
+    wave = max(1, options.collision_batch)
+    tcp = np.ascontiguousarray(posed.T_world_tcp[:, :3, 3])
+    while True:
+        # Before any check, a prior that sizes the first wave at collision_batch; then the share found free so far.
+        p_free = min(1.0, WAVE_MARGIN * room / wave) if not n_checked else max(n_free, 0.5) / n_checked
+        n_kept, first, pick = scan(tcp, cands.approaches, state, checked, free, kept, n_kept, first, room, options.nms_distance,
+                                   options.nms_angle, p_free, WAVE_MARGIN, MIN_WAVE, wave if not n_checked else min(MAX_WAVE, 2 * wave))
+        idx = np.flatnonzero(pick)
+        if not len(idx):
+            break
+        wave = len(idx)
+        checked_ = first_free_insertion(posed.T_world_tcp[idx], posed.T_world_base[idx], posed.T_world_base_goal[idx],
+                                        cands.depths[idx], posed.openings[idx], T_target, gripper, models, robot, options, deadline)
+        checked[idx], free[idx] = True, checked_.free
+        n_checked, n_free = n_checked + len(idx), n_free + int(checked_.free.sum())
+        T_world_base[idx], T_world_base_goal[idx] = checked_.T_world_base, checked_.T_world_base_goal
+        start_score[idx], goal_score[idx] = checked_.start_score, checked_.goal_score
+        flipped[idx], q_grasp[idx], q_goal[idx] = checked_.flipped, checked_.q_grasp, checked_.q_goal
+        reach_ms += checked_.reach_ms
+        rejected["start_collision"] += checked_.start_collisions
+        rejected["goal_collision"] += checked_.goal_collisions
+        rejected["unreachable_start"] += checked_.unreachable_start
+        rejected["unreachable_goal"] += checked_.unreachable_goal
+        rejected["approach_collision"] += checked_.approach_collisions
+    rejected["duplicate"] = int((state == DUPLICATE).sum())
+    rejected["truncated"] = int((state == TRUNCATED).sum() + (state == UNDECIDED).sum())
+    return Selection(np.sort(kept[:n_kept]), T_world_base, T_world_base_goal, start_score, goal_score, rejected,
                      flipped, q_grasp, q_goal, reach_ms)
 
 
