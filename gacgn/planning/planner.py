@@ -483,7 +483,8 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
     Only kept grasps (reachable and free) suppress their neighbours, so a grasp the arm cannot execute never hides
     one it can. The candidates are checked in waves (gacgn.planning.walk.scan): the first of about collision_batch,
     each later one sized from the share found free so far to what is still missing (at most twice the one before
-    and MAX_WAVE), a candidate next to an undecided one ranked before it waiting for that one's check. The grasps
+    and MAX_WAVE), a candidate next to a likely-kept one ranked before it waiting for that one's check; with a
+    robot, batches of collision_batch, doubling (each wave's reach check has a fixed cost). The grasps
     are those of checking the candidates one by one, whatever the waves; only the rejection counts differ (a
     candidate never checked counts as a duplicate or as truncated)."""
     K = len(cands)
@@ -503,11 +504,15 @@ def select_free(cands: GraspCandidates, posed: PosedGrasps, T_target: np.ndarray
     n_kept = first = n_checked = n_free = 0
     wave = max(1, options.collision_batch)
     tcp = np.ascontiguousarray(posed.T_world_tcp[:, :3, 3])
+    # With a robot each wave pays check_reach's fixed cost (about 20 ms here, more than the checks that sized waves
+    # spare): its waves are batches, collision_batch and doubling, and no candidate waits.
+    sized = robot is None
     while True:
         # Before any check, a prior that sizes the first wave at collision_batch; then the share found free so far.
         p_free = min(1.0, WAVE_MARGIN * room / wave) if not n_checked else max(n_free, 0.5) / n_checked
         n_kept, first, pick = scan(tcp, cands.approaches, state, checked, free, kept, n_kept, first, room, options.nms_distance,
-                                   options.nms_angle, p_free, WAVE_MARGIN, MIN_WAVE, wave if not n_checked else min(MAX_WAVE, 2 * wave))
+                                   options.nms_angle, p_free, WAVE_MARGIN if sized else np.inf, MIN_WAVE,
+                                   wave if not n_checked else min(MAX_WAVE, 2 * wave), wait=sized)
         idx = np.flatnonzero(pick)
         if not len(idx):
             break

@@ -44,7 +44,7 @@ def _near(t: np.ndarray, a: np.ndarray, i: int, j: int, distance: float, cos_ang
 
 @compiled
 def _scan(t, a, state, checked, free, kept, n_kept, first, room, distance, cos_angle, p_free, budget, min_check, max_check,
-          wait_on_picks, to_check):  # pragma: no cover - compiled; the Python entry point is scan
+          wait, wait_on_picks, to_check):  # pragma: no cover - compiled; the Python entry point is scan
     K = len(state)
     undecided = np.empty(K, dtype=np.int64)  # every undecided candidate met so far, rank order
     blockers = np.empty(K, dtype=np.int64)  # those of them likely kept: checked free, or picked (with wait_on_picks)
@@ -85,7 +85,7 @@ def _scan(t, a, state, checked, free, kept, n_kept, first, room, distance, cos_a
             n_blk += 1
         else:
             waits = False
-            for u in range(n_blk):
+            for u in range(n_blk if wait else 0):
                 if _near(t, a, i, blockers[u], distance, cos_angle):
                     waits = True
                     break
@@ -117,7 +117,7 @@ def _scan(t, a, state, checked, free, kept, n_kept, first, room, distance, cos_a
 
 def scan(t: np.ndarray, a: np.ndarray, state: np.ndarray, checked: np.ndarray, free: np.ndarray, kept: np.ndarray, n_kept: int,
          first: int, room: int, distance: float, angle: float, p_free: float, margin: float, min_check: int,
-         max_check: int, wait_share: float = 0.25) -> tuple[int, int, np.ndarray]:
+         max_check: int, wait_share: float = 0.25, wait: bool = True) -> tuple[int, int, np.ndarray]:
     """One step of the walk over K ranked candidates: TCP positions t (K, 3) m and approaches a (K, 3) unit, world
     frame; state (K,) int8 (UNDECIDED ...), checked and free (K,) bool the checks so far; kept (room,) int64 the
     indices kept so far (its first n_kept entries, rank order); first the first undecided index. state and kept are
@@ -127,7 +127,8 @@ def scan(t: np.ndarray, a: np.ndarray, state: np.ndarray, checked: np.ndarray, f
     order, until the room still missing times `margin` is expected to be filled, each pick counting p_free. A
     candidate waits (is not picked) while a checked free neighbour before it is undecided, and, where p_free is at
     least wait_share, while a neighbour before it is picked in this wave; where fewer are free, a picked neighbour is
-    likely to collide and waiting would mostly cost another wave.
+    likely to collide and waiting would mostly cost another wave. wait False: no candidate waits (with a margin of
+    inf, each wave is then the next max_check undecided candidates, as batches).
 
     Returns (n_kept, first, to_check): the new count of kept candidates, the first index still undecided (K when none
     is), and to_check (K,) bool. No pick with n_kept < room and first < K cannot happen: the first undecided
@@ -136,5 +137,5 @@ def scan(t: np.ndarray, a: np.ndarray, state: np.ndarray, checked: np.ndarray, f
     budget = margin * (room - n_kept)
     n_kept, first, _ = _scan(np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64), state, checked,
                              free, kept, n_kept, first, room, float(distance), float(np.cos(angle)), float(p_free), float(budget),
-                             int(min_check), int(max_check), p_free >= wait_share, to_check)
+                             int(min_check), int(max_check), bool(wait), p_free >= wait_share, to_check)
     return n_kept, first, to_check

@@ -15,6 +15,7 @@ from gacgn.planning.planner import (
     SceneModels,
     select_free,
 )
+from gacgn.planning.robots import make_robot
 from gacgn.planning.walk import DUPLICATE, KEPT, NOT_FREE, TRUNCATED, UNDECIDED, scan
 
 
@@ -31,8 +32,9 @@ def _one_by_one(tcp: np.ndarray, approaches: np.ndarray, free: np.ndarray, optio
     return kept
 
 
-def _walk(tcp: np.ndarray, approaches: np.ndarray, free: np.ndarray, options: PlanOptions, monkeypatch) -> tuple:
-    """select_free over candidates at TCP positions tcp (K, 3) whose check answers free (K,), with the checks recorded."""
+def _walk(tcp: np.ndarray, approaches: np.ndarray, free: np.ndarray, options: PlanOptions, monkeypatch, robot=None) -> tuple:
+    """select_free over candidates at TCP positions tcp (K, 3) whose check answers free (K,), with the checks recorded
+    (with a robot, the walk's batches: its reach check is part of the faked check)."""
     K = len(tcp)
     T = np.tile(np.eye(4), (K, 1, 1))
     T[:, :3, 3] = tcp
@@ -47,12 +49,13 @@ def _walk(tcp: np.ndarray, approaches: np.ndarray, free: np.ndarray, options: Pl
         waves.append(idx)
         M = len(idx)
         ok = free[idx]
+        J = robot.arm.dof if robot is not None else 0
         return Insertion(ok, T_world_base, T_world_base_goal, np.zeros(M, np.float32), np.zeros(M, np.float32), int((~ok).sum()), 0,
-                         np.zeros(M, bool), np.zeros((M, 0)), np.zeros((M, 0)))
+                         np.zeros(M, bool), np.full((M, J), np.nan), np.full((M, J), np.nan))
 
     monkeypatch.setattr(planner, "first_free_insertion", fake_first_free_insertion)
     posed = PosedGrasps(T, T, T, np.full(K, 0.04))
-    sel = select_free(cands, posed, np.eye(4), PRESETS["panda"], SceneModels(None, None), options)
+    sel = select_free(cands, posed, np.eye(4), PRESETS["panda"], SceneModels(None, None), options, robot)
     return sel, waves
 
 
@@ -70,14 +73,14 @@ def crowded(draw):
     approaches /= np.linalg.norm(approaches, axis=1, keepdims=True)
     free = rng.random(K) < draw(st.sampled_from([0.0, 0.02, 0.1, 0.5, 0.9, 1.0]))
     options = PlanOptions(max_grasps=draw(st.integers(1, 30)), collision_batch=draw(st.sampled_from([1, 8, 64])))
-    return tcp, approaches, free, options
+    return tcp, approaches, free, options, draw(st.booleans())
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(crowded())
 def test_the_waves_keep_the_one_by_one_walks_grasps(monkeypatch, case):
-    tcp, approaches, free, options = case
-    sel, waves = _walk(tcp, approaches, free, options, monkeypatch)
+    tcp, approaches, free, options, with_robot = case
+    sel, waves = _walk(tcp, approaches, free, options, monkeypatch, make_robot("panda") if with_robot else None)
     assert sel.kept.tolist() == _one_by_one(tcp, approaches, free, options)
     checked = [i for wave in waves for i in wave]
     assert len(checked) == len(set(checked))  # no candidate is checked twice
