@@ -6,7 +6,7 @@ closer than nms_distance, approaches within nms_angle), until `room` are kept. C
 gives that answer at the most calls; checking large batches gives it at the most checks, most of them wasted on free
 grasps that come too late (past `room`) or next to a free one ranked just before them (its duplicates). Free grasps
 are the dearest checks: the occupancy decoder reads every query point of a free pose, while most collisions are
-found in its first coarse quarter.
+found among its first fingertip points (gacgn.planning.occupancy.tip_first).
 
 `scan` decides what the checks so far allow and picks the next wave of candidates to check: it walks the ranking
 from the first undecided candidate, keeps a checked free candidate once nothing undecided before it can change its

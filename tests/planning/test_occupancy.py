@@ -27,7 +27,7 @@ def test_occupancy_checker_sees_occluded_collisions(tmp_path):
 
 
 def test_occupancy_check_decides_as_decoding_every_query_point():
-    """The checker's shortcuts (observed points first, coarse query points before the rest, free-space cull)
+    """The checker's shortcuts (observed points first, the query points in stages, fingertips first, free-space cull)
     give exactly the decisions of decoding all of a pose's query points and adding the observed-point test."""
     import sys
 
@@ -54,6 +54,18 @@ def test_occupancy_check_decides_as_decoding_every_query_point():
     assert 0 < expected.sum() < len(poses), "the poses mix free and colliding ones"
     np.testing.assert_array_equal(result.in_collision, expected)
     assert np.all(result.score[expected] >= checker.threshold) and np.all(result.score[~expected] < checker.threshold)
+
+
+def test_tip_first_orders_the_fingertips_first():
+    from gacgn.planning.occupancy import gripper_query_template, tip_first
+
+    q, side = gripper_query_template(PRESETS["panda"], 0.015)
+    order = tip_first(q)
+    assert sorted(order.tolist()) == list(range(len(q)))
+    assert np.all(np.diff(q[order, 2]) <= 0)  # farthest along the approach (+z) first
+    assert q[order[0], 2] == q[:, 2].max() and set(side[order[:8]]) == {-1.0, 1.0}  # both fingertips lead
+    ties = order[q[order, 2] == q[order[0], 2]]
+    assert np.all(np.diff(ties) > 0)  # ties keep the template's order
 
 
 def test_a_start_scene_without_the_target_decodes_the_rest_and_tests_every_observed_point():
