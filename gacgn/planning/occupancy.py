@@ -25,6 +25,7 @@ import torch
 
 from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
+from gacgn.core.jit import compiled
 from gacgn.core.pointcloud import DepthBuffer, viewing_frame
 from gacgn.nets.runtime import device_name, make_decoder, make_scene_encoder
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
@@ -35,6 +36,8 @@ MAX_QUERY_POINTS_PER_POSE = 20_000
 MAX_QUERY_POINTS_PER_CALL = 40_000_000
 """Most query points one CheckCollision call may ask to decode (poses x points per pose; about 4 s here)."""
 DESCRIPTION = "learned occupancy of the scene, occluded parts included, at points filling the gripper, plus the observed points"
+FREE_MARGIN = np.float32(0.01)
+"""m: a query point counts as seen through when it lies this far in front of every observed surface near its ray."""
 DECODE_CHUNK_POINTS = 1_000_000
 """Query points decoded per network call: poses are taken in chunks so that memory stays bounded."""
 
@@ -150,41 +153,91 @@ class OccupancyScene:
         A, b = self.to_normalised()
         rotations = np.einsum("kji,jl->kil", T[todo, :3, :3], A).astype(np.float32)  # R_k^T A: base frame -> normalised
         offsets = (T[todo, :3, 3] @ A + b).astype(np.float32)
-        q, side = gripper_query_template(gripper, self.checker.spacing)
+        q, side = tip_first_template(gripper, self.checker.spacing)
         half_shift = (0.5 * (openings[todo] - gripper.max_width)).astype(np.float32)
         chunk = max(1, DECODE_CHUNK_POINTS // max(1, len(q)))
         for start in range(0, len(todo), chunk):
             part = slice(start, start + chunk)
-            score[todo[part]] = self._max_occupancy(q.astype(np.float32), side.astype(np.float32), half_shift[part], rotations[part],
-                                                    offsets[part])
+            score[todo[part]] = self._max_occupancy(q, side, half_shift[part], rotations[part], offsets[part])
         return CollisionResult(in_collision=score >= self.checker.threshold, score=score)
 
     def _max_occupancy(self, q: np.ndarray, side: np.ndarray, half_shift: np.ndarray, rotations: np.ndarray,
                        offsets: np.ndarray) -> np.ndarray:
-        """(K,) largest occupancy over the query points q (Q, 3, base frame, at max_width; side (Q,) from
-        gripper_query_template) at K poses: fingers moved by half_shift (K,) m along x, then rotations
-        (K, 3, 3) and offsets (K, 3) map base frame -> normalised. In stages (checker.coarse_stages): the points
-        farthest along the approach first (the fingertips, tip_first), each later stage only for the poses still
-        below the threshold; fewer than checker.coarse_min_poses poses decode every point in one pass (one call
-        costs less than several there)."""
-        order = tip_first(q)
+        """(K,) largest occupancy over the query points q (Q, 3) float32, base frame, at max_width, with their sides (Q,)
+        (tip_first_template: the fingertips first) at K poses: fingers moved by half_shift (K,) m along x, then
+        rotations (K, 3, 3) and offsets (K, 3) map base frame -> normalised. In stages (checker.coarse_stages), each
+        later stage only for the poses still below the threshold; fewer than checker.coarse_min_poses poses decode
+        every point in one pass (one call costs less than several there)."""
         stages = self.checker.coarse_stages if len(rotations) >= self.checker.coarse_min_poses else ()
         bounds = [0, *[n for n in stages if 0 < n < len(q)], len(q)]
         out = np.zeros(len(rotations), dtype=np.float32)
         pending = np.arange(len(rotations))
+        cull = self.free_space
+        lo_px, pixel, depth = ((np.asarray(cull.lo, np.float64), float(cull.pixel), cull.depth) if cull is not None
+                               else (np.zeros(2), 1.0, np.zeros((1, 1), np.float32)))
+        centre = self.centre.astype(np.float32)
         for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
             if not len(pending) or hi <= lo:
                 continue
-            part, part_side = q[order[lo:hi]], side[order[lo:hi]]
-            rot = rotations[pending]
-            # (K, Q, 3) = part @ rot_k for every k as one matrix product (einsum here is ~30x slower).
-            normalised = (part @ rot.transpose(1, 0, 2).reshape(3, -1)).reshape(len(part), len(rot), 3).transpose(1, 0, 2)
-            normalised = normalised + offsets[pending, None, :]
-            normalised += (half_shift[pending, None] * part_side[None, :])[..., None] * rot[:, None, 0, :]  # finger x moves
-            occ = self.decode(normalised.reshape(-1, 3)).reshape(len(pending), len(part)).max(axis=1)
-            out[pending] = np.maximum(out[pending], occ)
+            part, part_side = q[lo:hi], side[lo:hi]
+            queries = np.empty((len(pending) * len(part), 3), np.float32)
+            owner = np.empty(len(queries), np.int64)
+            n = _pose_queries(part, part_side, half_shift, rotations, offsets, pending, np.float32(self.half), centre,
+                              cull is not None, lo_px, pixel, depth, FREE_MARGIN, queries, owner)
+            occ = self.checker.decoder.occupancy(self.prepared, queries[:n]) if n else np.zeros(0, np.float32)
+            _max_into(occ, owner[:n], out)
             pending = pending[out[pending] < self.checker.threshold]
         return out
+
+
+@compiled
+def _pose_queries(part, side, half_shift, rotations, offsets, pending, half, centre, cull, lo, pixel, depth, margin, queries,
+                  owner):  # pragma: no cover - compiled
+    """The normalised query points of every pending pose: part (P, 3) float32 base frame, side (P,), fingers moved by
+    half_shift[k] * side along the base x, then rotations[k] (3, 3) and offsets[k] (3,): base -> normalised, as
+    OccupancyScene.decode's input; with `cull`, the points the camera saw through are left out (DepthBuffer's test in
+    its frame: normalised * half + centre). Writes them into queries (n, 3) and their pose's index into owner (n,);
+    returns n."""
+    n = 0
+    rows, cols = depth.shape
+    for r in range(len(pending)):
+        k = pending[r]
+        R = rotations[k]
+        for p in range(len(part)):
+            shift = half_shift[k] * side[p]
+            x0, x1, x2 = part[p, 0] + shift, part[p, 1], part[p, 2]
+            u = x0 * R[0, 0] + x1 * R[1, 0] + x2 * R[2, 0] + offsets[k, 0]
+            v = x0 * R[0, 1] + x1 * R[1, 1] + x2 * R[2, 1] + offsets[k, 1]
+            w = x0 * R[0, 2] + x1 * R[1, 2] + x2 * R[2, 2] + offsets[k, 2]
+            if cull:
+                z = w * half + centre[2]
+                if z > np.float32(1e-6):
+                    i = np.floor((np.float64((u * half + centre[0]) / z) - lo[0]) / pixel)
+                    j = np.floor((np.float64((v * half + centre[1]) / z) - lo[1]) / pixel)
+                    if 0 <= i < rows and 0 <= j < cols and z < depth[int(i), int(j)] - margin:
+                        continue  # seen through: free by observation
+            queries[n, 0], queries[n, 1], queries[n, 2] = u, v, w
+            owner[n] = k
+            n += 1
+    return n
+
+
+@compiled
+def _max_into(occupancy, owner, out):  # pragma: no cover - compiled
+    """out[k] = max(out[k], the largest occupancy (n,) of the points that owner (n,) gives to pose k)."""
+    for m in range(len(occupancy)):
+        if occupancy[m] > out[owner[m]]:
+            out[owner[m]] = occupancy[m]
+
+
+@functools.lru_cache(maxsize=64)
+def tip_first_template(gripper: GripperSpec, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """gripper_query_template's points (Q, 3) and sides (Q,), float32, in tip_first order (read-only: shared)."""
+    q, side = gripper_query_template(gripper, spacing)
+    order = tip_first(q)
+    q, side = np.ascontiguousarray(q[order], np.float32), np.ascontiguousarray(side[order], np.float32)
+    q.flags.writeable = side.flags.writeable = False
+    return q, side
 
 
 def tip_first(q: np.ndarray) -> np.ndarray:
