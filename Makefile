@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_runtime.py --out runs/bench/runtime.json
 	$(PY) bench/bench_reach.py --out runs/bench/reach.json
 	$(PY) bench/bench_many.py --out runs/bench/many.json
+	$(PY) bench/many_bound.py --out runs/bench/many_bound.json
 	$(PY) bench/bench_neighbours.py --out runs/bench/neighbours.json
 
 proto: $(STAMP)

@@ -39,7 +39,7 @@ from gacgn.nets.weights import read_checksums
 from gacgn_sim_eval.runner import git_state
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from bench_service import bench_scene, percentiles, planar_move, start_server  # noqa: E402
+from bench_service import bench_scene, bench_targets, percentiles, start_server  # noqa: E402
 
 GRIPPERS = ["panda", "panda_large", "robotiq_2f_140"]
 
@@ -55,8 +55,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sc, keep = bench_scene(args.points)
     points = sc.points_camera[keep]
-    masks = [sc.mask(i)[keep] for i in range(len(sc.meshes))]
-    moves = [planar_move(m.centroid, -0.15, -0.15, 30) for m in sc.meshes]
+    masks, moves = bench_targets(sc, keep)
     common = dict(camera_pose=sc.T_world_camera, seed=0, backend=args.backend, max_grasps=20)
 
     proc, port = start_server(args.backend)

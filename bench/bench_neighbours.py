@@ -35,7 +35,7 @@ from gacgn_sim_eval.runner import git_state
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_many import in_process_questions  # noqa: E402
-from bench_service import bench_scene, percentiles, planar_move  # noqa: E402
+from bench_service import bench_scene, bench_targets, percentiles  # noqa: E402
 
 _PYKDTREE_QUERY = neighbours.NeighbourIndex.query
 
@@ -110,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sc, keep = bench_scene(args.points)
     points, camera = sc.points_world[keep], sc.T_world_camera[:3, 3]
-    masks = [sc.mask(i)[keep] for i in range(len(sc.meshes))]
-    moves = [planar_move(m.centroid, -0.15, -0.15, 30) for m in sc.meshes]
+    masks, moves = bench_targets(sc, keep)
     registry = default_registry("gacgn")
     generator, checker = registry.backend("gacgn"), registry.checker("")
     options = PlanOptions(max_grasps=20, seed=0)

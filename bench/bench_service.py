@@ -98,6 +98,12 @@ def bench_scene(points: int) -> tuple[synthetic.SyntheticScene, np.ndarray]:
     return sc, np.sort(np.random.default_rng(0).choice(len(sc.points_world), points, replace=False))
 
 
+def bench_targets(sc: synthetic.SyntheticScene, keep: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The masks (points,) bool over the kept points and the moves (4, 4), world frame, of every object of the bench
+    scene: each moved by dx -0.15 m, dy -0.15 m and 30 deg about its own centre (the several-target benchmarks)."""
+    return ([sc.mask(i)[keep] for i in range(len(sc.meshes))], [planar_move(m.centroid, -0.15, -0.15, 30) for m in sc.meshes])
+
+
 def percentiles(samples: list[float]) -> dict[str, float]:
     a = np.asarray(samples) * 1e3
     return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)), "mean_ms": float(a.mean())}

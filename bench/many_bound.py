@@ -38,7 +38,7 @@ def measure(points: int, repeats: int, single_thread: bool) -> dict:
 
     sys.path.insert(0, str(HERE))
     from bench_many import in_process_questions
-    from bench_service import bench_scene, planar_move
+    from bench_service import bench_scene, bench_targets
 
     from gacgn.planning.backends import default_registry
     from gacgn.planning.planner import PlanOptions, plan_many
@@ -46,8 +46,7 @@ def measure(points: int, repeats: int, single_thread: bool) -> dict:
     if single_thread:
         torch.set_num_threads(1)
     sc, keep = bench_scene(points)
-    masks = [sc.mask(i)[keep] for i in range(len(sc.meshes))]
-    moves = [planar_move(m.centroid, -0.15, -0.15, 30) for m in sc.meshes]
+    masks, moves = bench_targets(sc, keep)
     registry = default_registry("gacgn")
     generator, checker = registry.backend("gacgn"), registry.checker("")
     options = PlanOptions(max_grasps=20, seed=0)
