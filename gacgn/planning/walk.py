@@ -134,7 +134,7 @@ def scan(t: np.ndarray, a: np.ndarray, state: np.ndarray, checked: np.ndarray, f
     is), and to_check (K,) bool. No pick with n_kept < room and first < K cannot happen: the first undecided
     candidate is always kept, dropped or picked."""
     to_check = np.zeros(len(state), dtype=bool)
-    budget = margin * (room - n_kept)
+    budget = np.inf if np.isinf(margin) else margin * (room - n_kept)  # inf: batches, whatever is missing
     n_kept, first, _ = _scan(np.ascontiguousarray(t, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64), state, checked,
                              free, kept, n_kept, first, room, float(distance), float(np.cos(angle)), float(p_free), float(budget),
                              int(min_check), int(max_check), bool(wait), p_free >= wait_share, to_check)
