@@ -2,7 +2,8 @@
 # `make image`: build the gacgn-server image, run it, wait for gRPC health SERVING, get grasps from the
 # container through the Python client (examples/python_client.py), time make bench's pick-and-place request
 # against it (bench/bench_remote.py) and against the same image run eager, stop it; write runs/image/image.json.
-# Uses podman where it is installed (with this machine's workarounds, scripts/container/), else docker.
+# Uses podman where it is installed (with this machine's workarounds, scripts/container/), else a running Docker
+# engine (podman alone mounts the local torch wheel into the build: docker build has no --volume).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -17,16 +18,16 @@ if command -v podman >/dev/null; then
   export CONTAINERS_CONF=${CONTAINERS_CONF:-$PWD/scripts/container/containers.conf}
   export BUILDAH_FORMAT=docker  # podman 4.3 drops HEALTHCHECK from OCI-format images
   ENGINE=$ENGINE scripts/container/standin_base.sh
-elif command -v docker >/dev/null; then
+elif docker info >/dev/null 2>&1; then  # a Docker engine that answers (a docker client alone cannot build)
   ENGINE=docker
 else
-  echo "make image: neither podman nor docker is installed (.ci/run installs podman)" >&2
+  echo "make image: neither podman nor a running Docker engine is found (.ci/run installs podman)" >&2
   exit 1
 fi
 
 build_args=()
 wheels=${WHEELS:-/opt/wheels}
-if compgen -G "$wheels/torch-2.13.0+cpu-*.whl" >/dev/null; then
+if [ "$ENGINE" = podman ] && compgen -G "$wheels/torch-2.13.0+cpu-*.whl" >/dev/null; then
   # A local CPU torch wheel: mount it and skip the PyTorch index (this machine cannot reach it).
   build_args+=(--volume "$wheels:/opt/wheels:ro" --build-arg PIP_FIND_LINKS=/opt/wheels --build-arg PIP_EXTRA_INDEX_URL=)
 fi
