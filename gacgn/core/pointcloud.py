@@ -118,6 +118,11 @@ class FreeSpaceIndex:
         return free
 
 
+SEEN_THROUGH_MARGIN = 0.01
+"""m: DepthBuffer counts a query point as seen through when it lies this far in front of every observed surface near
+its ray."""
+
+
 class DepthBuffer:
     """A conservative z-buffer of one depth view, for culling query points the camera saw through.
 
@@ -153,11 +158,11 @@ class DepthBuffer:
         depth[np.isinf(depth)] = -np.inf  # unobserved pixels: nothing is known to be free there
         self.depth = minimum_filter(depth, size=3, mode="constant", cval=-np.inf).astype(np.float32)
 
-    def is_free(self, query: np.ndarray, margin: float = 0.01) -> np.ndarray:
+    def is_free(self, query: np.ndarray, margin: float = SEEN_THROUGH_MARGIN) -> np.ndarray:
         """(M,) bool: query points (M, 3) at least `margin` metres in front of every observed surface near their ray."""
         return self.is_free_in_frame((np.asarray(query, dtype=np.float32) - self.viewpoint.astype(np.float32)) @ self.R.astype(np.float32), margin)
 
-    def is_free_in_frame(self, rel: np.ndarray, margin: float = 0.01) -> np.ndarray:
+    def is_free_in_frame(self, rel: np.ndarray, margin: float = SEEN_THROUGH_MARGIN) -> np.ndarray:
         """is_free for points (M, 3) already in the buffer's frame: (query - viewpoint) @ R (float32 m).
 
         One compiled pass (the planner culls some 100,000 query points a call, where numpy's projection, bounds
@@ -168,18 +173,25 @@ class DepthBuffer:
 
 
 @compiled
+def seen_through(x, y, z, lo, pixel, depth, margin):  # pragma: no cover (compiled)
+    """Whether a point (x, y, z) float32 in a DepthBuffer's frame lies `margin` (float32 m) in front of the observed
+    surface of its pixel: z > 1e-6, the pixel floor((x / z, y / z) - lo) / pixel lies in the buffer (depth, rows x cols)
+    and z < depth - margin. Compiled code calls it per point (DepthBuffer.is_free_in_frame, and the occupancy check's
+    stage pass, gacgn.planning.occupancy._pose_queries)."""
+    if not z > np.float32(1e-6):
+        return False
+    i = np.floor((np.float64(x / z) - lo[0]) / pixel)
+    j = np.floor((np.float64(y / z) - lo[1]) / pixel)
+    if not (0 <= i < depth.shape[0] and 0 <= j < depth.shape[1]):
+        return False
+    return z < depth[int(i), int(j)] - margin
+
+
+@compiled
 def _free_in_frame(rel, lo, pixel, depth, margin):  # pragma: no cover (compiled)
     free = np.zeros(rel.shape[0], dtype=np.bool_)
-    rows, cols = depth.shape
     for m in range(rel.shape[0]):
-        z = rel[m, 2]
-        if not z > np.float32(1e-6):
-            continue
-        i = np.floor((np.float64(rel[m, 0] / z) - lo[0]) / pixel)
-        j = np.floor((np.float64(rel[m, 1] / z) - lo[1]) / pixel)
-        if not (0 <= i < rows and 0 <= j < cols):
-            continue
-        free[m] = z < depth[int(i), int(j)] - margin
+        free[m] = seen_through(rel[m, 0], rel[m, 1], rel[m, 2], lo, pixel, depth, margin)
     return free
 
 

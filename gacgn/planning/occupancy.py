@@ -26,7 +26,7 @@ import torch
 from gacgn.core.errors import CostExceeded
 from gacgn.core.grippers import GripperSpec
 from gacgn.core.jit import compiled
-from gacgn.core.pointcloud import DepthBuffer, viewing_frame
+from gacgn.core.pointcloud import SEEN_THROUGH_MARGIN, DepthBuffer, seen_through, viewing_frame
 from gacgn.nets.runtime import device_name, make_decoder, make_scene_encoder
 from gacgn.nets.weights import ModelInfo, load_occupancy_network, sha256_of
 from gacgn.planning.collision import BOX_SIDES, CollisionResult, EmptyScene, PointCloudScene
@@ -36,8 +36,6 @@ MAX_QUERY_POINTS_PER_POSE = 20_000
 MAX_QUERY_POINTS_PER_CALL = 40_000_000
 """Most query points one CheckCollision call may ask to decode (poses x points per pose; about 4 s here)."""
 DESCRIPTION = "learned occupancy of the scene, occluded parts included, at points filling the gripper, plus the observed points"
-FREE_MARGIN = np.float32(0.01)
-"""m: a query point counts as seen through when it lies this far in front of every observed surface near its ray."""
 DECODE_CHUNK_POINTS = 1_000_000
 """Query points decoded per network call: poses are taken in chunks so that memory stays bounded."""
 
@@ -183,7 +181,7 @@ class OccupancyScene:
             queries = np.empty((len(pending) * len(part), 3), np.float32)
             owner = np.empty(len(queries), np.int64)
             n = _pose_queries(part, part_side, half_shift, rotations, offsets, pending, np.float32(self.half), centre,
-                              cull is not None, lo_px, pixel, depth, FREE_MARGIN, queries, owner)
+                              cull is not None, lo_px, pixel, depth, np.float32(SEEN_THROUGH_MARGIN), queries, owner)
             occ = self.checker.decoder.occupancy(self.prepared, queries[:n]) if n else np.zeros(0, np.float32)
             _max_into(occ, owner[:n], out)
             pending = pending[out[pending] < self.checker.threshold]
@@ -199,7 +197,6 @@ def _pose_queries(part, side, half_shift, rotations, offsets, pending, half, cen
     its frame: normalised * half + centre). Writes them into queries (n, 3) and their pose's index into owner (n,);
     returns n."""
     n = 0
-    rows, cols = depth.shape
     for r in range(len(pending)):
         k = pending[r]
         R = rotations[k]
@@ -209,13 +206,8 @@ def _pose_queries(part, side, half_shift, rotations, offsets, pending, half, cen
             u = x0 * R[0, 0] + x1 * R[1, 0] + x2 * R[2, 0] + offsets[k, 0]
             v = x0 * R[0, 1] + x1 * R[1, 1] + x2 * R[2, 1] + offsets[k, 1]
             w = x0 * R[0, 2] + x1 * R[1, 2] + x2 * R[2, 2] + offsets[k, 2]
-            if cull:
-                z = w * half + centre[2]
-                if z > np.float32(1e-6):
-                    i = np.floor((np.float64((u * half + centre[0]) / z) - lo[0]) / pixel)
-                    j = np.floor((np.float64((v * half + centre[1]) / z) - lo[1]) / pixel)
-                    if 0 <= i < rows and 0 <= j < cols and z < depth[int(i), int(j)] - margin:
-                        continue  # seen through: free by observation
+            if cull and seen_through(u * half + centre[0], v * half + centre[1], w * half + centre[2], lo, pixel, depth, margin):
+                continue  # free by observation
             queries[n, 0], queries[n, 1], queries[n, 2] = u, v, w
             owner[n] = k
             n += 1
