@@ -31,7 +31,9 @@ import pathlib
 import platform
 import sys
 import time
+from collections.abc import Callable
 
+import numpy as np
 from gacgn_client import GraspPlannerClient
 
 from gacgn.core.files import write_json_atomic
@@ -61,11 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     proc, port = start_server(args.backend)
     try:
         with GraspPlannerClient(f"127.0.0.1:{port}", timeout=300) as client:
+            ask = grpc_questions(points, masks, moves, common)
             paths = {
-                "1 gripper": lambda: client.propose_grasps(points, masks[0], moves[0], gripper="panda", **common),
-                "3 grippers": lambda: client.propose_many(points, [masks[0]], GRIPPERS, moves[0], **common),
+                "1 gripper": lambda: ask["1 gripper"](client),
+                "3 grippers": lambda: ask["3 grippers"](client),
                 "3 calls": lambda: [client.propose_grasps(points, masks[0], moves[0], gripper=g, **common) for g in GRIPPERS],
-                "4 targets": lambda: client.propose_many(points, masks, ["panda"], T_targets=moves, **common),
+                "4 targets": lambda: ask["4 targets"](client),
                 "4 calls": lambda: [client.propose_grasps(points, m, T, gripper="panda", **common) for m, T in zip(masks, moves, strict=True)],
             }
             for fn in paths.values():  # warm-up
@@ -136,7 +139,6 @@ def main(argv: list[str] | None = None) -> int:
 def compare_lanes(points_world, camera_position, masks, moves, backend: str, repeats: int, lanes: int) -> dict:
     """p50 / p95 of plan_many in this process for 1 gripper, 3 grippers and 4 targets, each on 1 lane and on `lanes`
     (0: torch's intra-op threads), interleaved; asserts that both give the same grasps."""
-    import numpy as np
     import torch
 
     from gacgn.planning.backends import default_registry
@@ -165,6 +167,17 @@ def compare_lanes(points_world, camera_position, masks, moves, backend: str, rep
                     np.testing.assert_array_equal(x, y)  # the lanes change when, not what
     return {"lanes": lanes, "paths": {name: {str(n): percentiles(t) for n, t in by.items()} for name, by in times.items()},
             "walks_sum_ms_p50": {name: {str(n): float(np.median(t)) for n, t in by.items()} for name, by in walks.items()}}
+
+
+def grpc_questions(points: np.ndarray, masks: list, moves: list, common: dict) -> dict[str, Callable]:
+    """The three questions over gRPC, each a function of a GraspPlannerClient: the Panda on target 0 with its move,
+    the three grippers on it in one call, the Panda on every target in one call (points (N, 3) camera frame, masks
+    (N,) bool and moves (4, 4) world frame per object, common: the other propose arguments)."""
+    return {
+        "1 gripper": lambda c: c.propose_grasps(points, masks[0], moves[0], gripper="panda", **common),
+        "3 grippers": lambda c: c.propose_many(points, [masks[0]], GRIPPERS, moves[0], **common),
+        "4 targets": lambda c: c.propose_many(points, masks, ["panda"], T_targets=moves, **common),
+    }
 
 
 def in_process_questions(masks: list, moves: list) -> dict[str, tuple[list, list]]:

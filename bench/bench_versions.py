@@ -37,7 +37,7 @@ from gacgn_server.launch import serve_until_ready
 from gacgn_sim_eval.runner import git_state
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from bench_many import GRIPPERS  # noqa: E402
+from bench_many import grpc_questions  # noqa: E402
 from bench_service import bench_scene, bench_targets, percentiles  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -72,11 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     points = sc.points_camera[keep]
     masks, moves = bench_targets(sc, keep)
     common = dict(camera_pose=sc.T_world_camera, seed=0, backend="gacgn", max_grasps=20)
-    requests = {
-        "1 gripper": lambda c: c.propose_grasps(points, masks[0], moves[0], gripper="panda", **common),
-        "3 grippers": lambda c: c.propose_many(points, [masks[0]], GRIPPERS, moves[0], **common),
-        "4 targets": lambda c: c.propose_many(points, masks, ["panda"], T_targets=moves, **common),
-    }
+    requests = grpc_questions(points, masks, moves, common)
     with contextlib.ExitStack() as stack:
         servers: dict[str, GraspPlannerClient] = {}
         for label, rev in (("before", args.before), ("after", args.after)):
